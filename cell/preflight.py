@@ -1,0 +1,130 @@
+"""`cell check`: load every component of a cell and report one line each."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from cell.errors import CellError, ConfigError
+
+__all__ = ["run_preflight"]
+
+
+class _Report:
+    def __init__(self) -> None:
+        self.failed = 0
+
+    def line(self, component: str, ok: bool, text: str) -> None:
+        self.failed += not ok
+        print(f"{component:<12} {'ok  ' if ok else 'FAIL'} {text}", flush=True)
+
+    def run(self, component: str, fn: Callable[[], str]) -> Any:
+        t0 = time.perf_counter()
+        try:
+            text = fn()
+        except CellError as e:
+            self.line(component, False, str(e))
+            return False
+        except Exception as e:
+            self.line(component, False, f"{type(e).__name__}: {e}")
+            return False
+        self.line(component, True, f"{text} ({(time.perf_counter() - t0) * 1000:.0f} ms)")
+        return True
+
+
+def run_preflight(args: argparse.Namespace) -> int:
+    from cell.cli import config_from_args
+
+    rep = _Report()
+    try:
+        cfg = config_from_args(args)
+    except ConfigError as e:
+        rep.line("config", False, str(e))
+        return 2
+    rep.line("config", True, f"{cfg.source}{' (simulated cell)' if cfg.is_sim else ''}")
+
+    state: dict[str, Any] = {}
+
+    def robot() -> str:
+        from cell.wiring import build_robot_model
+
+        model = build_robot_model(cfg)
+        state["model"] = model
+        home = np.asarray(cfg.robot.home_rad)
+        hit = model.collisions(home)
+        if hit:
+            raise CellError(f"robot.home_deg collides ({hit[0]}); pick a home pose clear of the table and fixtures")
+        return f"{model.description.name}, {model.n_collision_pairs} collision pairs, home collision-free"
+
+    def motion() -> str:
+        from cell.robot.motion import MotionPlanner
+
+        model = state["model"]
+        planner = MotionPlanner(model, cfg.robot, cfg.planning)
+        home = np.asarray(cfg.robot.home_rad)
+        T_home = model.fk(home)
+        q = planner.ik.solve(T_home, home)
+        err_mm = float(np.linalg.norm(model.fk(q).translation - T_home.translation)) * 1000
+        nudge = planner.joint_segment(home, home + np.radians([5.0, -5.0, 5.0, -5.0, 5.0, -5.0]), "check")
+        p = T_home.translation
+        return (
+            f"home TCP at ({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}) m, IK round trip {err_mm:.4f} mm, "
+            f"5 deg nudge timed at {nudge.duration_s:.2f} s, speed scale {cfg.robot.speed_scale}"
+        )
+
+    if rep.run("robot", robot):
+        rep.run("motion", motion)
+
+    if rep.failed == 0 or "model" in state:
+        from cell.wiring import build_devices
+
+        devices = None
+
+        def build() -> str:
+            nonlocal devices
+            devices = build_devices(cfg, state.get("model"))
+            return ", ".join(f"{k}: {d.type}" for k, d in cfg.devices.items())
+
+        if rep.run("drivers", build) and devices is not None and not args.no_connect:
+            try:
+                rep.run("arm", lambda: _check_arm(devices.arm))
+                rep.run("gripper", lambda: _check_gripper(devices.gripper))
+                rep.run("camera", lambda: _check_camera(devices.camera))
+            finally:
+                devices.disconnect()
+
+    if rep.failed:
+        print(f"{rep.failed} component(s) failed", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _check_arm(arm) -> str:
+    arm.connect()
+    q = arm.joint_positions()
+    mode = arm.safety_mode()
+    if not mode.can_move:
+        raise CellError(f"arm safety mode is {mode.value}; clear it on the controller before running")
+    return f"connected, safety mode {mode.value}, q = [{', '.join(f'{math.degrees(v):.1f}' for v in q)}] deg"
+
+
+def _check_gripper(gripper) -> str:
+    gripper.connect()
+    s = gripper.state()
+    if s.fault:
+        raise CellError(f"gripper reports a fault: {s.fault}")
+    return f"connected, width {s.width_m * 1000:.1f} mm"
+
+
+def _check_camera(camera) -> str:
+    camera.connect()
+    f = camera.capture()
+    valid = float(np.isfinite(f.depth_m).mean()) * 100
+    h, w = f.depth_m.shape
+    return f"connected, {w}x{h}, {valid:.0f}% valid depth"

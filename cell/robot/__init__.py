@@ -1,0 +1,1 @@
+"""The robot model: description, URDF, kinematics, collision checking, IK and motion."""

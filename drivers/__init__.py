@@ -1,0 +1,1 @@
+"""Device contracts and their implementations (simulated and real)."""

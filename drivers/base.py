@@ -1,0 +1,259 @@
+"""Device contracts: one abstract class per device kind, a few verbs each.
+
+Every device is a context manager (`with driver: ...` connects and always disconnects) and raises
+`DeviceNotConnectedError` when used before `connect()`. Commands return what was actually executed.
+"""
+
+from __future__ import annotations
+
+import abc
+import enum
+from dataclasses import dataclass
+from typing import Self
+
+import numpy as np
+
+from cell.errors import DeviceError, DeviceNotConnectedError
+
+__all__ = [
+    "Arm",
+    "Camera",
+    "Device",
+    "ExecutionResult",
+    "Frame",
+    "Gripper",
+    "GripperState",
+    "Intrinsics",
+    "JointTrajectory",
+    "SafetyMode",
+]
+
+
+class Device(abc.ABC):
+    """Connection lifecycle shared by every device."""
+
+    name: str = "device"
+
+    @abc.abstractmethod
+    def connect(self) -> None:
+        """Open the connection; idempotent."""
+
+    @abc.abstractmethod
+    def disconnect(self) -> None:
+        """Close the connection; idempotent, never raises for an already closed device."""
+
+    @property
+    @abc.abstractmethod
+    def is_connected(self) -> bool:
+        """True between a successful `connect()` and `disconnect()`."""
+
+    def _require_connected(self) -> None:
+        if not self.is_connected:
+            raise DeviceNotConnectedError(f"{self.name} is not connected: call connect() first")
+
+    def __enter__(self) -> Self:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.disconnect()
+
+
+# --------------------------------------------------------------------------------------------- camera
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics of the colour stream (depth is aligned to it)."""
+
+    width_px: int
+    height_px: int
+    fx_px: float
+    fy_px: float
+    cx_px: float
+    cy_px: float
+    distortion: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
+
+    @property
+    def K(self) -> np.ndarray:
+        """The 3x3 camera matrix."""
+        return np.array(
+            [[self.fx_px, 0.0, self.cx_px], [0.0, self.fy_px, self.cy_px], [0.0, 0.0, 1.0]], dtype=float
+        )
+
+    def deproject(self, u_px: float, v_px: float, depth_m: float) -> np.ndarray:
+        """Pixel (column u, row v) at depth `depth_m` -> point in the camera frame, metres. # (3,)"""
+        return np.array(
+            [(u_px - self.cx_px) / self.fx_px * depth_m, (v_px - self.cy_px) / self.fy_px * depth_m, depth_m]
+        )
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One RGB-D capture. Depth is aligned to colour, in metres, NaN where the sensor gave nothing."""
+
+    rgb: np.ndarray  # (H, W, 3) uint8
+    depth_m: np.ndarray  # (H, W) float32, NaN = invalid
+    intrinsics: Intrinsics
+    timestamp_s: float
+
+    def __post_init__(self) -> None:
+        h, w = self.depth_m.shape
+        if self.rgb.shape != (h, w, 3) or self.rgb.dtype != np.uint8:
+            raise DeviceError(
+                f"frame rgb must be uint8 of shape ({h}, {w}, 3) matching depth, got {self.rgb.dtype} "
+                f"{self.rgb.shape}"
+            )
+
+
+class Camera(Device):
+    """An RGB-D camera."""
+
+    name = "camera"
+
+    @abc.abstractmethod
+    def capture(self, timeout_s: float | None = None) -> Frame:
+        """Return the next frame; raise `DeviceError` on timeout or a dropped frame."""
+
+    @property
+    @abc.abstractmethod
+    def intrinsics(self) -> Intrinsics:
+        """Intrinsics of the colour stream."""
+
+
+# ------------------------------------------------------------------------------------------------ arm
+
+
+@dataclass(frozen=True)
+class JointTrajectory:
+    """A time-parameterised joint trajectory sampled at a fixed controller period."""
+
+    t_s: np.ndarray  # (N,) seconds from the start, t_s[0] == 0
+    q_rad: np.ndarray  # (N, 6)
+    qd_rad_s: np.ndarray  # (N, 6)
+    qdd_rad_s2: np.ndarray  # (N, 6)
+    period_s: float
+    label: str = ""
+
+    def __post_init__(self) -> None:
+        n = len(self.t_s)
+        for nm in ("q_rad", "qd_rad_s", "qdd_rad_s2"):
+            a = getattr(self, nm)
+            if a.ndim != 2 or a.shape[0] != n:
+                raise ValueError(f"JointTrajectory.{nm} must have shape ({n}, dof), got {a.shape}")
+        if n == 0:
+            raise ValueError("JointTrajectory needs at least one sample")
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.t_s[-1])
+
+    def __len__(self) -> int:
+        return len(self.t_s)
+
+    @staticmethod
+    def concatenate(parts: list[JointTrajectory], label: str = "") -> JointTrajectory:
+        """Join trajectories end to start (each must start where the previous one ended)."""
+        if not parts:
+            raise ValueError("nothing to concatenate")
+        period = parts[0].period_s
+        ts, qs, qds, qdds = [], [], [], []
+        offset = 0.0
+        for i, p in enumerate(parts):
+            skip = 1 if i else 0  # the first sample of a part repeats the last one of the previous part
+            ts.append(p.t_s[skip:] + offset)
+            qs.append(p.q_rad[skip:])
+            qds.append(p.qd_rad_s[skip:])
+            qdds.append(p.qdd_rad_s2[skip:])
+            offset += p.duration_s
+        return JointTrajectory(
+            np.concatenate(ts), np.concatenate(qs), np.concatenate(qds), np.concatenate(qdds), period, label
+        )
+
+
+class SafetyMode(enum.StrEnum):
+    """Controller safety modes (the AUBO names; other arms map onto them)."""
+
+    NORMAL = "Normal"
+    REDUCED = "ReducedMode"
+    RECOVERY = "Recovery"
+    VIOLATION = "Violation"
+    PROTECTIVE_STOP = "ProtectiveStop"
+    SAFEGUARD_STOP = "SafeguardStop"
+    SYSTEM_EMERGENCY_STOP = "SystemEmergencyStop"
+    ROBOT_EMERGENCY_STOP = "RobotEmergencyStop"
+    FAULT = "Fault"
+
+    @property
+    def can_move(self) -> bool:
+        return self in (SafetyMode.NORMAL, SafetyMode.REDUCED)
+
+
+@dataclass(frozen=True)
+class ExecutionResult:
+    """What `Arm.execute` actually did."""
+
+    completed: bool
+    samples_sent: int  # how many trajectory samples reached the controller
+    duration_s: float  # wall (or simulated) time spent executing
+    final_q_rad: np.ndarray  # (6,)
+    reason: str = ""  # why it stopped early, empty when completed
+
+
+class Arm(Device):
+    """A joint-position-controlled arm."""
+
+    name = "arm"
+
+    @abc.abstractmethod
+    def joint_positions(self) -> np.ndarray:
+        """Measured joint positions, rad. # (6,)"""
+
+    @abc.abstractmethod
+    def execute(self, trajectory: JointTrajectory) -> ExecutionResult:
+        """Run `trajectory`, blocking until done. Returns how far it got.
+
+        Raises `DeviceError` when the controller enters a stop or fault mode mid-way (the message
+        names the mode); `abort()` from another thread ends it early with `completed=False`.
+        """
+
+    @abc.abstractmethod
+    def abort(self) -> None:
+        """Ask a running `execute` to stop as soon as possible (thread-safe)."""
+
+    @abc.abstractmethod
+    def stop(self) -> None:
+        """Decelerate to standstill now."""
+
+    @abc.abstractmethod
+    def safety_mode(self) -> SafetyMode:
+        """The controller's current safety mode."""
+
+
+# -------------------------------------------------------------------------------------------- gripper
+
+
+@dataclass(frozen=True)
+class GripperState:
+    width_m: float
+    holding: bool  # the fingers stopped on an object while closing
+    fault: str = ""  # empty when healthy
+    moving: bool = False
+
+
+class Gripper(Device):
+    """A parallel-plate gripper."""
+
+    name = "gripper"
+
+    @abc.abstractmethod
+    def open(self, width_m: float | None = None, timeout_s: float | None = None) -> GripperState:
+        """Open to `width_m` (fully when None); blocks until the fingers stop."""
+
+    @abc.abstractmethod
+    def close(self, force_frac: float = 0.5, timeout_s: float | None = None) -> GripperState:
+        """Close with a force limit in (0, 1] of the gripper's range; blocks until the fingers stop."""
+
+    @abc.abstractmethod
+    def state(self) -> GripperState:
+        """Width, whether an object is held, and fault."""

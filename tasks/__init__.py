@@ -1,0 +1,1 @@
+"""tasks room of the cell."""

@@ -1,0 +1,31 @@
+"""The CLI surface: help with examples, no command, unknown flags."""
+
+from cell.cli import main
+
+
+def test_help_shows_examples(capsys):
+    """`cell --help` lists commands and a copy-pasteable example."""
+    code = main(["--help"])
+    out = capsys.readouterr().out
+    assert code == 0
+    assert "check" in out and "cell check --sim" in out
+
+
+def test_command_help_shows_example(capsys):
+    """`cell check --help` shows an example line."""
+    code = main(["check", "--help"])
+    out = capsys.readouterr().out
+    assert code == 0
+    assert "example:" in out and "cell check --sim" in out
+
+
+def test_unknown_flag_exits_2(capsys):
+    """An unknown flag is a usage error with exit code 2."""
+    assert main(["check", "--frobnicate"]) == 2
+    assert "unrecognized arguments" in capsys.readouterr().err
+
+
+def test_no_config_source_is_a_config_error(capsys):
+    """`cell check` without --sim or --config says how to pick one."""
+    assert main(["check"]) == 2
+    assert "--sim" in capsys.readouterr().out
