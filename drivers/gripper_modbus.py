@@ -1,0 +1,583 @@
+"""Parallel grippers over Modbus: DH-Robotics AG-95 and Robotiq 2F-85 (RTU serial or Modbus TCP).
+
+`ModbusGripper` owns the plumbing shared by both: the pymodbus client, register reads and writes with a
+timeout, errors turned into `DeviceError` naming the register and the slave, activation on connect,
+and blocking moves with a motion timeout. `Ag95Gripper` and `Robotiq2F85Gripper` only hold their
+register maps and how their status words decode.
+
+Positions travel as device counts: the AG-95 takes per mille of its stroke (1000 = fully open), the
+2F-85 takes 0..255 (0 = fully open, 255 = fully closed). Widths are mapped linearly onto the stroke.
+"""
+
+from __future__ import annotations
+
+import abc
+import dataclasses
+import logging
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+from cell.errors import ConfigError, DeviceError
+from drivers.base import Gripper, GripperState
+from drivers.registry import register
+
+__all__ = [
+    "TRANSPORTS",
+    "Ag95Config",
+    "Ag95Gripper",
+    "GripperMoveResult",
+    "ModbusGripper",
+    "Robotiq2F85Gripper",
+    "RobotiqConfig",
+]
+
+log = logging.getLogger(__name__)
+
+TRANSPORTS = ("rtu", "tcp")
+
+# A device without a position-request echo (AG-95) may still report the previous motion's "reached" for
+# a moment after a new target is written; a stop seen this soon after the command is trusted only once
+# the fingers were seen moving or are already at the target.
+_START_LATENCY_S = 0.15
+
+_MODBUS_EXCEPTIONS = {
+    1: "illegal function",
+    2: "illegal data address",
+    3: "illegal data value",
+    4: "device failure",
+    5: "acknowledge",
+    6: "device busy",
+    10: "gateway path unavailable",
+    11: "gateway target failed to respond",
+}
+
+
+# ---------------------------------------------------------------------------------------------- config
+
+
+def _check_fields(cfg: Any) -> None:
+    """Enforce the `min`/`max`/`choices` metadata of a config dataclass (the config loader reads the same)."""
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        lo, hi, choices = f.metadata.get("min"), f.metadata.get("max"), f.metadata.get("choices")
+        if choices is not None and value not in choices:
+            raise ConfigError(f"gripper.{f.name} = {value!r} is not one of {', '.join(map(repr, choices))}")
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ConfigError(f"gripper.{f.name} = {value!r} must be a finite number; default {f.default!r}")
+        if (lo is not None and value < lo) or (hi is not None and value > hi):
+            raise ConfigError(
+                f"gripper.{f.name} = {value!r} is out of range [{lo}, {hi}]; default {f.default!r}"
+            )
+
+
+@dataclass(frozen=True)
+class _ModbusGripperConfig:
+    transport: str = field(default="rtu", metadata={"choices": TRANSPORTS})
+    serial_port: str = ""  # RS-485 adapter device, e.g. /dev/ttyUSB0; needed for transport "rtu"
+    baudrate: int = field(default=115200, metadata={"min": 1200, "max": 1_000_000})  # 8N1
+    host: str = ""  # gripper or Modbus TCP gateway address; needed for transport "tcp"
+    port: int = field(default=502, metadata={"min": 1, "max": 65535})  # Modbus TCP port
+    slave_id: int = field(default=1, metadata={"min": 1, "max": 247})
+    stroke_m: float = field(default=0.095, metadata={"min": 0.001, "max": 0.5})  # full opening width
+    timeout_s: float = field(default=0.5, metadata={"min": 0.01, "max": 10.0})  # one Modbus reply
+    retries: int = field(default=2, metadata={"min": 0, "max": 10})  # resends of an unanswered request
+    motion_timeout_s: float = field(default=5.0, metadata={"min": 0.05, "max": 60.0})  # open()/close()
+    activate_timeout_s: float = field(default=15.0, metadata={"min": 0.05, "max": 120.0})
+    poll_period_s: float = field(default=0.02, metadata={"min": 0.001, "max": 1.0})  # status polling
+    speed_frac: float = field(default=0.5, metadata={"min": 0.0, "max": 1.0})  # of the gripper's range
+    force_frac: float = field(default=0.5, metadata={"min": 0.01, "max": 1.0})  # used by open()
+
+    def __post_init__(self) -> None:
+        _check_fields(self)
+
+
+@dataclass(frozen=True)
+class Ag95Config(_ModbusGripperConfig):
+    """DH-Robotics AG-95: Modbus RTU 115200 8N1, slave 1, 95 mm stroke."""
+
+    slave_id: int = field(default=1, metadata={"min": 1, "max": 247})
+    stroke_m: float = field(default=0.095, metadata={"min": 0.001, "max": 0.5})
+
+
+@dataclass(frozen=True)
+class RobotiqConfig(_ModbusGripperConfig):
+    """Robotiq 2F-85: Modbus RTU 115200 8N1, slave 9, 85 mm stroke."""
+
+    slave_id: int = field(default=9, metadata={"min": 1, "max": 247})
+    stroke_m: float = field(default=0.085, metadata={"min": 0.001, "max": 0.5})
+
+
+# ---------------------------------------------------------------------------------------------- driver
+
+
+@dataclass(frozen=True)
+class GripperMoveResult(GripperState):
+    """The state after a move plus the command actually sent (after clamping and quantisation)."""
+
+    target_width_m: float = 0.0
+    speed_frac: float = 0.0
+    force_frac: float = 0.0
+
+
+@dataclass(frozen=True)
+class _Status:
+    """One decoded status read, in device terms."""
+
+    activated: bool
+    position: int  # device counts
+    moving: bool
+    holding: bool  # stopped on an object while closing
+    fault: str = ""  # a fault the device itself reports; empty when healthy
+    target_echo: int | None = None  # position request the device says it executes (None: not reported)
+
+
+def _clamp(value: float, lo: float, hi: float) -> float:
+    return min(max(value, lo), hi)
+
+
+class ModbusGripper(Gripper):
+    """Modbus plumbing shared by the parallel grippers; subclasses supply the register map."""
+
+    model: ClassVar[str] = "modbus"
+    open_count: ClassVar[int]  # position register value at full opening
+    closed_count: ClassVar[int]  # position register value when fully closed
+    min_force_frac: ClassVar[float] = 0.0  # weakest force the device accepts, fraction of its maximum
+    min_speed_frac: ClassVar[float] = 0.0
+    has_target_echo: ClassVar[bool] = False  # the status reports which position request it executes
+    position_tolerance: ClassVar[int] = 1  # counts within which a stop counts as "at the target"
+
+    def __init__(self, config: _ModbusGripperConfig) -> None:
+        self.config = config
+        self.name = f"{self.model} gripper"
+        self._client: Any = None
+        # Direction of the last move, to tell holding from a stop while opening. True until a move says
+        # otherwise: an AG-95 found "caught" on connect is far more likely holding than blocked open.
+        self._closing = True
+
+    # ----------------------------------------------------------------------------------- lifecycle
+
+    def connect(self) -> None:
+        """Open the Modbus link and activate the gripper unless it already is (idempotent)."""
+        if self.is_connected:
+            return
+        client = self._make_client()
+        try:
+            reachable = client.connect()
+        except OSError as exc:  # pymodbus lets some socket and serial errors through
+            reachable = False
+            log.debug("connect to %s failed: %s", self._where(), exc)
+        if not reachable:
+            client.close()
+            raise DeviceError(
+                f"{self.name}: cannot open {self._where()}; check power, cabling and "
+                f"gripper.{'host/port' if self.config.transport == 'tcp' else 'serial_port'}"
+            )
+        self._client = client
+        try:
+            self.activate()
+        except BaseException:
+            self.disconnect()
+            raise
+        log.info("%s connected on %s (slave %d)", self.name, self._where(), self.config.slave_id)
+
+    def disconnect(self) -> None:
+        client, self._client = self._client, None
+        if client is not None:
+            try:
+                client.close()
+            except OSError as exc:
+                log.debug("closing %s: %s", self._where(), exc)
+
+    @property
+    def is_connected(self) -> bool:
+        return self._client is not None
+
+    def activate(self, timeout_s: float | None = None, *, force: bool = False) -> None:
+        """Run the device's activation (homing) unless it is already active and healthy.
+
+        An active gripper is left alone on purpose: activation sweeps the fingers through their stroke
+        and would drop an object held since the last session. `force=True` re-activates anyway.
+        """
+        self._require_connected()
+        status = self._read_status()
+        if status.activated and not status.fault and not force:
+            log.debug("%s already active", self.name)
+            return
+        if status.fault:
+            log.warning("%s reports %r: re-activating to clear it", self.name, status.fault)
+        log.info("activating %s: the fingers will sweep their stroke", self.name)
+        self._start_activation()
+        timeout = self.config.activate_timeout_s if timeout_s is None else timeout_s
+        deadline = time.monotonic() + timeout
+        while True:
+            status = self._read_status()
+            if status.fault:
+                raise DeviceError(f"{self._who()}: activation failed: {status.fault}")
+            if status.activated:
+                return
+            if time.monotonic() >= deadline:
+                raise DeviceError(
+                    f"{self._who()}: activation did not complete within {timeout:.2f} s; "
+                    "check the power supply and raise gripper.activate_timeout_s if the stroke is slow"
+                )
+            time.sleep(self.config.poll_period_s)
+
+    # -------------------------------------------------------------------------------------- reads
+
+    def state(self) -> GripperState:
+        """Width, whether an object is held, fault, and whether the fingers move."""
+        self._require_connected()
+        return self._to_state(self._read_status())
+
+    # ----------------------------------------------------------------------------------- commands
+
+    def open(self, width_m: float | None = None, timeout_s: float | None = None) -> GripperMoveResult:
+        """Move to `width_m` (full stroke when None), clamped to [0, stroke_m]; blocks until stopped."""
+        self._require_connected()
+        stroke = self.config.stroke_m
+        if width_m is None:
+            target_m = stroke
+        else:
+            if not math.isfinite(width_m):
+                raise DeviceError(
+                    f"{self.name}: open(width_m={width_m}) needs a finite width in [0, {stroke}] m"
+                )
+            target_m = _clamp(width_m, 0.0, stroke)
+            if target_m != width_m:
+                log.debug("%s: width %.4f m clamped to %.4f m", self.name, width_m, target_m)
+        return self._move(self._count_for_width(target_m), self.config.force_frac, timeout_s)
+
+    def close(self, force_frac: float = 0.5, timeout_s: float | None = None) -> GripperMoveResult:
+        """Close fully with a force limit in (0, 1] of the maximum (clamped); blocks until stopped."""
+        self._require_connected()
+        if not math.isfinite(force_frac):
+            raise DeviceError(
+                f"{self.name}: close(force_frac={force_frac}) needs a finite fraction in (0, 1]"
+            )
+        return self._move(self.closed_count, force_frac, timeout_s)
+
+    # ------------------------------------------------------------------------------ shared motion
+
+    def _move(self, position: int, force_frac: float, timeout_s: float | None) -> GripperMoveResult:
+        before = self._read_status()
+        refusal = self._refusal(before)
+        if refusal:
+            raise DeviceError(f"{self._who()}: refusing to move: {refusal}")
+        speed = _clamp(self.config.speed_frac, self.min_speed_frac, 1.0)
+        force = _clamp(force_frac, max(self.min_force_frac, 1e-6), 1.0)
+        self._closing = self._toward_closed(before.position, position)
+        speed_done, force_done = self._send_move(position, speed, force)
+        final = self._wait_for_stop(position, timeout_s)
+        return GripperMoveResult(
+            width_m=self._width_for_count(final.position),
+            holding=final.holding,
+            fault=final.fault,
+            moving=final.moving,
+            target_width_m=self._width_for_count(position),
+            speed_frac=speed_done,
+            force_frac=force_done,
+        )
+
+    def _wait_for_stop(self, target: int, timeout_s: float | None) -> _Status:
+        timeout = self.config.motion_timeout_s if timeout_s is None else timeout_s
+        start = time.monotonic()
+        seen_moving = False
+        while True:
+            status = self._read_status()
+            if status.fault:
+                raise DeviceError(f"{self._who()}: fault during motion: {status.fault}")
+            elapsed = time.monotonic() - start
+            seen_moving = seen_moving or status.moving
+            if not status.moving and self._stopped_after_command(status, target, seen_moving, elapsed):
+                return status
+            if elapsed >= timeout:
+                raise DeviceError(
+                    f"{self._who()}: fingers did not stop within {timeout:.2f} s "
+                    f"(width {self._width_for_count(status.position):.4f} m, target "
+                    f"{self._width_for_count(target):.4f} m); check for a jam or raise "
+                    "gripper.motion_timeout_s"
+                )
+            time.sleep(self.config.poll_period_s)
+
+    def _stopped_after_command(
+        self, status: _Status, target: int, seen_moving: bool, elapsed_s: float
+    ) -> bool:
+        if self.has_target_echo and status.target_echo != target:
+            return False  # the device has not taken the new request yet
+        at_target = abs(status.position - target) <= self.position_tolerance
+        return seen_moving or at_target or elapsed_s >= _START_LATENCY_S
+
+    def _refusal(self, status: _Status) -> str:
+        if status.fault:
+            return f"{status.fault}; call activate() to reset"
+        if not status.activated:
+            return "not activated; call activate() first"
+        return ""
+
+    def _to_state(self, status: _Status) -> GripperState:
+        fault = status.fault or ("" if status.activated else "not activated")
+        return GripperState(
+            width_m=self._width_for_count(status.position),
+            holding=status.holding,
+            fault=fault,
+            moving=status.moving,
+        )
+
+    # --------------------------------------------------------------------------------- geometry
+
+    def _count_for_width(self, width_m: float) -> int:
+        frac = _clamp(width_m / self.config.stroke_m, 0.0, 1.0)
+        return round(self.closed_count + frac * (self.open_count - self.closed_count))
+
+    def _width_for_count(self, count: int) -> float:
+        frac = (count - self.closed_count) / (self.open_count - self.closed_count)
+        return self.config.stroke_m * _clamp(frac, 0.0, 1.0)
+
+    def _toward_closed(self, current: int, target: int) -> bool:
+        return abs(target - self.closed_count) < abs(current - self.closed_count)
+
+    # ------------------------------------------------------------------------------ register I/O
+
+    def _make_client(self) -> Any:
+        cfg = self.config
+        if cfg.transport == "tcp":
+            if not cfg.host:
+                raise DeviceError(
+                    f"{self.name}: gripper.host is empty; set it to the gripper's (or its Modbus TCP "
+                    "gateway's) address, or use gripper.transport 'rtu' with gripper.serial_port"
+                )
+            from pymodbus.client import ModbusTcpClient
+
+            return ModbusTcpClient(cfg.host, port=cfg.port, timeout=cfg.timeout_s, retries=cfg.retries)
+        if not cfg.serial_port:
+            raise DeviceError(
+                f"{self.name}: gripper.serial_port is empty; set it to the RS-485 adapter's device, "
+                "e.g. /dev/ttyUSB0 (ls /dev/serial/by-id/ lists them)"
+            )
+        try:
+            import serial  # noqa: F401  (pymodbus needs pyserial for RTU but does not depend on it)
+        except ImportError:
+            raise DeviceError(
+                f"{self.name}: Modbus RTU needs pyserial: pip install 'pymodbus[serial]'"
+            ) from None
+        from pymodbus.client import ModbusSerialClient
+
+        return ModbusSerialClient(
+            cfg.serial_port,
+            baudrate=cfg.baudrate,
+            bytesize=8,
+            parity="N",
+            stopbits=1,
+            timeout=cfg.timeout_s,
+            retries=cfg.retries,
+        )
+
+    def _where(self) -> str:
+        cfg = self.config
+        return f"{cfg.host}:{cfg.port}" if cfg.transport == "tcp" else cfg.serial_port
+
+    def _who(self) -> str:
+        return f"{self.name} (slave {self.config.slave_id} on {self._where()})"
+
+    def _call(self, what: str, request: Callable[[Any], Any]) -> Any:
+        from pymodbus.exceptions import ModbusException
+
+        if self._client is None:
+            self._require_connected()
+        try:
+            response = request(self._client)
+        except (ModbusException, OSError) as exc:
+            raise DeviceError(f"{self._who()}: {what} failed: {exc}") from exc
+        if response.isError():
+            code = response.exception_code
+            raise DeviceError(
+                f"{self._who()}: {what} refused with Modbus exception {code} "
+                f"({_MODBUS_EXCEPTIONS.get(code, 'unknown')})"
+            )
+        return response
+
+    def _read(self, address: int, count: int) -> list[int]:
+        """Read `count` holding registers from `address` (function 0x03)."""
+        slave = self.config.slave_id
+        what = f"reading {count} register(s) at 0x{address:04X}"
+        response = self._call(what, lambda c: c.read_holding_registers(address, count=count, device_id=slave))
+        registers = list(response.registers)
+        if len(registers) != count:
+            raise DeviceError(f"{self._who()}: {what} returned {len(registers)} register(s)")
+        return registers
+
+    def _write(self, address: int, values: Sequence[int]) -> None:
+        """Write one register (function 0x06) or a block (function 0x10)."""
+        slave = self.config.slave_id
+        values = [int(v) for v in values]
+        if len(values) == 1:
+            self._call(
+                f"writing 0x{values[0]:04X} to register 0x{address:04X}",
+                lambda c: c.write_register(address, values[0], device_id=slave),
+            )
+        else:
+            self._call(
+                f"writing {len(values)} registers at 0x{address:04X}",
+                lambda c: c.write_registers(address, values, device_id=slave),
+            )
+
+    # ------------------------------------------------------------------------- device specifics
+
+    @abc.abstractmethod
+    def _read_status(self) -> _Status:
+        """Read and decode the status registers."""
+
+    @abc.abstractmethod
+    def _start_activation(self) -> None:
+        """Write the activation request; `activate()` then polls until the status says active."""
+
+    @abc.abstractmethod
+    def _send_move(self, position: int, speed_frac: float, force_frac: float) -> tuple[float, float]:
+        """Write a move; return the (speed_frac, force_frac) actually sent after quantisation."""
+
+
+# ------------------------------------------------------------------------------------------- AG-95
+
+AG95_INIT = 0x0100  # write AG95_INIT_FULL to home and calibrate the full stroke
+AG95_INIT_FULL = 0xA5
+AG95_FORCE = 0x0101  # % of maximum force, 20..100
+AG95_POSITION = 0x0103  # target, per mille of stroke, 0 closed .. 1000 open; writing it starts the move
+AG95_SPEED = 0x0104  # % of maximum speed, 1..100
+AG95_STATUS = 0x0200  # init state, grip state, position (3 registers)
+AG95_INIT_DONE = 1  # init state: 0 not initialised, 1 initialised, 2 initialising
+AG95_MOVING, AG95_REACHED, AG95_CAUGHT, AG95_DROPPED = 0, 1, 2, 3  # grip state
+
+
+class Ag95Gripper(ModbusGripper):
+    """DH-Robotics AG-95 (register map from DH's Modbus-RTU manual)."""
+
+    model = "ag95"
+    open_count = 1000
+    closed_count = 0
+    min_force_frac = 0.20
+    min_speed_frac = 0.01
+    position_tolerance = 5
+
+    def __init__(self, config: Ag95Config) -> None:
+        super().__init__(config)
+        self._last_grip_state: int | None = None
+
+    def _read_status(self) -> _Status:
+        init_state, grip_state, position = self._read(AG95_STATUS, 3)
+        if grip_state == AG95_DROPPED and self._last_grip_state == AG95_CAUGHT:
+            log.warning("%s: object dropped", self.name)
+        self._last_grip_state = grip_state
+        activated = init_state == AG95_INIT_DONE
+        fault = "" if grip_state <= AG95_DROPPED else f"unknown grip state {grip_state} at 0x0201"
+        return _Status(
+            activated=activated,
+            position=position,
+            moving=activated and grip_state == AG95_MOVING,
+            holding=activated and grip_state == AG95_CAUGHT and self._closing,
+            fault=fault,
+        )
+
+    def _start_activation(self) -> None:
+        self._write(AG95_INIT, [AG95_INIT_FULL])
+        self._closing = False
+
+    def _send_move(self, position: int, speed_frac: float, force_frac: float) -> tuple[float, float]:
+        force_pct = int(_clamp(round(force_frac * 100), 20, 100))
+        speed_pct = int(_clamp(round(speed_frac * 100), 1, 100))
+        self._write(AG95_FORCE, [force_pct])
+        self._write(AG95_SPEED, [speed_pct])
+        self._write(AG95_POSITION, [int(_clamp(position, 0, 1000))])  # last: it starts the motion
+        return speed_pct / 100.0, force_pct / 100.0
+
+
+# ----------------------------------------------------------------------------------- Robotiq 2F-85
+
+ROBOTIQ_COMMAND = 0x03E8  # 3 registers: [rACT/rGTO/rATR, 0], [0, rPR], [rSP, rFR] (high byte first)
+ROBOTIQ_STATUS = 0x07D0  # 3 registers: [gACT/gGTO/gSTA/gOBJ, 0], [gFLT/kFLT, gPR], [gPO, gCU]
+ROBOTIQ_ACT = 0x01  # action request bits (byte 0)
+ROBOTIQ_GTO = 0x08
+ROBOTIQ_ATR = 0x10  # automatic release: an emergency stop feature this driver never sets
+ROBOTIQ_STA_ACTIVATED = 3
+# gOBJ: 0 moving, 1 stopped on contact while opening, 2 stopped on contact while closing (held),
+# 3 at the requested position with no object
+ROBOTIQ_OBJ_MOVING, ROBOTIQ_OBJ_CONTACT_OPENING, ROBOTIQ_OBJ_CONTACT_CLOSING = 0, 1, 2
+ROBOTIQ_OBJ_AT_POSITION = 3
+ROBOTIQ_FAULTS = {
+    0x05: "action delayed, activation must complete first",
+    0x07: "activation bit not set",
+    0x08: "maximum operating temperature exceeded",
+    0x09: "no communication for at least 1 s",
+    0x0A: "under minimum operating voltage",
+    0x0B: "automatic release in progress",
+    0x0C: "internal fault",
+    0x0D: "activation fault",
+    0x0E: "overcurrent",
+    0x0F: "automatic release completed",
+}
+
+
+class Robotiq2F85Gripper(ModbusGripper):
+    """Robotiq 2F-85 (register map from Robotiq's 2F-85/2F-140 manual, Modbus RTU section)."""
+
+    model = "robotiq"
+    open_count = 0
+    closed_count = 255
+    min_force_frac = 1 / 255  # rFR 0 turns off the re-grasp force regulation; never send it
+    min_speed_frac = 0.0
+    has_target_echo = True
+    position_tolerance = 2
+
+    def _read_status(self) -> _Status:
+        r0, r1, r2 = self._read(ROBOTIQ_STATUS, 3)
+        status = r0 >> 8
+        g_act = bool(status & 0x01)
+        g_gto = bool(status & 0x08)
+        g_sta = (status >> 4) & 0x03
+        g_obj = (status >> 6) & 0x03
+        g_flt, k_flt = (r1 >> 8) & 0x0F, (r1 >> 12) & 0x0F
+        g_pr, g_po = r1 & 0xFF, r2 >> 8
+        faults = []
+        if g_flt:
+            faults.append(f"gFLT 0x{g_flt:02X} ({ROBOTIQ_FAULTS.get(g_flt, 'reserved code')})")
+        if k_flt:
+            faults.append(f"controller fault kFLT 0x{k_flt:X}")
+        activated = g_act and g_sta == ROBOTIQ_STA_ACTIVATED
+        return _Status(
+            activated=activated,
+            position=g_po,
+            moving=activated and g_gto and g_obj == ROBOTIQ_OBJ_MOVING,
+            holding=activated and g_gto and g_obj == ROBOTIQ_OBJ_CONTACT_CLOSING,
+            fault="; ".join(faults),
+            target_echo=g_pr if g_gto else None,
+        )
+
+    def _start_activation(self) -> None:
+        # A rising edge of rACT starts activation and is also the documented way to clear a fault.
+        self._write(ROBOTIQ_COMMAND, [0x0000, 0x0000, 0x0000])
+        self._write(ROBOTIQ_COMMAND, [ROBOTIQ_ACT << 8, 0x0000, 0x0000])
+        self._closing = False
+
+    def _send_move(self, position: int, speed_frac: float, force_frac: float) -> tuple[float, float]:
+        speed = int(_clamp(round(speed_frac * 255), 0, 255))
+        force = int(_clamp(round(force_frac * 255), 1, 255))
+        rpr = int(_clamp(position, 0, 255))
+        self._write(ROBOTIQ_COMMAND, [(ROBOTIQ_ACT | ROBOTIQ_GTO) << 8, rpr, (speed << 8) | force])
+        return speed / 255.0, force / 255.0
+
+
+# -------------------------------------------------------------------------------------- registration
+
+
+@register("gripper", "ag95", Ag95Config)
+def build_ag95(config: Ag95Config, context: Any = None) -> Ag95Gripper:
+    """Construct (not connect) an AG-95 driver."""
+    return Ag95Gripper(config)
+
+
+@register("gripper", "robotiq", RobotiqConfig)
+def build_robotiq(config: RobotiqConfig, context: Any = None) -> Robotiq2F85Gripper:
+    """Construct (not connect) a Robotiq 2F-85 driver."""
+    return Robotiq2F85Gripper(config)
