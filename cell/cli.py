@@ -7,9 +7,10 @@ stderr and a non-zero exit (2 for configuration errors), never a traceback.
 from __future__ import annotations
 
 import argparse
+import importlib
 import logging
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 from cell.errors import CellError, ConfigError
 
@@ -17,9 +18,7 @@ __all__ = ["main"]
 
 log = logging.getLogger("cell")
 
-EXAMPLES = {
-    "check": "cell check --sim\n  cell check --config my-cell.yaml --set robot.speed_scale=0.3",
-}
+COMMANDS = ("check", "dataset")
 
 
 def add_config_args(p: argparse.ArgumentParser) -> None:
@@ -43,38 +42,24 @@ def config_from_args(args: argparse.Namespace):
     raise ConfigError("no cell config given: pass --sim for the simulated cell or --config FILE for a real one")
 
 
-def _cmd_check(args: argparse.Namespace) -> int:
-    from cell.preflight import run_preflight
-
-    return run_preflight(args)
-
-
 def _parser() -> argparse.ArgumentParser:
+    modules = [importlib.import_module(f"cell.commands.{name}") for name in COMMANDS]
     parser = argparse.ArgumentParser(
         prog="cell",
         description="Grasp named objects with an AUBO i5 cell, or rehearse it all in simulation.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="examples:\n  " + "\n  ".join(EXAMPLES.values()),
+        epilog="examples:\n  " + "\n  ".join(line for m in modules for line in m.EXAMPLE.splitlines()),
     )
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    commands: list[tuple[str, str, Callable[[argparse.ArgumentParser], None], Callable]] = [
-        ("check", "preflight: load the config, robot model, drivers, calibration and checkpoint",
-         _check_args, _cmd_check),
-    ]
-    for name, help_text, add_args, fn in commands:
+    for name, m in zip(COMMANDS, modules, strict=True):
         p = sub.add_parser(
-            name, help=help_text, description=help_text, epilog="example:\n  " + EXAMPLES[name],
+            name, help=m.HELP, description=m.HELP, epilog="example:\n  " + m.EXAMPLE.replace("\n", "\n  "),
             formatter_class=argparse.RawDescriptionHelpFormatter,
         )
-        add_args(p)
-        p.set_defaults(func=fn)
+        m.add_arguments(p)
+        p.set_defaults(func=m.run)
     return parser
-
-
-def _check_args(p: argparse.ArgumentParser) -> None:
-    add_config_args(p)
-    p.add_argument("--no-connect", action="store_true", help="build the drivers but do not connect to them")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -1,0 +1,51 @@
+"""Run folders: every run starts by writing its resolved config, command line and versions."""
+
+from __future__ import annotations
+
+import json
+import platform
+import shlex
+import sys
+import time
+from importlib import metadata
+from pathlib import Path
+
+import yaml
+
+from cell.config import CellConfig
+
+__all__ = ["new_run_dir", "versions"]
+
+_PACKAGES = ("cell", "torch", "numpy", "opencv-python-headless", "pin", "ruckig", "rerun-sdk", "mujoco",
+             "transitions", "pymodbus", "pyyaml")
+
+
+def versions() -> dict[str, str]:
+    """Python, platform and the versions of the packages the cell depends on."""
+    out = {"python": platform.python_version(), "platform": platform.platform()}
+    for name in _PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def new_run_dir(cfg: CellConfig, kind: str, argv: list[str] | None = None) -> Path:
+    """Create `<logs_dir>/<kind>-<UTC time>/` holding config.yaml, command.txt and versions.json."""
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+    base = cfg.logs_dir
+    run = base / f"{kind}-{stamp}"
+    n = 1
+    while run.exists():
+        n += 1
+        run = base / f"{kind}-{stamp}-{n}"
+    run.mkdir(parents=True)
+    data = cfg.to_data()
+    data["source"] = str(cfg.source)
+    data["overrides"] = list(cfg.overrides)
+    (run / "config.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
+    args = sys.argv if argv is None else argv
+    (run / "command.txt").write_text("cell " + " ".join(shlex.quote(a) for a in args[1:]) + "\n")
+    (run / "versions.json").write_text(json.dumps(versions(), indent=2) + "\n")
+    return run
