@@ -1,0 +1,49 @@
+"""The simulated cell (MuJoCo): world, Table V objects, scene sampler, and the sim camera, arm and
+gripper drivers, registered under the type name `sim` when this package is imported.
+
+The three factories share one `SimWorld` through the build context (`context.description`,
+`context.sim`, `context.shared["sim_world"]`). A trial sets up its table with
+`world.reset(sample_scene(world.spec, "multi", target="cup", seed=s))`; scoring and dataset code read the
+ground truth from the world (`object_poses()`, `render_masks()`, `held_object()`), never through the
+device contracts.
+"""
+
+from drivers.sim import arm, camera, gripper  # noqa: F401  (importing registers the drivers)
+from drivers.sim.config import (
+    FixtureBox,
+    SimArmConfig,
+    SimCameraConfig,
+    SimGripperConfig,
+    SimWorldSpec,
+    camera_pose,
+    depression_angle_deg,
+    tray_fixtures,
+)
+from drivers.sim.objects import OBJECT_CLASSES, OBJECT_NAMES, OBJECTS, GraspLabel, ObjectModel, object_model
+from drivers.sim.scene import PlacedObject, Scene, sample_scene
+from drivers.sim.world import FlangeBoard, RenderOutput, SceneMasks, SimWorld, world_from_context
+
+__all__ = [
+    "OBJECTS",
+    "OBJECT_CLASSES",
+    "OBJECT_NAMES",
+    "FixtureBox",
+    "FlangeBoard",
+    "GraspLabel",
+    "ObjectModel",
+    "PlacedObject",
+    "RenderOutput",
+    "Scene",
+    "SceneMasks",
+    "SimArmConfig",
+    "SimCameraConfig",
+    "SimGripperConfig",
+    "SimWorld",
+    "SimWorldSpec",
+    "camera_pose",
+    "depression_angle_deg",
+    "object_model",
+    "sample_scene",
+    "tray_fixtures",
+    "world_from_context",
+]
