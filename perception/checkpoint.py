@@ -1,0 +1,221 @@
+"""Checkpoints: a plain dict of tensors and primitives, never a pickled module.
+
+Contents: ``format`` (version), ``state_dict`` (model weights), ``model_config`` (the resolved
+config, see `perception.model.resolve_config`), ``class_names`` (index 0 = background),
+``metrics``, ``command`` (the command line that trained it), ``seed``, ``epoch`` and, for
+resuming, ``optimizer`` / ``scheduler`` / ``scaler`` state dicts. Saved atomically (write to a
+temporary file beside the target, then `os.replace`), loaded with ``torch.load(weights_only=True)``
+so a checkpoint cannot run code.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from cell.errors import PerceptionError
+from perception.model import AttentionGraspNet, resolve_config
+
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "check_compatible",
+    "load_checkpoint",
+    "load_state",
+    "model_from_checkpoint",
+    "save_checkpoint",
+]
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_FORMAT = 1
+_REQUIRED = ("format", "state_dict", "model_config", "class_names", "epoch")
+
+
+def save_checkpoint(
+    path: str | Path,
+    *,
+    model: torch.nn.Module,
+    class_names: Sequence[str],
+    metrics: dict[str, Any] | None = None,
+    command: str = "",
+    seed: int | None = None,
+    epoch: int = 0,
+    optimizer: dict[str, Any] | None = None,
+    scheduler: dict[str, Any] | None = None,
+    scaler: dict[str, Any] | None = None,
+) -> Path:
+    """Write a checkpoint atomically; ``model`` may be wrapped (DDP), its ``.module`` is saved.
+
+    ``optimizer``/``scheduler``/``scaler`` are state dicts (for resuming). Returns the path.
+    """
+    net = getattr(model, "module", model)
+    if not isinstance(net, AttentionGraspNet):
+        raise PerceptionError(f"save_checkpoint needs an AttentionGraspNet, got {type(net).__name__}")
+    names = [str(n) for n in class_names]
+    if len(names) != net.n_classes:
+        raise PerceptionError(
+            f"class_names has {len(names)} entries but the model has n_classes={net.n_classes}"
+        )
+    ckpt: dict[str, Any] = {
+        "format": CHECKPOINT_FORMAT,
+        "state_dict": {k: v.detach().cpu() for k, v in net.state_dict().items()},
+        "model_config": net.config,
+        "class_names": names,
+        "metrics": _plain(metrics or {}),
+        "command": str(command),
+        "seed": None if seed is None else int(seed),
+        "epoch": int(epoch),
+        "torch_version": str(torch.__version__),
+    }
+    for key, value in (("optimizer", optimizer), ("scheduler", scheduler), ("scaler", scaler)):
+        if value is not None:
+            ckpt[key] = value
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(ckpt, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    log.debug("saved checkpoint %s (epoch %d)", path, epoch)
+    return path
+
+
+def _plain(value: Any) -> Any:
+    """Metrics as plain Python (dict keys as str, tensors/numpy scalars as float) for weights_only loading."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, (str, bool, int)) or value is None:
+        return value
+    try:
+        return float(value)
+    except (TypeError, ValueError) as exc:
+        raise PerceptionError(
+            f"metric value {value!r} ({type(value).__name__}) is not a number or string"
+        ) from exc
+
+
+def load_checkpoint(
+    path: str | Path,
+    *,
+    expected_config: dict[str, Any] | None = None,
+    expected_class_names: Sequence[str] | None = None,
+    map_location: str | torch.device = "cpu",
+) -> dict[str, Any]:
+    """Read a checkpoint dict (weights_only); PerceptionError when missing, corrupt or incompatible.
+
+    ``expected_config`` / ``expected_class_names``, when given, must match the stored ones
+    (see `check_compatible`).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise PerceptionError(f"no checkpoint at {str(path)!r}; train one with `perception.train.train`")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # torch raises many types for a damaged file (zip, pickle, EOF, Runtime)
+        raise PerceptionError(
+            f"checkpoint {str(path)!r} is corrupt or not a checkpoint of this project ({type(exc).__name__}: "
+            f"{str(exc).splitlines()[0] if str(exc) else ''}); re-save or re-train it"
+        ) from exc
+    if not isinstance(ckpt, dict) or any(k not in ckpt for k in _REQUIRED):
+        missing = [k for k in _REQUIRED if not isinstance(ckpt, dict) or k not in ckpt]
+        raise PerceptionError(
+            f"checkpoint {str(path)!r} lacks {missing}; it was not written by save_checkpoint"
+        )
+    if ckpt["format"] != CHECKPOINT_FORMAT:
+        raise PerceptionError(
+            f"checkpoint {str(path)!r} has format {ckpt['format']}; this code reads {CHECKPOINT_FORMAT}"
+        )
+    check_compatible(
+        ckpt, expected_config=expected_config, expected_class_names=expected_class_names, where=str(path)
+    )
+    return ckpt
+
+
+def check_compatible(
+    ckpt: dict[str, Any],
+    *,
+    expected_config: dict[str, Any] | None = None,
+    expected_class_names: Sequence[str] | None = None,
+    where: str = "checkpoint",
+) -> None:
+    """PerceptionError naming every differing architecture key or the class-list difference."""
+    if expected_config is not None:
+        want = resolve_config(expected_config)
+        have = ckpt["model_config"]
+        diffs = [
+            f"{k}: checkpoint {have.get(k)!r} vs expected {want[k]!r}" for k in want if have.get(k) != want[k]
+        ]
+        if diffs:
+            raise PerceptionError(f"{where} holds another architecture: " + "; ".join(diffs))
+    if expected_class_names is not None:
+        want_names = [str(n) for n in expected_class_names]
+        have_names = list(ckpt["class_names"])
+        if want_names != have_names:
+            extra = [n for n in have_names if n not in want_names]
+            lacking = [n for n in want_names if n not in have_names]
+            detail = (
+                f"only in checkpoint {extra}, only expected {lacking}"
+                if extra or lacking
+                else "same names, other order"
+            )
+            raise PerceptionError(
+                f"{where} was trained for classes {have_names}, expected {want_names} ({detail}); "
+                "use a checkpoint trained on this class list"
+            )
+
+
+def model_from_checkpoint(
+    path: str | Path,
+    *,
+    device: str | torch.device = "cpu",
+    expected_config: dict[str, Any] | None = None,
+    expected_class_names: Sequence[str] | None = None,
+) -> tuple[AttentionGraspNet, dict[str, Any]]:
+    """Rebuild the model from a checkpoint's config and load its weights: (model in eval mode, ckpt)."""
+    ckpt = load_checkpoint(path, expected_config=expected_config, expected_class_names=expected_class_names)
+    try:
+        model = AttentionGraspNet.from_config(ckpt["model_config"])
+    except PerceptionError as exc:
+        raise PerceptionError(f"checkpoint {str(path)!r} has an unusable model config: {exc}") from exc
+    if len(ckpt["class_names"]) != model.n_classes:
+        raise PerceptionError(
+            f"checkpoint {str(path)!r} lists {len(ckpt['class_names'])} classes but its model has "
+            f"n_classes={model.n_classes}"
+        )
+    load_state(model, ckpt["state_dict"], where=str(path))
+    model.to(device).eval()
+    return model, ckpt
+
+
+def load_state(model: torch.nn.Module, state_dict: dict[str, torch.Tensor], *, where: str) -> None:
+    """Strict state-dict load; PerceptionError naming missing/unexpected/mis-shaped keys."""
+    net = getattr(model, "module", model)
+    own = net.state_dict()
+    missing = [k for k in own if k not in state_dict]
+    unexpected = [k for k in state_dict if k not in own]
+    shapes = [
+        f"{k} {tuple(state_dict[k].shape)} vs {tuple(own[k].shape)}"
+        for k in own
+        if k in state_dict and tuple(state_dict[k].shape) != tuple(own[k].shape)
+    ]
+    if missing or unexpected or shapes:
+        raise PerceptionError(
+            f"{where} does not fit this architecture: missing {missing[:5]}, unexpected {unexpected[:5]}, "
+            f"shape mismatches {shapes[:5]}"
+            + (" (lists cut at 5)" if max(len(missing), len(unexpected), len(shapes)) > 5 else "")
+        )
+    net.load_state_dict(state_dict, strict=True)

@@ -1,0 +1,159 @@
+"""`GraspDetector`: RGB image in, one best grasp per detected object out.
+
+A detected object is a class with enough predicted pixels (semantic segmentation: one object per
+class, as in the paper's scenes). Each object keeps only its highest-confidence grasp among those
+whose centre lies on its predicted mask. With a ``target`` the attention runs for that class only.
+"""
+
+from __future__ import annotations
+
+import copy
+import itertools
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+from cell.errors import PerceptionError
+from perception.checkpoint import model_from_checkpoint
+from perception.grasp import GraspRect
+from perception.model import AttentionGraspNet
+
+__all__ = ["MIN_OBJECT_FRACTION", "Detection", "GraspDetector", "fuse_batchnorm"]
+
+log = logging.getLogger(__name__)
+
+MIN_OBJECT_FRACTION = 5e-4  # an object needs this share of the image's pixels (115 px at 480x480)
+
+
+@dataclass
+class Detection:
+    """One detected object and its best grasp (pixel coordinates of the input image)."""
+
+    class_name: str
+    score: float  # graspable probability of the chosen grasp, in [0, 1]
+    mask: np.ndarray  # (H, W) bool, the object's predicted segmentation
+    grasp: GraspRect
+
+
+def fuse_batchnorm(model: nn.Module) -> nn.Module:
+    """Fold every (Conv2d, BatchNorm2d) pair inside Sequentials into the conv, in place (eval only).
+
+    Saves ~10 % of CPU inference time; outputs equal the unfused model's to float precision.
+    """
+    for module in model.modules():
+        if not isinstance(module, nn.Sequential):
+            continue
+        names = list(module._modules)
+        for a, b in itertools.pairwise(names):
+            conv, bn = module._modules[a], module._modules[b]
+            if isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d):
+                module._modules[a] = fuse_conv_bn_eval(conv, bn)
+                module._modules[b] = nn.Identity()
+    return model
+
+
+class GraspDetector:
+    """Wraps a trained `AttentionGraspNet` and its class names for inference on uint8 RGB images."""
+
+    def __init__(
+        self,
+        model: AttentionGraspNet,
+        class_names: Sequence[str],
+        *,
+        device: str | torch.device = "cpu",
+        min_object_fraction: float = MIN_OBJECT_FRACTION,
+        fuse: bool = True,
+    ) -> None:
+        net = getattr(model, "module", model)
+        if not isinstance(net, AttentionGraspNet):
+            raise PerceptionError(f"GraspDetector needs an AttentionGraspNet, got {type(net).__name__}")
+        names = [str(n) for n in class_names]
+        if len(names) != net.n_classes:
+            raise PerceptionError(
+                f"{len(names)} class names given for a model with n_classes={net.n_classes}: {names}"
+            )
+        if not 0.0 <= min_object_fraction < 1.0:
+            raise PerceptionError(f"min_object_fraction must be in [0, 1), got {min_object_fraction}")
+        self.device = torch.device(device)
+        # A private copy: folding BatchNorm must not touch a model that is still being trained.
+        net = copy.deepcopy(net).to(self.device).eval()
+        self.model = fuse_batchnorm(net) if fuse else net
+        self.class_names = names
+        self.min_object_fraction = float(min_object_fraction)
+
+    @classmethod
+    def from_checkpoint(
+        cls,
+        path: str | Path,
+        device: str | torch.device = "cpu",
+        *,
+        expected_class_names: Sequence[str] | None = None,
+        min_object_fraction: float = MIN_OBJECT_FRACTION,
+    ) -> GraspDetector:
+        """Load a checkpoint written by `perception.checkpoint.save_checkpoint`.
+
+        ``expected_class_names`` (e.g. from the cell config) must equal the checkpoint's list.
+        """
+        model, ckpt = model_from_checkpoint(path, device=device, expected_class_names=expected_class_names)
+        log.info(
+            "loaded grasp detector %s (%s, epoch %s)", path, ckpt["model_config"]["backbone"], ckpt["epoch"]
+        )
+        return cls(model, ckpt["class_names"], device=device, min_object_fraction=min_object_fraction)
+
+    @property
+    def object_classes(self) -> list[str]:
+        """Class names that can be detected (all but background)."""
+        return self.class_names[1:]
+
+    def class_id(self, name: str) -> int:
+        """Index of an object class name; PerceptionError listing the classes when unknown."""
+        if name in self.class_names[1:]:
+            return self.class_names.index(name)
+        raise PerceptionError(f"unknown target class {name!r}; this detector knows {self.object_classes}")
+
+    def _to_tensor(self, rgb: np.ndarray) -> torch.Tensor:
+        if not isinstance(rgb, np.ndarray):
+            raise PerceptionError(
+                f"detect expects an (H, W, 3) uint8 RGB numpy array, got {type(rgb).__name__}"
+            )
+        if (
+            rgb.ndim != 3
+            or rgb.shape[2] != 3
+            or rgb.dtype != np.uint8
+            or rgb.shape[0] < 1
+            or rgb.shape[1] < 1
+        ):
+            raise PerceptionError(
+                f"detect expects an (H, W, 3) uint8 RGB image, got shape {rgb.shape} dtype {rgb.dtype}"
+            )
+        t = torch.from_numpy(np.ascontiguousarray(rgb)).to(self.device)
+        return t.permute(2, 0, 1)[None].float().div_(255.0)
+
+    def detect(self, rgb: np.ndarray, target: str | None = None) -> list[Detection]:
+        """Detections sorted by descending score: one per object with a grasp on it.
+
+        rgb: (H, W, 3) uint8, any size. target: a class name to look for that class only (its
+        mask alone gates the grasp head); None = every detected class. An empty scene gives [].
+        """
+        return self.detect_with_labels(rgb, target)[0]
+
+    def detect_with_labels(
+        self, rgb: np.ndarray, target: str | None = None
+    ) -> tuple[list[Detection], np.ndarray]:
+        """`detect` plus the predicted segmentation: (detections, (H, W) int64 class ids)."""
+        class_id = None if target is None else self.class_id(target)
+        x = self._to_tensor(rgb)
+        H, W = rgb.shape[:2]
+        min_px = max(1, round(self.min_object_fraction * H * W))
+        found, labels = self.model.predict(x, target_class=class_id, min_object_px=min_px, return_labels=True)
+        detections = [
+            Detection(class_name=self.class_names[o.class_id], score=o.score, mask=o.mask, grasp=o.grasp)
+            for o in found[0]
+        ]
+        return detections, labels[0].cpu().numpy()

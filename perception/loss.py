@@ -1,0 +1,85 @@
+"""The paper's loss: L = L_seg + 0.5 * (L_reg + L_angle + L_score).
+
+* ``L_seg``: pixel-wise cross-entropy of the segmentation logits (ignore label 255).
+* ``L_reg``: smooth-L1 on the four regression channels (dx, dy, log opening, log jaw), mean over
+  positive cells.
+* ``L_angle``: cross-entropy on the 19 angle classes, mean over positive cells. Classes 0 (-90 deg)
+  and 18 (+90 deg) are the same physical grasp, so for a target in either the probability of the
+  two is pooled (``-log(p0 + p18)``); elsewhere it is the plain cross-entropy.
+* ``L_score``: cross-entropy of the graspable score (binary, on the logit), balanced: the mean over
+  positive cells and the mean over negative cells are averaged, as positives are ~1 % of cells.
+
+A term with no cells to average over (no positive cell in the batch) is 0 and keeps the graph.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as nnf
+
+__all__ = ["GRASP_WEIGHT", "IGNORE_INDEX", "angle_cross_entropy", "grasp_net_loss"]
+
+GRASP_WEIGHT = 0.5  # the paper's weight of the grasp terms against the segmentation term
+IGNORE_INDEX = 255  # segmentation label that contributes no loss (unknown / no mask)
+
+
+def angle_cross_entropy(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Per-sample angle loss with the first and last class pooled. logits (N, K), target (N,) -> (N,)."""
+    logp = nnf.log_softmax(logits.float(), dim=1)
+    k = logits.shape[1]
+    picked = logp.gather(1, target[:, None]).squeeze(1)
+    pooled = torch.logsumexp(torch.stack([logp[:, 0], logp[:, k - 1]], dim=1), dim=1)
+    at_end = (target == 0) | (target == k - 1)
+    return -torch.where(at_end, pooled, picked)
+
+
+def _balanced_bce(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    bce = nnf.binary_cross_entropy_with_logits(logits.float(), target.float(), reduction="none")
+    pos = target > 0.5
+    terms = []
+    for sel in (pos, ~pos):
+        if bool(sel.any()):
+            terms.append(bce[sel].mean())
+    if not terms:
+        return logits.sum() * 0.0
+    return torch.stack(terms).mean()
+
+
+def grasp_net_loss(
+    outputs: dict[str, torch.Tensor],
+    targets: dict[str, torch.Tensor],
+    *,
+    grasp_weight: float = GRASP_WEIGHT,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """Total loss and its parts (as floats, for logging).
+
+    outputs: the model's forward dict (``seg_logits`` (B, K, H, W), ``grasp_offsets`` (B, 4, h, w),
+    ``angle_logits`` (B, A, h, w), ``score_logits`` (B, 1, h, w)).
+    targets: ``mask`` (B, H, W) long (255 = ignore), ``score`` (B, h, w) float, ``offsets``
+    (B, 4, h, w) float, ``angle`` (B, h, w) long (-1 off positives).
+    """
+    seg_target = targets["mask"].long()
+    if bool((seg_target != IGNORE_INDEX).any()):
+        l_seg = nnf.cross_entropy(outputs["seg_logits"].float(), seg_target, ignore_index=IGNORE_INDEX)
+    else:
+        l_seg = outputs["seg_logits"].sum() * 0.0
+    pos = targets["score"] > 0.5  # (B, h, w)
+    if bool(pos.any()):
+        pred_off = outputs["grasp_offsets"].permute(0, 2, 3, 1)[pos]  # (P, 4)
+        true_off = targets["offsets"].permute(0, 2, 3, 1)[pos]
+        l_reg = nnf.smooth_l1_loss(pred_off.float(), true_off.float())
+        ang_logits = outputs["angle_logits"].permute(0, 2, 3, 1)[pos]  # (P, A)
+        l_ang = angle_cross_entropy(ang_logits, targets["angle"][pos]).mean()
+    else:
+        l_reg = outputs["grasp_offsets"].sum() * 0.0
+        l_ang = outputs["angle_logits"].sum() * 0.0
+    l_score = _balanced_bce(outputs["score_logits"][:, 0], targets["score"])
+    total = l_seg + grasp_weight * (l_reg + l_ang + l_score)
+    parts = {
+        "seg": float(l_seg.detach()),
+        "reg": float(l_reg.detach()),
+        "angle": float(l_ang.detach()),
+        "score": float(l_score.detach()),
+        "total": float(total.detach()),
+    }
+    return total, parts

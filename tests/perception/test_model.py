@@ -1,0 +1,301 @@
+"""The attention grasp network: shapes, the attention gate, target encoding, loss, detector inputs."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from cell.errors import PerceptionError
+from perception.detector import GraspDetector
+from perception.grasp import GraspRect
+from perception.loss import angle_cross_entropy, grasp_net_loss
+from perception.model import VARIANTS, AttentionGraspNet, build_model, resolve_config
+from perception.targets import best_grasp_on_class, decode_grasp_maps, encode_grasps, grasp_owners
+
+TINY = {"mobilenet_v2": 0.25, "vgg16": 0.125, "resnet18": 0.125}
+CLASSES = ["background", "cup", "mouse", "stapler"]
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Run torch single-threaded here: tiny tensors gain nothing from 2 threads, and a busy core stalls them."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _tiny(variant: str = "both_c3", backbone: str = "mobilenet_v2") -> AttentionGraspNet:
+    torch.manual_seed(0)
+    return build_model(
+        {"n_classes": 4, "variant": variant, "backbone": backbone, "width": TINY[backbone]}
+    ).eval()
+
+
+@pytest.mark.parametrize("backbone", sorted(TINY))
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_output_shapes_at_odd_size(variant: str, backbone: str) -> None:
+    """Every Table I variant and backbone gives input-sized segmentation and ceil(H/s) x ceil(W/s) grasp maps."""
+    model = _tiny(variant, backbone)
+    x = torch.rand(2, 3, 67, 93)
+    with torch.no_grad():
+        out = model(x, torch.tensor([1, 3]))
+    s = model.grasp_stride
+    h, w = math.ceil(67 / s), math.ceil(93 / s)
+    assert s == (16 if variant == "both_c4" else 8)
+    assert out["seg_logits"].shape == (2, 4, 67, 93)
+    assert out["grasp_offsets"].shape == (2, 4, h, w)
+    assert out["angle_logits"].shape == (2, 19, h, w)
+    assert out["score_logits"].shape == (2, 1, h, w)
+    assert out["attention"].shape == (2, 1, h, w)
+    assert all(torch.isfinite(v).all() for v in out.values())
+
+
+def test_variants_match_table_one() -> None:
+    """The named variants switch attention and grasp level as the paper's Table I rows."""
+    got = {
+        name: (
+            resolve_config({"n_classes": 3, "variant": name})["attention"],
+            resolve_config({"n_classes": 3, "variant": name})["grasp_level"],
+        )
+        for name in VARIANTS
+    }
+    assert got == {
+        "baseline_f3": (False, "F3"),
+        "attention_f3": (True, "F3"),
+        "fusion_c3": (False, "C3"),
+        "both_c4": (True, "C4"),
+        "both_c3": (True, "C3"),
+    }
+    assert resolve_config({"n_classes": 3})["grasp_level"] == "C3"  # both_c3 is the default
+
+
+def test_config_round_trip_and_errors() -> None:
+    """from_config(model.config) rebuilds the same architecture; bad keys and values name the problem."""
+    model = _tiny("both_c4")
+    again = AttentionGraspNet.from_config(model.config)
+    assert again.config == model.config
+    assert [k for k, _ in again.state_dict().items()] == [k for k, _ in model.state_dict().items()]
+    with pytest.raises(PerceptionError, match="unknown model config keys"):
+        resolve_config({"n_classes": 3, "colour": "red"})
+    with pytest.raises(PerceptionError, match="unknown backbone"):
+        resolve_config({"n_classes": 3, "backbone": "vgg19"})
+    with pytest.raises(PerceptionError, match="unknown model variant"):
+        resolve_config({"n_classes": 3, "variant": "both_c2"})
+    with pytest.raises(PerceptionError, match="drop one of them"):
+        resolve_config({"n_classes": 3, "variant": "both_c3", "attention": False})
+    with pytest.raises(TypeError):
+        AttentionGraspNet(4)  # keyword-only
+
+
+def _noise_outside_hook(model: AttentionGraspNet, keep: torch.Tensor, scale: float):
+    """Forward hook on the pre-attention grasp features adding noise where ``keep`` (B, 1, h, w) is 0."""
+    gen = torch.Generator().manual_seed(1)
+
+    def hook(_module, _inputs, output):
+        noise = torch.randn(output.shape, generator=gen) * scale
+        return output + noise * (1.0 - keep)
+
+    return model.grasp_features.register_forward_hook(hook)
+
+
+def test_attention_masks_features_outside_target() -> None:
+    """With attention, grasp outputs ignore any change of the grasp-level features outside the target mask."""
+    model = _tiny("both_c3")
+    x = torch.rand(1, 3, 64, 96)
+    mask = torch.zeros(1, 64, 96)
+    mask[:, 20:44, 30:70] = 1.0
+    with torch.no_grad():
+        ref = model(x, attention_mask=mask)
+        keep = ref["attention"]
+        assert 0 < keep.sum() < keep.numel()
+        handle = _noise_outside_hook(model, keep, scale=10.0)
+        try:
+            noisy = model(x, attention_mask=mask)
+        finally:
+            handle.remove()
+        inside = _noise_outside_hook(model, torch.zeros_like(keep), scale=10.0)  # noise everywhere
+        try:
+            changed = model(x, attention_mask=mask)
+        finally:
+            inside.remove()
+    for key in ("grasp_offsets", "angle_logits", "score_logits"):
+        assert torch.equal(noisy[key], ref[key]), key
+        assert not torch.allclose(changed[key], ref[key]), key
+
+
+def test_no_attention_variant_sees_outside_features() -> None:
+    """Without attention (fusion_c3) the same outside-mask change does move the grasp outputs (control)."""
+    model = _tiny("fusion_c3")
+    x = torch.rand(1, 3, 64, 96)
+    keep = torch.zeros(1, 1, 8, 12)
+    keep[:, :, 2:6, 4:9] = 1.0
+    with torch.no_grad():
+        ref = model(x)
+        handle = _noise_outside_hook(model, keep, scale=10.0)
+        try:
+            noisy = model(x)
+        finally:
+            handle.remove()
+    assert not torch.allclose(noisy["score_logits"], ref["score_logits"])
+
+
+def test_attention_uses_predicted_mask_of_target_class() -> None:
+    """Without an override the attention is (argmax == target class) max-pooled to the grasp grid."""
+    model = _tiny("both_c3")
+    with torch.no_grad():
+        head = model.seg_head[-1]
+        head.weight.zero_()
+        head.bias.copy_(torch.tensor([0.0, -5.0, -5.0, -5.0]))
+    x = torch.rand(1, 3, 64, 64)
+    with torch.no_grad():
+        out = model(x, torch.tensor([2]))
+        assert out["attention"].sum() == 0  # class 2 is predicted nowhere
+        model.seg_head[-1].bias.copy_(torch.tensor([0.0, -5.0, 5.0, -5.0]))
+        out = model(x, torch.tensor([2]))
+        assert out["attention"].min() == 1  # class 2 everywhere
+
+
+def _perfect_maps(grasps: list[GraspRect], h: int, w: int, stride: int, ref: float):
+    enc = encode_grasps(grasps, height=h, width=w, stride=stride, size_ref_px=ref)
+    offsets = torch.from_numpy(enc["offsets"])
+    angle_logits = torch.full((19, *enc["angle"].shape), -10.0)
+    pos = torch.from_numpy(enc["positive"])
+    cls = torch.from_numpy(enc["angle"]).clamp(min=0)
+    angle_logits.scatter_(0, cls[None], torch.where(pos, 10.0, -10.0)[None].float())
+    score_logits = torch.where(pos, 5.0, -5.0).float()
+    return enc, offsets, angle_logits, score_logits
+
+
+def test_encode_decode_round_trip() -> None:
+    """Decoding ideal network outputs built from the encoded targets gives back each ground-truth grasp."""
+    grasps = [
+        GraspRect(40.3, 22.7, math.radians(30), 24.0, 10.0),
+        GraspRect(101.2, 60.9, math.radians(-80), 30, 12),
+    ]
+    enc, offsets, angle_logits, score_logits = _perfect_maps(grasps, 80, 120, 8, 32.0)
+    assert enc["positive"].sum() >= 2
+    assert (enc["angle"] >= 0).sum() == enc["positive"].sum()
+    labels = torch.zeros(80, 120, dtype=torch.long)
+    labels[10:35, 25:55] = 1
+    labels[45:75, 85:115] = 2
+    dec = decode_grasp_maps(offsets, angle_logits, score_logits, stride=8, size_ref_px=32.0)
+    for cls, truth in zip((1, 2), grasps, strict=True):
+        score, rect = best_grasp_on_class(dec, labels, cls)
+        assert score > 0.99
+        assert rect.x == pytest.approx(truth.x, abs=1e-3) and rect.y == pytest.approx(truth.y, abs=1e-3)
+        assert rect.opening_px == pytest.approx(truth.opening_px, rel=1e-4)
+        assert rect.jaw_px == pytest.approx(truth.jaw_px, rel=1e-4)
+        assert abs(rect.angle_deg - truth.angle_deg) <= 5.0 + 1e-6
+    assert best_grasp_on_class(dec, labels, 3) is None
+
+
+def test_grasp_owner_is_mask_class_at_centre() -> None:
+    """A grasp belongs to the object under its centre; one centred on background goes to the covering object."""
+    mask = np.zeros((50, 50), np.uint8)
+    mask[5:20, 5:20] = 1
+    mask[30:45, 30:45] = 2
+    grasps = [GraspRect(10, 10, 0.0, 8, 4), GraspRect(40, 40, 0.0, 8, 4), GraspRect(27, 37, 0.0, 10, 4)]
+    assert grasp_owners(mask, grasps) == [1, 2, 2]
+    assert grasp_owners(mask, grasps, [2, 0, 0]) == [2, 2, 2]  # a known owner is kept
+
+
+def test_angle_loss_pools_equivalent_end_classes() -> None:
+    """Classes 0 (-90 deg) and 18 (+90 deg) are one grasp: either target gives the same, pooled loss."""
+    logits = torch.randn(5, 19)
+    a = angle_cross_entropy(logits, torch.zeros(5, dtype=torch.long))
+    b = angle_cross_entropy(logits, torch.full((5,), 18, dtype=torch.long))
+    assert torch.allclose(a, b)
+    plain = torch.nn.functional.cross_entropy(logits, torch.full((5,), 7, dtype=torch.long), reduction="none")
+    assert torch.allclose(angle_cross_entropy(logits, torch.full((5,), 7, dtype=torch.long)), plain)
+
+
+def test_loss_weights_grasp_terms_by_half() -> None:
+    """The total loss is L_seg + 0.5 * (smooth-L1 + angle CE + score CE), all finite and non-negative."""
+    model = _tiny("both_c3").train()
+    x = torch.rand(2, 3, 64, 64)
+    out = model(x, torch.tensor([1, 2]))
+    grasps = [GraspRect(30, 30, 0.3, 20, 8)]
+    enc = encode_grasps(grasps, height=64, width=64, stride=8, size_ref_px=32.0)
+    targets = {
+        "mask": torch.zeros(2, 64, 64, dtype=torch.long),
+        "score": torch.from_numpy(enc["score"])[None].repeat(2, 1, 1),
+        "offsets": torch.from_numpy(enc["offsets"])[None].repeat(2, 1, 1, 1),
+        "angle": torch.from_numpy(enc["angle"])[None].repeat(2, 1, 1),
+    }
+    total, parts = grasp_net_loss(out, targets)
+    assert all(v >= 0 and math.isfinite(v) for v in parts.values())
+    assert parts["total"] == pytest.approx(
+        parts["seg"] + 0.5 * (parts["reg"] + parts["angle"] + parts["score"]), rel=1e-5
+    )
+    total.backward()
+    assert model.grasp_head[0][0].weight.grad is not None
+
+
+def _background_only(model: AttentionGraspNet) -> AttentionGraspNet:
+    with torch.no_grad():
+        model.seg_head[-1].weight.zero_()
+        model.seg_head[-1].bias.copy_(torch.tensor([10.0, -10.0, -10.0, -10.0]))
+    return model
+
+
+def test_empty_scene_gives_no_detections() -> None:
+    """A scene where no pixel is segmented as an object yields [] with or without a target."""
+    det = GraspDetector(_background_only(_tiny("both_c3")), CLASSES)
+    rgb = np.full((67, 93, 3), 120, np.uint8)
+    assert det.detect(rgb) == []
+    assert det.detect(rgb, target="cup") == []
+
+
+def test_detect_returns_one_grasp_per_present_class() -> None:
+    """A scene segmented as one class everywhere gives exactly one detection of that class, inside the image."""
+    model = _tiny("both_c3")
+    with torch.no_grad():
+        model.seg_head[-1].weight.zero_()
+        model.seg_head[-1].bias.copy_(torch.tensor([-10.0, -10.0, 10.0, -10.0]))
+    det = GraspDetector(model, CLASSES)
+    rgb = np.random.default_rng(0).integers(0, 255, (67, 93, 3), dtype=np.uint8)
+    found = det.detect(rgb)
+    assert [d.class_name for d in found] == ["mouse"]
+    d = found[0]
+    assert d.mask.shape == (67, 93) and d.mask.dtype == bool and d.mask.all()
+    assert 0 <= d.grasp.x < 93 and 0 <= d.grasp.y < 67 and 0.0 <= d.score <= 1.0
+    assert det.detect(rgb, target="cup") == []
+    assert [d.class_name for d in det.detect(rgb, target="mouse")] == ["mouse"]
+
+
+def test_detector_rejects_bad_inputs() -> None:
+    """Wrong image shape or dtype and unknown targets raise PerceptionError naming what was expected."""
+    det = GraspDetector(_tiny("both_c3"), CLASSES)
+    with pytest.raises(PerceptionError, match=r"\(H, W, 3\) uint8"):
+        det.detect(np.zeros((32, 32, 3), np.float32))
+    with pytest.raises(PerceptionError, match=r"\(H, W, 3\) uint8"):
+        det.detect(np.zeros((32, 32), np.uint8))
+    with pytest.raises(PerceptionError, match=r"\(H, W, 3\) uint8"):
+        det.detect(np.zeros((32, 32, 4), np.uint8))
+    with pytest.raises(PerceptionError, match=r"unknown target class 'spoon'.*'cup', 'mouse', 'stapler'"):
+        det.detect(np.zeros((32, 32, 3), np.uint8), target="spoon")
+    with pytest.raises(PerceptionError, match="unknown target class 'background'"):
+        det.detect(np.zeros((32, 32, 3), np.uint8), target="background")
+    with pytest.raises(PerceptionError, match="3 class names given for a model with n_classes=4"):
+        GraspDetector(_tiny("both_c3"), CLASSES[:3])
+
+
+def test_batchnorm_folding_keeps_outputs() -> None:
+    """The detector's BatchNorm-folded copy computes the same maps as the model, and leaves the model intact."""
+    model = _tiny("both_c3", "resnet18")
+    for m in model.modules():  # non-trivial running statistics
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+    det = GraspDetector(model, CLASSES)
+    x = torch.rand(1, 3, 67, 93)
+    with torch.no_grad():
+        a = model(x, torch.tensor([1]))
+        b = det.model(x, torch.tensor([1]))
+    for key in ("seg_logits", "grasp_offsets", "angle_logits", "score_logits"):
+        assert torch.allclose(a[key], b[key], atol=1e-4, rtol=1e-4), key
+    assert any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())

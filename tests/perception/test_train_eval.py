@@ -1,0 +1,296 @@
+"""Training, checkpoints, the detector and evaluation, end to end on tiny data (CPU)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+import perception.train as train_mod
+from cell.errors import PerceptionError
+from perception.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
+from perception.datasets.common import Sample
+from perception.datasets.cornell import CornellDataset
+from perception.detector import Detection, GraspDetector
+from perception.evaluate import evaluate
+from perception.grasp import GraspRect
+from perception.model import build_model
+from perception.train import GraspTrainingSet, lr_factor, train
+from tests.perception.writers import write_cornell, write_garbage
+
+CLASSES = ["background", "red", "blue"]
+TINY_CFG = {"backbone": "mobilenet_v2", "width": 0.25, "variant": "both_c3"}
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Run torch single-threaded here: tiny tensors gain nothing from 2 threads, and a busy core stalls them."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+class ListDataset:
+    """A list of Samples with class names: the dataset protocol train/evaluate use."""
+
+    def __init__(self, samples: list[Sample], class_names: list[str]) -> None:
+        self.samples = samples
+        self.class_names = list(class_names)
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def __getitem__(self, i: int) -> Sample:
+        return self.samples[i]
+
+
+def _scenes(n: int = 4, size: int = 64, seed: int = 0) -> list[Sample]:
+    """Two boxes per image (red = class 1 left, blue = class 2 right), one grasp across each box."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        img = (110 + rng.integers(0, 10, (size, size, 3))).astype(np.uint8)
+        mask = np.zeros((size, size), np.uint8)
+        grasps, classes = [], []
+        for cls, cx, colour in ((1, 0.3 * size, (200, 40, 40)), (2, 0.7 * size, (40, 40, 200))):
+            cy = size * (0.4 + 0.2 * rng.uniform())
+            ang = rng.uniform(-math.pi / 2, math.pi / 2)
+            box = np.round(GraspRect(cx, cy, ang, 0.3 * size, 0.16 * size).corners()).astype(np.int32)
+            cv2.fillPoly(img, [box], colour)
+            cv2.fillPoly(mask, [box], cls)
+            grasps.append(GraspRect(cx, cy, ang + math.pi / 2, 0.26 * size, 0.12 * size))
+            classes.append(cls)
+        out.append(Sample(image=img, mask=mask, grasps=grasps, grasp_classes=classes, key=f"scene{i}"))
+    return out
+
+
+@pytest.fixture(scope="module")
+def overfit(tmp_path_factory) -> dict:
+    """A tiny VGG16 trained to overfit four two-object scenes (shared by tests needing a trained model)."""
+    torch.manual_seed(0)
+    scenes = _scenes()
+    train_set = ListDataset(scenes * 4, CLASSES)  # 4 steps of batch 4 per epoch
+    out_dir = tmp_path_factory.mktemp("overfit")
+    # A decoder of 16 channels at this width: with 4 a class can lose all its live units and never appear.
+    cfg = {"backbone": "vgg16", "width": 0.125, "variant": "both_c3", "fusion_channels": [128, 128, 128, 128]}
+    res = train(
+        cfg,
+        train_set,
+        None,
+        out_dir,
+        epochs=30,
+        lr=3e-3,
+        batch_size=4,
+        seed=0,
+        input_size=64,
+        augment=False,
+        progress=False,
+        command="pytest overfit",
+    )
+    return {"result": res, "scenes": ListDataset(scenes, CLASSES), "out_dir": out_dir}
+
+
+def test_tiny_model_overfits_tiny_set(overfit) -> None:
+    """Training on four scenes drops the loss by > 10x and gets nearly every (image, class) grasp right."""
+    hist = overfit["result"]["history"]
+    first, last = hist[0]["train_loss"]["total"], hist[-1]["train_loss"]["total"]
+    assert last < first / 10
+    det = GraspDetector.from_checkpoint(overfit["result"]["last_path"])
+    metrics = evaluate(det, overfit["scenes"])
+    assert metrics["n_pairs"] == 8  # per (image, ground-truth class), two objects per image
+    assert metrics["accuracy"] >= 0.75
+    assert metrics["miou"] > 0.8
+
+
+def test_detect_target_runs_one_class(overfit) -> None:
+    """detect(rgb, target=name) returns only that object, with its grasp centred on its predicted mask."""
+    det = GraspDetector.from_checkpoint(overfit["result"]["last_path"])
+    scene = overfit["scenes"][0]
+    both = det.detect(scene.image)
+    assert sorted(d.class_name for d in both) == ["blue", "red"]
+    only = det.detect(scene.image, target="blue")
+    assert len(only) == 1 and isinstance(only[0], Detection) and only[0].class_name == "blue"
+    g = only[0].grasp
+    assert only[0].mask[int(g.y), int(g.x)]
+
+
+def test_run_directory_records_config_and_command(overfit) -> None:
+    """The run directory holds run.json with the resolved config and command, and both checkpoints."""
+    import json
+
+    info = json.loads((overfit["out_dir"] / "run.json").read_text())
+    assert info["command"] == "pytest overfit"
+    assert info["model_config"]["backbone"] == "vgg16" and info["model_config"]["attention"] is True
+    assert (overfit["out_dir"] / "best.pt").is_file() and (overfit["out_dir"] / "last.pt").is_file()
+
+
+def test_checkpoint_round_trip(tmp_path: Path) -> None:
+    """A saved checkpoint is plain data (weights_only) and rebuilds a model with identical outputs."""
+    torch.manual_seed(0)
+    model = build_model({"n_classes": 3, **TINY_CFG}).eval()
+    path = save_checkpoint(
+        tmp_path / "m.pt",
+        model=model,
+        class_names=CLASSES,
+        metrics={"accuracy": 0.5},
+        command="cell train --epochs 1",
+        seed=7,
+        epoch=3,
+    )
+    raw = torch.load(path, weights_only=True)
+    assert set(raw) >= {"state_dict", "model_config", "class_names", "metrics", "command", "seed", "epoch"}
+    assert raw["seed"] == 7 and raw["epoch"] == 3 and raw["command"] == "cell train --epochs 1"
+    again, ckpt = model_from_checkpoint(path)
+    x = torch.rand(1, 3, 67, 93)
+    with torch.no_grad():
+        a, b = model(x, torch.tensor([1])), again(x, torch.tensor([1]))
+    for key in ("seg_logits", "grasp_offsets", "angle_logits", "score_logits"):
+        assert torch.equal(a[key], b[key])
+    assert ckpt["class_names"] == CLASSES and ckpt["metrics"]["accuracy"] == 0.5
+    assert not list(tmp_path.glob(".*tmp"))  # the temporary file was renamed away
+
+
+def test_checkpoint_mismatch_and_corruption(tmp_path: Path) -> None:
+    """Another class list or architecture, a damaged file and a missing file all raise PerceptionError."""
+    model = build_model({"n_classes": 3, **TINY_CFG})
+    path = save_checkpoint(tmp_path / "m.pt", model=model, class_names=CLASSES)
+    with pytest.raises(PerceptionError, match=r"trained for classes.*only in checkpoint \['red', 'blue'\]"):
+        GraspDetector.from_checkpoint(path, expected_class_names=["background", "cup", "mouse"])
+    with pytest.raises(PerceptionError, match="another architecture: backbone"):
+        load_checkpoint(path, expected_config={"n_classes": 3, **TINY_CFG, "backbone": "vgg16"})
+    with pytest.raises(PerceptionError, match="grasp_level"):
+        load_checkpoint(
+            path,
+            expected_config={"n_classes": 3, "backbone": "mobilenet_v2", "width": 0.25, "variant": "both_c4"},
+        )
+    with pytest.raises(PerceptionError, match="corrupt"):
+        GraspDetector.from_checkpoint(write_garbage(tmp_path / "bad.pt"))
+    truncated = tmp_path / "cut.pt"
+    truncated.write_bytes(path.read_bytes()[:1000])
+    with pytest.raises(PerceptionError, match="corrupt"):
+        GraspDetector.from_checkpoint(truncated)
+    with pytest.raises(PerceptionError, match="no checkpoint at"):
+        GraspDetector.from_checkpoint(tmp_path / "absent.pt")
+    tampered = torch.load(path, weights_only=True)
+    tampered["model_config"]["backbone"] = "resnet18"
+    torch.save(tampered, tmp_path / "tampered.pt")
+    with pytest.raises(PerceptionError, match="does not fit this architecture"):
+        GraspDetector.from_checkpoint(tmp_path / "tampered.pt")
+    torch.save({"weights": torch.zeros(1)}, tmp_path / "foreign.pt")
+    with pytest.raises(PerceptionError, match="not written by save_checkpoint"):
+        load_checkpoint(tmp_path / "foreign.pt")
+    with pytest.raises(PerceptionError, match="class_names has 2 entries"):
+        save_checkpoint(tmp_path / "x.pt", model=model, class_names=CLASSES[:2])
+
+
+def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path: Path, monkeypatch) -> None:
+    """A NaN loss in epoch 2 raises PerceptionError; last.pt still holds the finite weights of epoch 1."""
+    data = ListDataset(_scenes(2), CLASSES)
+    calls = {"n": 0}
+    real = train_mod.compute_loss
+
+    def flaky(outputs, batch):
+        calls["n"] += 1
+        loss, parts = real(outputs, batch)
+        if calls["n"] > 2:  # epoch 1 = 2 steps of batch 1
+            loss = loss * float("nan")
+        return loss, parts
+
+    monkeypatch.setattr(train_mod, "compute_loss", flaky)
+    with pytest.raises(PerceptionError, match=r"loss became nan at epoch 2.*last good checkpoint"):
+        train(
+            TINY_CFG,
+            data,
+            None,
+            tmp_path,
+            epochs=3,
+            lr=1e-3,
+            batch_size=1,
+            input_size=64,
+            augment=False,
+            progress=False,
+        )
+    ckpt = load_checkpoint(tmp_path / "last.pt")
+    assert ckpt["epoch"] == 1
+    assert all(torch.isfinite(v).all() for v in ckpt["state_dict"].values() if v.is_floating_point())
+
+
+def test_resume_continues_from_last_checkpoint(tmp_path: Path) -> None:
+    """resume=True continues after the epochs in last.pt; a different architecture refuses to resume."""
+    data = ListDataset(_scenes(2), CLASSES)
+    kw = {"lr": 1e-3, "batch_size": 2, "input_size": 64, "augment": True, "progress": False, "seed": 3}
+    train(TINY_CFG, data, data, tmp_path, epochs=1, **kw)
+    res = train(TINY_CFG, data, data, tmp_path, epochs=2, resume=True, **kw)
+    assert res["epochs_run"] == 1
+    ckpt = load_checkpoint(tmp_path / "last.pt")
+    assert ckpt["epoch"] == 2 and [h["epoch"] for h in ckpt["metrics"]["history"]] == [1, 2]
+    assert "optimizer" in ckpt and "val" in ckpt["metrics"]["history"][-1]
+    with pytest.raises(PerceptionError, match="another architecture"):
+        train({**TINY_CFG, "variant": "fusion_c3"}, data, data, tmp_path, epochs=3, resume=True, **kw)
+
+
+def test_lr_decay_is_time_based_per_epoch() -> None:
+    """The lr after e epochs is lr0 / (1 + decay * e): 1e-4 decays by 8e-5 per epoch as the paper's recipe."""
+    assert lr_factor(0, 8e-5) == 1.0
+    assert lr_factor(100, 8e-5) == pytest.approx(1 / 1.008)
+    assert lr_factor(2, 0.5) == pytest.approx(0.5)
+
+
+def test_training_targets_follow_the_target_class() -> None:
+    """Each training view attends to one class (teacher-forced GT mask) and encodes only that class's grasps."""
+    data = ListDataset(_scenes(1), CLASSES)
+    ds = GraspTrainingSet(data, input_size=64, model_config={"n_classes": 3, **TINY_CFG}, augment=False)
+    item = ds[0]
+    c = int(item["target_class"])
+    assert c in (1, 2)
+    mask = item["mask"].numpy()
+    assert np.array_equal(item["attention_mask"].numpy() > 0, mask == c)
+    assert int(item["score"].sum()) >= 1
+    g = next(g for g, k in zip(data[0].grasps, data[0].grasp_classes, strict=True) if k == c)
+    assert item["score"][int(g.y // 8), int(g.x // 8)] == 1
+    other = next(g for g, k in zip(data[0].grasps, data[0].grasp_classes, strict=True) if k != c)
+    assert item["score"][int(other.y // 8), int(other.x // 8)] == 0
+    plain = GraspTrainingSet(
+        data, input_size=64, model_config={"n_classes": 3, **TINY_CFG, "variant": "fusion_c3"}, augment=False
+    )[0]
+    assert (
+        plain["attention_mask"].min() == 1 and int(plain["score"][int(other.y // 8), int(other.x // 8)]) == 1
+    )
+
+
+def test_cornell_train_checkpoint_detector_evaluate(tmp_path: Path) -> None:
+    """A tiny Cornell folder trains, saves best.pt, loads into GraspDetector and evaluates with every metric."""
+    root = write_cornell(tmp_path / "cornell", n_images=4, size=(96, 128), seed=1)
+    data = CornellDataset(root)
+    res = train(
+        {"backbone": "resnet18", "width": 0.125},  # the light model's backbone, tiny
+        data,
+        data,
+        tmp_path / "run",
+        epochs=2,
+        lr=1e-3,
+        batch_size=2,
+        input_size=64,
+        progress=False,
+        command="pytest e2e",
+    )
+    assert res["best_path"].is_file() and res["last_path"].is_file()
+    det = GraspDetector.from_checkpoint(res["best_path"], device="cpu", expected_class_names=data.class_names)
+    m = evaluate(det, data)
+    assert set(m["accuracy_jaccard"]) == {"0.20", "0.25", "0.30", "0.35"}
+    assert set(m["accuracy_angle"]) == {"10", "20", "30"}
+    assert all(0.0 <= v <= 1.0 for v in [*m["accuracy_jaccard"].values(), *m["accuracy_angle"].values()])
+    # A stricter Jaccard threshold can only lower accuracy; a looser angle threshold can only raise it.
+    j = [m["accuracy_jaccard"][k] for k in ("0.20", "0.25", "0.30", "0.35")]
+    a = [m["accuracy_angle"][k] for k in ("10", "20", "30")]
+    assert j == sorted(j, reverse=True) and a == sorted(a)
+    assert m["n_images"] == 4 and m["n_pairs"] == 4
+    assert set(m["per_class_accuracy"]) <= {"cup", "mouse", "stapler"}
+    assert 0.0 <= m["miou"] <= 1.0 and m["latency_ms_median"] > 0
+    found = det.detect(data[0].image)
+    assert all(d.class_name in data.class_names[1:] for d in found)
