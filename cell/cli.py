@@ -18,7 +18,7 @@ __all__ = ["main"]
 
 log = logging.getLogger("cell")
 
-COMMANDS = ("check", "dataset")
+COMMANDS = ("check", "calibrate", "dataset")
 
 
 def add_config_args(p: argparse.ArgumentParser) -> None:
@@ -73,6 +73,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         format="%(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
+    for noisy in ("transitions", "OpenGL"):
+        logging.getLogger(noisy).setLevel(max(logging.WARNING, logging.getLogger().level))
     if not getattr(args, "func", None):
         parser.print_help()
         return 2

@@ -63,10 +63,10 @@ def run_preflight(args: argparse.Namespace) -> int:
         return f"{model.description.name}, {model.n_collision_pairs} collision pairs, home collision-free"
 
     def motion() -> str:
-        from cell.robot.motion import MotionPlanner
+        from cell.wiring import build_planner
 
         model = state["model"]
-        planner = MotionPlanner(model, cfg.robot, cfg.planning)
+        planner = build_planner(cfg, model)
         home = np.asarray(cfg.robot.home_rad)
         T_home = model.fk(home)
         q = planner.ik.solve(T_home, home)
@@ -80,6 +80,27 @@ def run_preflight(args: argparse.Namespace) -> int:
 
     if rep.run("robot", robot):
         rep.run("motion", motion)
+
+    def calibration() -> str:
+        from calibration import load_calibration
+
+        rec = load_calibration(cfg.calibration_path)
+        md = rec.metadata
+        t = rec.T_base_camera[:3, 3]
+        return (
+            f"{cfg.calibration_path.name}: camera at ({t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}) m, "
+            f"{md.get('method')}, {md.get('samples')} samples, {md.get('residual_position_mm_rms'):.2f} mm rms, "
+            f"made {md.get('created_utc')}"
+        )
+
+    def checkpoint() -> str:
+        from perception.detector import GraspDetector
+
+        det = GraspDetector.from_checkpoint(cfg.checkpoint_path)
+        return f"{cfg.checkpoint_path.name}: {det.describe()}"
+
+    rep.run("calibration", calibration)
+    rep.run("checkpoint", checkpoint)
 
     if rep.failed == 0 or "model" in state:
         from cell.wiring import build_devices

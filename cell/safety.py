@@ -65,7 +65,8 @@ class SafetyEnvelope:
             if np.any(p < self.tcp_min) or np.any(p > self.tcp_max):
                 raise SafetyError(
                     f"{name}: TCP leaves the workspace box at sample {k}: ({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}) m "
-                    f"not within safety.tcp_min_m {tuple(self.tcp_min)} .. safety.tcp_max_m {tuple(self.tcp_max)}"
+                    f"not within safety.tcp_min_m {tuple(map(float, self.tcp_min))} .. "
+                    f"safety.tcp_max_m {tuple(map(float, self.tcp_max))}"
                 )
 
     @staticmethod

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass, field
 from typing import Any
@@ -13,7 +14,16 @@ from cell.safety import SafeArm, SafetyEnvelope
 from drivers import registry
 from drivers.base import Arm, Camera, Gripper
 
-__all__ = ["Devices", "DriverContext", "build_devices", "build_robot_model", "description_of"]
+__all__ = [
+    "Devices",
+    "DriverContext",
+    "build_devices",
+    "build_planner",
+    "build_robot_model",
+    "description_of",
+    "flange_board",
+    "sim_world_spec",
+]
 
 log = logging.getLogger(__name__)
 
@@ -26,6 +36,7 @@ class DriverContext:
     description: RobotDescription
     sim: Any = None
     shared: dict[str, Any] = field(default_factory=dict)
+    flange_board: Any = None  # drivers.sim.FlangeBoard while calibrating in the simulator
 
 
 @dataclass
@@ -62,10 +73,47 @@ def build_robot_model(cfg: CellConfig) -> RobotModel:
     )
 
 
-def build_devices(cfg: CellConfig, model: RobotModel | None = None) -> Devices:
-    """Construct (not connect) the three devices of `cfg`."""
+def build_planner(cfg: CellConfig, model: RobotModel | None = None):
+    """The motion planner of `cfg` (IK, collision checks, ruckig), keeping plans inside the safety box."""
+    from cell.robot.motion import MotionPlanner
+
+    return MotionPlanner(model or build_robot_model(cfg), cfg.robot, cfg.planning, safety=cfg.safety)
+
+
+def sim_world_spec(cfg: CellConfig) -> Any:
+    """The simulated world of `cfg`: its `sim` section, with the table, fixtures and start pose taken from
+    `workspace` and `robot.home_deg` so that the planner and the simulator see the same cell."""
+    from drivers.sim import FixtureBox
+
+    ws = cfg.workspace
+    return dataclasses.replace(
+        cfg.sim,
+        table_center_xy_m=ws.table_center_xy_m,
+        table_size_m=ws.table_size_m,
+        table_thickness_m=ws.table_thickness_m,
+        table_top_z_m=ws.table_top_z_m,
+        fixtures=tuple(FixtureBox(f.name, f.size_m, f.position_m, f.rpy_deg) for f in ws.fixtures),
+        initial_arm_q_rad=tuple(cfg.robot.home_rad),
+    )
+
+
+def flange_board(cfg: CellConfig) -> Any:
+    """The configured ChArUco board as the simulator's flange-mounted print."""
+    from drivers.sim import FlangeBoard
+    from tasks.calibration import board_spec, nominal_T_flange_board
+
+    px_per_m, margin_m = 4000.0, 0.01
+    return FlangeBoard(board_spec(cfg.calibration).texture(px_per_m, margin_m), px_per_m, margin_m,
+                       nominal_T_flange_board(cfg.calibration))
+
+
+def build_devices(cfg: CellConfig, model: RobotModel | None = None, attach_board: bool = False) -> Devices:
+    """Construct (not connect) the three devices of `cfg`; `attach_board` mounts the calibration board
+    on the simulated flange (a real cell has it bolted on by the operator)."""
     model = model or build_robot_model(cfg)
-    ctx = DriverContext(cfg, model.description, cfg.sim)
+    sim = sim_world_spec(cfg) if cfg.is_sim else None
+    board = flange_board(cfg) if (attach_board and cfg.is_sim) else None
+    ctx = DriverContext(cfg, model.description, sim, flange_board=board)
     built = {kind: registry.build(kind, d.type, d.settings, ctx) for kind, d in cfg.devices.items()}
     arm = SafeArm(built["arm"], SafetyEnvelope(cfg.robot, cfg.safety, model))
     return Devices(arm, built["gripper"], built["camera"], ctx)

@@ -16,7 +16,7 @@ import numpy as np
 import pinocchio as pin
 from ruckig import InputParameter, Result, Ruckig, Trajectory
 
-from cell.config import PlanningConfig, RobotConfig
+from cell.config import PlanningConfig, RobotConfig, SafetyConfig
 from cell.errors import PlanningError
 from cell.robot.ik import IkSolver, check_pose
 from cell.robot.model import RobotModel
@@ -101,8 +101,18 @@ def _hermite(u_k: np.ndarray, q_k: np.ndarray, dq_k: np.ndarray, u: np.ndarray) 
 class MotionPlanner:
     """Plans collision-checked, limit-respecting trajectories for the arm."""
 
-    def __init__(self, model: RobotModel, robot: RobotConfig, planning: PlanningConfig, ik: IkSolver | None = None):
+    def __init__(
+        self,
+        model: RobotModel,
+        robot: RobotConfig,
+        planning: PlanningConfig,
+        ik: IkSolver | None = None,
+        safety: SafetyConfig | None = None,
+    ):
         self.robot = model
+        # Plans keep the TCP inside the safety box, so that the envelope never refuses a planned motion.
+        self.tcp_min_m = None if safety is None else np.asarray(safety.tcp_min_m, float)
+        self.tcp_max_m = None if safety is None else np.asarray(safety.tcp_max_m, float)
         self.cfg = planning
         self.limits = Limits.from_config(robot)
         self.ik = ik or IkSolver(model, planning)
@@ -154,6 +164,13 @@ class MotionPlanner:
         hit = self.robot.collisions(q)
         if hit:
             raise PlanningError(f"{label}: the motion collides ({hit[0]}) at q = {np.round(q, 3).tolist()} rad")
+        if self.tcp_min_m is not None:
+            p = self.robot.fk(q).translation
+            if np.any(p < self.tcp_min_m) or np.any(p > self.tcp_max_m):
+                raise PlanningError(
+                    f"{label}: the motion takes the TCP to ({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}) m, outside the "
+                    f"safety box safety.tcp_min_m .. safety.tcp_max_m"
+                )
 
     def joint_segment(self, q_start: np.ndarray, q_goal: np.ndarray, label: str = "joint") -> JointTrajectory:
         """Time-optimal, jerk-limited rest-to-rest joint motion, collision-checked."""
