@@ -18,7 +18,7 @@ __all__ = ["main"]
 
 log = logging.getLogger("cell")
 
-COMMANDS = ("check", "calibrate", "dataset")
+COMMANDS = ("check", "calibrate", "dataset", "train", "eval")
 
 
 def add_config_args(p: argparse.ArgumentParser) -> None:

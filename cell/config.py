@@ -35,6 +35,7 @@ __all__ = [
     "WorkspaceConfig",
     "apply_override",
     "load_config",
+    "read_yaml",
     "shipped_checkpoint_path",
     "shipped_config_path",
 ]
@@ -338,10 +339,12 @@ def apply_override(data: dict[str, Any], assignment: str) -> None:
     node[parts[-1]] = value
 
 
-def _read_yaml(path: Path) -> dict[str, Any]:
+def read_yaml(path: Path, what: str = "config") -> dict[str, Any]:
+    """A YAML mapping from `path`; `ConfigError` with line and column for syntax errors."""
     if not path.is_file():
         hint = " (a folder, not a file)" if path.is_dir() else ""
-        raise ConfigError(f"{path}: config file not found{hint}; pass --config FILE or --sim")
+        fix = "pass --config FILE or --sim" if what == "config" else f"check the {what} path"
+        raise ConfigError(f"{path}: {what} file not found{hint}; {fix}")
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as e:
@@ -382,7 +385,7 @@ def _device(where: str, kind: str, data: Any) -> DeviceConfig:
 def load_config(path: str | Path, overrides: tuple[str, ...] | list[str] = ()) -> CellConfig:
     """Load and validate a cell config; raises `ConfigError` with one fixable line."""
     path = Path(path).expanduser()
-    data = _read_yaml(path)
+    data = read_yaml(path)
     for o in overrides:
         apply_override(data, o)
     where = f"{path} (with --set {', '.join(overrides)})" if overrides else str(path)

@@ -49,10 +49,13 @@ def save_checkpoint(
     optimizer: dict[str, Any] | None = None,
     scheduler: dict[str, Any] | None = None,
     scaler: dict[str, Any] | None = None,
+    preprocess: dict[str, Any] | None = None,
 ) -> Path:
     """Write a checkpoint atomically; ``model`` may be wrapped (DDP), its ``.module`` is saved.
 
-    ``optimizer``/``scheduler``/``scaler`` are state dicts (for resuming). Returns the path.
+    ``optimizer``/``scheduler``/``scaler`` are state dicts (for resuming). ``preprocess`` records how
+    images are prepared for the network, e.g. ``{"input_width_px": 320}`` when it was trained on images
+    of that width (the detector resizes other images to it). Returns the path.
     """
     net = getattr(model, "module", model)
     if not isinstance(net, AttentionGraspNet):
@@ -72,6 +75,7 @@ def save_checkpoint(
         "seed": None if seed is None else int(seed),
         "epoch": int(epoch),
         "torch_version": str(torch.__version__),
+        "preprocess": _plain(preprocess or {}),
     }
     for key, value in (("optimizer", optimizer), ("scheduler", scheduler), ("scaler", scaler)):
         if value is not None:
@@ -122,7 +126,7 @@ def load_checkpoint(
     """
     path = Path(path)
     if not path.is_file():
-        raise PerceptionError(f"no checkpoint at {str(path)!r}; train one with `perception.train.train`")
+        raise PerceptionError(f"no checkpoint at {str(path)!r}; train one with `cell train` (see the README)")
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torch raises many types for a damaged file (zip, pickle, EOF, Runtime)

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 from torch import nn
@@ -69,6 +70,8 @@ class GraspDetector:
         device: str | torch.device = "cpu",
         min_object_fraction: float = MIN_OBJECT_FRACTION,
         fuse: bool = True,
+        input_width_px: int | None = None,
+        info: dict | None = None,
     ) -> None:
         net = getattr(model, "module", model)
         if not isinstance(net, AttentionGraspNet):
@@ -86,6 +89,10 @@ class GraspDetector:
         self.model = fuse_batchnorm(net) if fuse else net
         self.class_names = names
         self.min_object_fraction = float(min_object_fraction)
+        # Images of another width are resized to the width the network was trained on, and the results
+        # mapped back, so a checkpoint trained at half resolution serves full-resolution camera frames.
+        self.input_width_px = input_width_px
+        self.info = dict(info or {})
 
     @classmethod
     def from_checkpoint(
@@ -104,7 +111,29 @@ class GraspDetector:
         log.info(
             "loaded grasp detector %s (%s, epoch %s)", path, ckpt["model_config"]["backbone"], ckpt["epoch"]
         )
-        return cls(model, ckpt["class_names"], device=device, min_object_fraction=min_object_fraction)
+        pre = ckpt.get("preprocess") or {}
+        info = {
+            "backbone": ckpt["model_config"].get("backbone"),
+            "epoch": ckpt.get("epoch"),
+            "metrics": ckpt.get("metrics", {}),
+            "command": ckpt.get("command", ""),
+            "seed": ckpt.get("seed"),
+        }
+        return cls(
+            model, ckpt["class_names"], device=device, min_object_fraction=min_object_fraction,
+            input_width_px=pre.get("input_width_px"), info=info,
+        )
+
+    def describe(self) -> str:
+        """One line: backbone, classes, training epoch and the recorded validation accuracy."""
+        metrics = self.info.get("metrics") or {}
+        best = metrics.get("best")
+        acc = f", validation {best * 100:.1f}%" if isinstance(best, float) and best == best else ""
+        size = f", input width {self.input_width_px} px" if self.input_width_px else ""
+        return (
+            f"{self.info.get('backbone', '?')} backbone, {len(self.object_classes)} classes, "
+            f"epoch {self.info.get('epoch', '?')}{acc}{size}"
+        )
 
     @property
     def object_classes(self) -> list[str]:
@@ -148,12 +177,31 @@ class GraspDetector:
     ) -> tuple[list[Detection], np.ndarray]:
         """`detect` plus the predicted segmentation: (detections, (H, W) int64 class ids)."""
         class_id = None if target is None else self.class_id(target)
-        x = self._to_tensor(rgb)
+        self._to_tensor(rgb)  # validates shape and dtype before any resizing
         H, W = rgb.shape[:2]
-        min_px = max(1, round(self.min_object_fraction * H * W))
+        scale = 1.0
+        net_rgb = rgb
+        if self.input_width_px and self.input_width_px != W:
+            scale = self.input_width_px / W
+            size = (self.input_width_px, max(1, round(H * scale)))
+            net_rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+        x = self._to_tensor(net_rgb)
+        h, w = net_rgb.shape[:2]
+        min_px = max(1, round(self.min_object_fraction * h * w))
         found, labels = self.model.predict(x, target_class=class_id, min_object_px=min_px, return_labels=True)
-        detections = [
-            Detection(class_name=self.class_names[o.class_id], score=o.score, mask=o.mask, grasp=o.grasp)
-            for o in found[0]
-        ]
-        return detections, labels[0].cpu().numpy()
+        labels_np = labels[0].cpu().numpy()
+        if scale == 1.0:
+            detections = [
+                Detection(class_name=self.class_names[o.class_id], score=o.score, mask=o.mask, grasp=o.grasp)
+                for o in found[0]
+            ]
+            return detections, labels_np
+        inv = 1.0 / scale
+        detections = []
+        for o in found[0]:
+            g = o.grasp
+            mask = cv2.resize(np.asarray(o.mask, np.uint8), (W, H), interpolation=cv2.INTER_NEAREST).astype(bool)
+            grasp = GraspRect(g.x * inv, g.y * inv, g.angle_rad, g.opening_px * inv, g.jaw_px * inv)
+            detections.append(Detection(self.class_names[o.class_id], o.score, mask, grasp))
+        labels_full = cv2.resize(labels_np.astype(np.int32), (W, H), interpolation=cv2.INTER_NEAREST)
+        return detections, labels_full.astype(labels_np.dtype)

@@ -213,6 +213,7 @@ def train(
     input_size: int = 480,
     augment: bool = True,
     num_workers: int = 0,
+    preprocess: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Train, validate each epoch, write ``last.pt``/``best.pt`` and ``run.json`` into out_dir.
 
@@ -268,6 +269,7 @@ def train(
             input_size=input_size,
             augment=augment,
             num_workers=num_workers,
+            preprocess=preprocess,
             distributed=distributed,
             rank=rank,
             world=world,
@@ -298,6 +300,7 @@ def _train(
     input_size: int,
     augment: bool,
     num_workers: int,
+    preprocess: dict[str, Any] | None,
     distributed: bool,
     rank: int,
     world: int,
@@ -462,6 +465,7 @@ def _train(
                 command=command,
                 seed=seed,
                 epoch=epoch + 1,
+                preprocess=preprocess,
                 **state,
             )
             if improved:
@@ -473,6 +477,7 @@ def _train(
                     command=command,
                     seed=seed,
                     epoch=epoch + 1,
+                    preprocess=preprocess,
                 )
             log.info(
                 "epoch %d/%d: loss %.4f, val metric %.4f (best %.4f)",

@@ -5,12 +5,28 @@ from __future__ import annotations
 import argparse
 import json
 
-HELP = "validate and count a grasp dataset (Cornell or OCID_grasp layout)"
-EXAMPLE = "cell dataset inspect data/cornell --json"
+HELP = "render synthetic grasp datasets in the simulated cell, or validate and count a dataset"
+EXAMPLE = (
+    "cell dataset synth --out data/synth-train --images 3000 --scene multi --seed 1\n"
+    "cell dataset inspect data/synth-train --json"
+)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="dataset_command", metavar="ACTION", required=True)
+    syn = sub.add_parser(
+        "synth", help="render scenes in the simulated cell into a Cornell-layout dataset with masks",
+        description="render scenes in the simulated cell into a Cornell-layout dataset with masks",
+    )
+    syn.add_argument("--out", required=True, help="output folder (new or empty)")
+    syn.add_argument("--images", type=int, required=True, help="number of images")
+    syn.add_argument("--scene", choices=("single", "multi"), default="single",
+                     help="one object per image, or a target among distractors")
+    syn.add_argument("--seed", type=int, default=0, help="random seed (the dataset is deterministic by seed)")
+    syn.add_argument("--width", type=int, default=640, help="image width in pixels (height follows --height)")
+    syn.add_argument("--height", type=int, default=480, help="image height in pixels")
+    syn.add_argument("--config", metavar="FILE", help="a simulated cell config (default: the shipped sim.yaml)")
+    syn.add_argument("--no-splits", action="store_true", help="do not write the image/object split lists")
     ins = sub.add_parser("inspect", help="validate a dataset folder and print its counts",
                          description="validate a dataset folder and print its counts")
     ins.add_argument("root", help="dataset folder")
@@ -18,7 +34,43 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    return {"inspect": _inspect}[args.dataset_command](args)
+    return {"inspect": _inspect, "synth": _synth}[args.dataset_command](args)
+
+
+def _synth(args: argparse.Namespace) -> int:
+    import shlex
+    import sys
+
+    from cell.config import load_config, shipped_config_path
+    from cell.errors import ConfigError
+    from cell.wiring import description_of, sim_world_spec
+    from drivers.sim import SimWorld
+    from perception.datasets import make_splits
+    from perception.datasets.synth import write_synthetic
+
+    cfg = load_config(args.config or shipped_config_path("sim.yaml"))
+    if not cfg.is_sim:
+        raise ConfigError(f"{cfg.source}: has no sim section; `cell dataset synth` renders in the simulated cell")
+    if not (32 <= args.width <= 4096 and 32 <= args.height <= 4096):
+        raise ConfigError(f"--width/--height must be within 32..4096 px, got {args.width}x{args.height}")
+    world = SimWorld(description_of(cfg), sim_world_spec(cfg))
+    command = "cell " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    try:
+        stats = write_synthetic(
+            world, args.out, n_images=args.images, scene_mode=args.scene, seed=args.seed,
+            width_px=args.width, height_px=args.height, max_opening_m=cfg.robot.gripper.stroke_m,
+            arm_q_rad=cfg.robot.home_rad, command=command,
+        )
+    finally:
+        world.close()
+    if not args.no_splits:
+        make_splits(args.out, kind="all", seed=args.seed)
+    print(f"wrote {stats.images} images to {args.out}: {stats.positives} grasp rectangles, "
+          f"{stats.negatives} negatives (colliding), {stats.occluded} occluded and {stats.tilted} tilted frames "
+          "left out")
+    for name, n in sorted((stats.per_class or {}).items()):
+        print(f"  {name:<16} {n}")
+    return 0
 
 
 def _inspect(args: argparse.Namespace) -> int:

@@ -1,0 +1,67 @@
+"""`cell eval`: the rectangle metric (the paper's Tables III and IV), mIoU, per-class accuracy, latency."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+HELP = "evaluate a checkpoint: accuracy at Jaccard 0.20-0.35 and angle 10-30 deg, mIoU, per class, latency"
+EXAMPLE = (
+    "cell eval --checkpoint runs/light/best.pt --data data/synth-test-single\n"
+    "cell eval --data data/cornell --split object --json   # the shipped checkpoint"
+)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", metavar="CKPT", help="checkpoint file (default: the shipped one)")
+    p.add_argument("--data", required=True, metavar="DIR", help="dataset folder (Cornell or OCID_grasp layout)")
+    p.add_argument("--split", choices=("all", "image", "object"), default="all",
+                   help="evaluate every image (default) or the test list of the image-/object-wise split")
+    p.add_argument("--max-images", type=int, help="evaluate at most this many images")
+    p.add_argument("--device", default="cpu", help="cpu (default), cuda or cuda:N")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def open_dataset(root: str, split: str):
+    from perception.datasets import CornellDataset, OcidDataset, detect_format
+
+    fmt = detect_format(root)
+    if fmt == "ocid":
+        return OcidDataset(root, split=None if split == "all" else "val")
+    if split == "all":
+        return CornellDataset(root)
+    return CornellDataset(root, split="test", split_kind=split)
+
+
+def run(args: argparse.Namespace) -> int:
+    from cell.commands.train import resolve_device
+    from cell.config import shipped_checkpoint_path
+    from perception.detector import GraspDetector
+    from perception.evaluate import evaluate
+
+    ckpt = Path(args.checkpoint) if args.checkpoint else shipped_checkpoint_path()
+    device = resolve_device(args.device)
+    det = GraspDetector.from_checkpoint(ckpt, device=device)
+    ds = open_dataset(args.data, args.split)
+    res = evaluate(det, ds, device=device, progress=not args.json, max_images=args.max_images)
+    res["checkpoint"] = str(ckpt)
+    res["data"] = str(args.data)
+    res["split"] = args.split
+    if args.json:
+        print(json.dumps(res, default=float))
+        return 0
+    print(f"checkpoint {ckpt} ({det.describe()})")
+    print(f"data       {args.data} ({args.split}), {res['n_images']} images, {res['n_pairs']} (image, class) pairs")
+    print(f"image-wise accuracy (J 0.25, 30 deg): {res['image_accuracy'] * 100:.2f}%")
+    print("accuracy at Jaccard (angle 30 deg):  " + "  ".join(
+        f"{k}: {v * 100:.2f}%" for k, v in res["accuracy_jaccard"].items()))
+    print("accuracy at angle (Jaccard 0.25):    " + "  ".join(
+        f"{k} deg: {v * 100:.2f}%" for k, v in res["accuracy_angle"].items()))
+    print(f"segmentation mIoU: {res['miou'] * 100:.2f} (objects only {res['miou_objects'] * 100:.2f})")
+    print("per class:")
+    for name, acc in res["per_class_accuracy"].items():
+        print(f"  {name:<16} {acc * 100:6.2f}%")
+    if res.get("latency_ms_median") is not None:
+        print(f"latency median {res['latency_ms_median']:.1f} ms per image on {device}")
+    return 0
