@@ -215,7 +215,7 @@ class CalibrationConfig:
     camera_guess_look_at_m: tuple[float, float, float] = (0.45, 0.0, 0.0)
     poses: int = field(default=15, metadata={"min": 3, "max": 200})
     min_views: int = field(default=8, metadata={"min": 3, "max": 200})
-    view_distance_m: tuple[float, float] = field(default=(0.32, 0.48), metadata={"gt": 0.05, "max": 3.0})
+    view_distance_m: tuple[float, float] = field(default=(0.26, 0.40), metadata={"gt": 0.05, "max": 3.0})
     max_tilt_deg: float = field(default=30.0, metadata={"gt": 0.0, "max": 60.0})
     settle_s: float = field(default=0.4, metadata={"min": 0.0, "max": 10.0})
     candidates: int = field(default=400, metadata={"min": 10, "max": 100000})
