@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import shlex
 import sys
 from collections.abc import Sequence
 
@@ -62,10 +63,17 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def command_line(args: argparse.Namespace) -> str:
+    """The command as typed, for recording in checkpoints, calibrations and run folders."""
+    return "cell " + shlex.join(args.argv)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = _parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
     try:
         args = parser.parse_args(argv)
+        args.argv = argv
     except SystemExit as e:  # argparse already printed its one-line usage error or the help
         return int(e.code or 0)
     logging.basicConfig(

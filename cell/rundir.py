@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import platform
 import shlex
-import sys
 import time
 from importlib import metadata
 from pathlib import Path
@@ -31,7 +30,7 @@ def versions() -> dict[str, str]:
     return out
 
 
-def new_run_dir(cfg: CellConfig, kind: str, argv: list[str] | None = None) -> Path:
+def new_run_dir(cfg: CellConfig, kind: str, argv: list[str]) -> Path:
     """Create `<logs_dir>/<kind>-<UTC time>/` holding config.yaml, command.txt and versions.json."""
     stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
     base = cfg.logs_dir
@@ -45,7 +44,6 @@ def new_run_dir(cfg: CellConfig, kind: str, argv: list[str] | None = None) -> Pa
     data["source"] = str(cfg.source)
     data["overrides"] = list(cfg.overrides)
     (run / "config.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
-    args = sys.argv if argv is None else argv
-    (run / "command.txt").write_text("cell " + " ".join(shlex.quote(a) for a in args[1:]) + "\n")
+    (run / "command.txt").write_text("cell " + shlex.join(argv) + "\n")
     (run / "versions.json").write_text(json.dumps(versions(), indent=2) + "\n")
     return run

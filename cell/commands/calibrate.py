@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import shlex
 import sys
 from pathlib import Path
 
@@ -36,7 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cell.cli import config_from_args
+    from cell.cli import command_line, config_from_args
 
     cfg = config_from_args(args)
     if args.poses is not None:
@@ -45,16 +44,12 @@ def run(args: argparse.Namespace) -> int:
         cfg = load_config(cfg.source, [*cfg.overrides, f"calibration.poses={args.poses}",
                                        f"calibration.min_views={min(args.poses, cfg.calibration.min_views)}"])
     if args.from_dir:
-        return _from_dir(cfg, Path(args.from_dir))
+        return _from_dir(cfg, Path(args.from_dir), command_line(args))
     if args.check:
         return _check(cfg)
     if args.intrinsics:
-        return _intrinsics(cfg)
-    return _calibrate(cfg)
-
-
-def _command_line() -> str:
-    return "cell " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+        return _intrinsics(cfg, args.argv)
+    return _calibrate(cfg, command_line(args), args.argv)
 
 
 def _ids(cfg) -> tuple[str, str]:
@@ -93,20 +88,20 @@ def _devices(cfg, attach_board: bool):
     return build_devices(cfg, attach_board=attach_board)
 
 
-def _calibrate(cfg) -> int:
+def _calibrate(cfg, command: str, argv: list[str]) -> int:
     from cell.rundir import new_run_dir
     from cell.wiring import build_planner
     from tasks.calibration import CalibrationProcedure
 
     planner = build_planner(cfg)
-    run_dir = new_run_dir(cfg, "calibrate")
+    run_dir = new_run_dir(cfg, "calibrate", argv)
     robot_id, camera_id = _ids(cfg)
     devices = _devices(cfg, attach_board=True)
     try:
         devices.arm.connect()
         devices.camera.connect()
         proc = CalibrationProcedure(cfg.calibration, devices.arm, devices.camera, planner, run_dir,
-                                    robot_id=robot_id, camera_id=camera_id, command=_command_line())
+                                    robot_id=robot_id, camera_id=camera_id, command=command)
         record = proc.run(cfg.calibration_path)
     finally:
         devices.disconnect()
@@ -122,7 +117,7 @@ def _calibrate(cfg) -> int:
     return 0
 
 
-def _from_dir(cfg, run_dir: Path) -> int:
+def _from_dir(cfg, run_dir: Path, command: str) -> int:
     from calibration import CalibrationRecord, save_calibration
     from tasks.calibration import resolve_from_dir, store_if_better
 
@@ -130,7 +125,7 @@ def _from_dir(cfg, run_dir: Path) -> int:
     good = [s for s in samples if s.T_camera_board is not None]
     record = CalibrationRecord.from_result(
         result, robot_id=data.get("robot_id", "robot"), camera_id=data.get("camera_id", "camera"),
-        command=_command_line(), reprojection_rms_px=float(np.mean([s.reprojection_rms_px for s in good])),
+        command=command, reprojection_rms_px=float(np.mean([s.reprojection_rms_px for s in good])),
         run_dir=str(run_dir),
     )
     save_calibration(run_dir / "calibration-resolved.yaml", record)
@@ -170,7 +165,7 @@ def _check(cfg) -> int:
     return 0 if ok else 1
 
 
-def _intrinsics(cfg) -> int:
+def _intrinsics(cfg, argv: list[str]) -> int:
     import cv2
 
     from calibration import calibrate_intrinsics
@@ -179,7 +174,7 @@ def _intrinsics(cfg) -> int:
     from tasks.calibration import _hold, board_spec, plan_views
 
     planner = build_planner(cfg)
-    run_dir = new_run_dir(cfg, "intrinsics")
+    run_dir = new_run_dir(cfg, "intrinsics", argv)
     devices = _devices(cfg, attach_board=True)
     images = []
     try:

@@ -38,9 +38,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _synth(args: argparse.Namespace) -> int:
-    import shlex
-    import sys
-
     from cell.config import load_config, shipped_config_path
     from cell.errors import ConfigError
     from cell.wiring import description_of, sim_world_spec
@@ -54,7 +51,9 @@ def _synth(args: argparse.Namespace) -> int:
     if not (32 <= args.width <= 4096 and 32 <= args.height <= 4096):
         raise ConfigError(f"--width/--height must be within 32..4096 px, got {args.width}x{args.height}")
     world = SimWorld(description_of(cfg), sim_world_spec(cfg))
-    command = "cell " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    from cell.cli import command_line
+
+    command = command_line(args)
     try:
         stats = write_synthetic(
             world, args.out, n_images=args.images, scene_mode=args.scene, seed=args.seed,

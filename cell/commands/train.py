@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import shlex
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -110,7 +108,9 @@ def run(args: argparse.Namespace) -> int:
     train_set = ConcatSamples(train_parts)
     val_set = ConcatSamples(val_parts, limit=cfg.val_max_images, seed=cfg.seed)
     width = int(np.asarray(train_set[0].image).shape[1])
-    command = "cell " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    from cell.cli import command_line
+
+    command = command_line(args)
     res = train(
         cfg.model, train_set, val_set, args.out,
         epochs=cfg.epochs, lr=cfg.lr, lr_decay_per_epoch=cfg.lr_decay_per_epoch, batch_size=cfg.batch_size,

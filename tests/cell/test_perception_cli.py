@@ -1,0 +1,85 @@
+"""The perception commands end to end on tiny data: synth -> inspect -> train -> eval, and bad input."""
+
+import json
+
+import pytest
+
+from cell.cli import main
+
+
+@pytest.fixture(scope="module")
+def synth_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("synth") / "data"
+    code = main(["dataset", "synth", "--out", str(out), "--images", "8", "--scene", "multi", "--seed", "5",
+                 "--width", "128", "--height", "96"])
+    assert code == 0
+    return out
+
+
+def test_synth_writes_cornell_layout_with_masks_and_splits(synth_dir, capsys):
+    """`cell dataset synth` writes images, rectangles, masks, classes, objects and split lists."""
+    assert (synth_dir / "classes.txt").read_text().splitlines()[0] == "background"
+    assert len(list(synth_dir.glob("01/pcd*r.png"))) == 8
+    assert len(list(synth_dir.glob("01/pcd*mask.png"))) == 8
+    for kind in ("image", "object"):
+        assert (synth_dir / "splits" / f"{kind}_train.txt").is_file()
+    capsys.readouterr()
+    assert main(["dataset", "inspect", str(synth_dir), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["images"] == 8 and info["rectangles"] > 8 and info["skipped_nan"] == 0
+    assert set(info["classes"]) <= set((synth_dir / "classes.txt").read_text().split())
+
+
+def test_synth_is_deterministic_by_seed(synth_dir, tmp_path):
+    """The same seed renders the same labels."""
+    again = tmp_path / "again"
+    assert main(["dataset", "synth", "--out", str(again), "--images", "8", "--scene", "multi", "--seed", "5",
+                 "--width", "128", "--height", "96"]) == 0
+    for a in sorted(synth_dir.glob("01/*cpos.txt")):
+        assert (again / "01" / a.name).read_text() == a.read_text()
+
+
+def test_synth_refuses_a_folder_holding_data(synth_dir, capsys):
+    """Rendering into a folder that already holds a dataset is refused, nothing is overwritten."""
+    before = sorted(p.name for p in synth_dir.glob("01/*"))
+    code = main(["dataset", "synth", "--out", str(synth_dir), "--images", "2"])
+    assert code == 1 and "already holds a dataset" in capsys.readouterr().err
+    assert sorted(p.name for p in synth_dir.glob("01/*")) == before
+
+
+def test_train_then_eval(synth_dir, tmp_path, capsys):
+    """`cell train` writes checkpoints with the command recorded; `cell eval --json` reports the tables."""
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text("model: {backbone: resnet18, width: 0.25}\nepochs: 1\nlr: 1.0e-3\nbatch_size: 4\n"
+                   "input_size: 64\nval_max_images: 2\n")
+    out = tmp_path / "run"
+    assert main(["train", "--config", str(cfg), "--data", str(synth_dir), "--out", str(out), "--no-progress"]) == 0
+    assert (out / "best.pt").is_file() and (out / "last.pt").is_file()
+    capsys.readouterr()
+    assert main(["eval", "--checkpoint", str(out / "best.pt"), "--data", str(synth_dir), "--split", "image",
+                 "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert set(res["accuracy_jaccard"]) == {"0.20", "0.25", "0.30", "0.35"}
+    assert set(res["accuracy_angle"]) == {"10", "20", "30"}
+    assert 0.0 <= res["miou"] <= 1.0
+
+    from perception.checkpoint import load_checkpoint
+
+    ck = load_checkpoint(out / "best.pt")
+    assert "cell train" in ck["command"] and ck["preprocess"]["input_width_px"] == 128
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["train", "--config", "/nonexistent.yaml", "--data", "x", "--out", "y"], "training config file not found"),
+        (["eval", "--checkpoint", "/nonexistent.pt", "--data", "."], "no checkpoint"),
+        (["dataset", "inspect", "/nonexistent"], "does not exist"),
+        (["dataset", "synth", "--out", "/tmp/x", "--images", "0"], "at least 1"),
+    ],
+)
+def test_bad_inputs_are_one_line(argv, message, capsys):
+    """Bad paths and counts give one clear stderr line and a non-zero exit, no traceback."""
+    code = main(argv)
+    err = capsys.readouterr().err
+    assert code != 0 and message in err and "Traceback" not in err
