@@ -19,7 +19,7 @@ __all__ = ["main"]
 
 log = logging.getLogger("cell")
 
-COMMANDS = ("check", "calibrate", "dataset", "train", "eval")
+COMMANDS = ("check", "calibrate", "dataset", "train", "eval", "ablation")
 
 
 def add_config_args(p: argparse.ArgumentParser) -> None:

@@ -189,6 +189,7 @@ def _intrinsics(cfg, argv: list[str]) -> int:
             cv2.imwrite(str(run_dir / f"view-{i:02d}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
             images.append(rgb)
         devices.arm.execute(planner.joint_segment(devices.arm.joint_positions(), planner.home_rad, "home"))
+        true = devices.camera.intrinsics
     finally:
         devices.disconnect()
     res = calibrate_intrinsics(images, board_spec(cfg.calibration))
@@ -204,7 +205,6 @@ def _intrinsics(cfg, argv: list[str]) -> int:
     print(f"fx {K[0, 0]:.2f} fy {K[1, 1]:.2f} cx {K[0, 2]:.2f} cy {K[1, 2]:.2f} px; "
           f"distortion {np.round(np.ravel(res.dist), 5).tolist()}")
     if cfg.is_sim:
-        true = devices.camera.intrinsics
         print(f"simulator truth: fx {true.fx_px:.2f} fy {true.fy_px:.2f} cx {true.cx_px:.2f} cy {true.cy_px:.2f}"
               f" ({math.fabs(K[0, 0] - true.fx_px) / true.fx_px * 100:.2f}% focal error)")
     return 0

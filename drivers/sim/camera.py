@@ -80,6 +80,7 @@ class SimCamera(Camera):
 
     @property
     def intrinsics(self) -> Intrinsics:
+        self._require_connected()
         return self._intrinsics
 
     @property

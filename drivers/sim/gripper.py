@@ -114,7 +114,9 @@ class SimGripper(Gripper):
                 w.set_gripper_target(target)
                 w.step(steps)
                 ramp_done = target == finger_target_m
-                if not closing and ramp_done and abs(w.gripper_width_m() / 2.0 - finger_target_m) < _REACHED_M:
+                settled = abs(w.gripper_speed_m_s()) < stalled_below
+                reached = abs(w.gripper_width_m() / 2.0 - finger_target_m) < _REACHED_M
+                if not closing and ramp_done and reached and settled:
                     return
                 still = still + tick if abs(w.gripper_speed_m_s()) < stalled_below else 0.0
                 if still >= _STALL_TIME_S and (ramp_done or (closing and w.gripper_squeeze_saturated())):

@@ -4,14 +4,18 @@
 
 Prints a table of medians. Baselines measured in the same run: a bare `mujoco.mj_step` loop on the
 same model and scene (no servo interpolation, no Python per step), and a plain RGB render, so the
-ratios say what the driver layer costs on top of MuJoCo itself.
+ratios say what the driver layer costs on top of MuJoCo itself. The AUBO driver's round trip
+(`AuboArm.joint_positions()` against the fake controller on 127.0.0.1) is compared the same way with
+the identical JSON-RPC exchange written and read on a bare socket.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
+import socket
 import statistics
 import sys
 import time
@@ -24,6 +28,8 @@ import mujoco
 import numpy as np
 
 from cell.robot.description import aubo_i5
+from drivers.aubo import AuboArm, AuboConfig
+from drivers.aubo_fake import FakeAuboController
 from drivers.base import JointTrajectory
 from drivers.sim import SimArmConfig, SimCameraConfig, SimGripperConfig, SimWorld, SimWorldSpec, sample_scene
 from drivers.sim.arm import SimArm
@@ -31,6 +37,8 @@ from drivers.sim.camera import SimCamera
 from drivers.sim.gripper import SimGripper
 
 PERIOD_S = 0.008
+AUBO_PASSWORD_ENV = "CELL_BENCH_AUBO_PASSWORD"  # the fake's password, for this process only
+AUBO_PASSWORD = "bench-fake-controller"
 
 
 def _ms(samples: list[float]) -> float:
@@ -55,6 +63,32 @@ def _back_and_forth(q0: np.ndarray, q1: np.ndarray, duration_s: float) -> JointT
     sdd = 2 * np.pi**2 / duration_s**2 * np.cos(2 * np.pi * t / duration_s)
     dq = q1 - q0
     return JointTrajectory(t, q0 + s[:, None] * dq, sd[:, None] * dq, sdd[:, None] * dq, PERIOD_S, "bench")
+
+
+def _aubo_fake_roundtrips(n: int) -> tuple[list[float], list[float]]:
+    """Round trips against a `FakeAuboController` on 127.0.0.1: `AuboArm.joint_positions()` with the
+    connection and login made beforehand, so that the JSON-RPC call is counted alone; and, as the
+    baseline, the same request encoded, written, its reply read and decoded on a bare socket."""
+    os.environ[AUBO_PASSWORD_ENV] = AUBO_PASSWORD
+    method = "rob1.RobotState.getJointPositions"
+    with FakeAuboController(password=AUBO_PASSWORD) as fake:
+        with AuboArm(AuboConfig(host=fake.host, port=fake.port, password_env=AUBO_PASSWORD_ENV)) as arm:
+            driver = _timed(arm.joint_positions, n)
+        with socket.create_connection((fake.host, fake.port), timeout=2.0) as sock, sock.makefile("rb") as reader:
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # as the driver does
+            ids = itertools.count(1)
+
+            def call(name: str, params: list) -> object:
+                request = {"jsonrpc": "2.0", "id": next(ids), "method": name, "params": params}
+                sock.sendall(json.dumps(request, separators=(",", ":")).encode() + b"\n")
+                reply = json.loads(reader.readline())
+                if "result" not in reply:
+                    raise RuntimeError(f"fake AUBO controller answered {name} with {reply}")
+                return reply["result"]
+
+            call("login", ["aubo", AUBO_PASSWORD])
+            bare = _timed(lambda: call(method, []), n)
+    return driver, bare
 
 
 def main() -> int:
@@ -104,6 +138,8 @@ def main() -> int:
         bare_rtf.append(n_steps * world.model.opt.timestep / (time.perf_counter() - t0))
     world.close()
 
+    aubo_rt, bare_rt = _aubo_fake_roundtrips(max(50, 25 * args.repeats))
+
     result = {
         "render_rgbd_seg_median_ms": _ms(rgbd_seg),
         "render_rgb_median_ms": _ms(rgb_only),
@@ -112,6 +148,9 @@ def main() -> int:
         "physics_realtime_factor": statistics.median(exec_rtf),
         "bare_mj_step_realtime_factor": statistics.median(bare_rtf),
         "gripper_close_open_median_ms": _ms(grip_t),
+        "aubo_fake_roundtrip_median_ms": _ms(aubo_rt),
+        "bare_jsonrpc_roundtrip_median_ms": _ms(bare_rt),
+        "aubo_roundtrips_timed": len(aubo_rt),
         "image_size_px": [w, h],
         "objects_in_scene": len(scene.objects),
         "timestep_s": float(world.model.opt.timestep),
@@ -131,6 +170,9 @@ def main() -> int:
          f"{result['physics_realtime_factor'] / result['bare_mj_step_realtime_factor']:.2f}x bare"),
         ("bare mj_step (x real time, baseline)", f"{result['bare_mj_step_realtime_factor']:.1f}", "1.00x"),
         ("gripper close + open on nothing", f"{result['gripper_close_open_median_ms']:.1f} ms", ""),
+        ("AUBO joint_positions() round trip (fake)", f"{result['aubo_fake_roundtrip_median_ms']:.3f} ms",
+         f"{result['aubo_fake_roundtrip_median_ms'] / result['bare_jsonrpc_roundtrip_median_ms']:.2f}x bare"),
+        ("bare JSON-RPC round trip (baseline)", f"{result['bare_jsonrpc_roundtrip_median_ms']:.3f} ms", "1.00x"),
     ]
     print(f"sim benchmark: {w}x{h}, {len(scene.objects)} objects, MuJoCo {mujoco.__version__}, "
           f"MUJOCO_GL={result['gl_backend']}")

@@ -185,7 +185,8 @@ def test_camera_pose_is_the_papers_tripod() -> None:
 def test_scene_region_is_in_view_and_reach(world: SimWorld) -> None:
     """Every corner of the scene region projects inside the image and is reachable top-down."""
     spec, cam = world.spec, SimCameraConfig()
-    K = SimCamera(cam, world).intrinsics
+    with SimCamera(cam, world) as camera:
+        K = camera.intrinsics
     T_cw = np.linalg.inv(camera_pose(spec))
     x0, y0, x1, y1 = spec.scene_region_m
     down = np.diag([1.0, -1.0, -1.0])
@@ -295,7 +296,8 @@ def test_masks_identify_each_object(world: SimWorld) -> None:
     masks = _render_or_skip(world.render_masks)
     assert masks.instance_id.shape == (480, 640) and masks.class_id.dtype == np.uint8
     assert masks.instance_names == ("background", *scene.names)
-    K = SimCamera(SimCameraConfig(), world).intrinsics
+    with SimCamera(SimCameraConfig(), world) as camera:
+        K = camera.intrinsics
     T_cw = np.linalg.inv(world.camera_pose())
     for k, (name, T) in enumerate(world.object_poses().items(), start=1):
         pixels = masks.instance_id == k

@@ -61,7 +61,7 @@ def test_simulated_calibration_recovers_the_true_camera(tmp_path):
     assert all((tmp_path / "run" / s["image_file"]).is_file() for s in data["samples"] if s["image_file"])
 
     # Offline re-solve from the saved samples gives the same answer.
-    result, samples, _ = resolve_from_dir(tmp_path / "run", cfg.calibration.min_views)
+    result, _, _ = resolve_from_dir(tmp_path / "run", cfg.calibration.min_views)
     assert np.linalg.norm(result.T_base_camera[:3, 3] - record.T_base_camera[:3, 3]) < 1e-4
 
     # The check visits new poses and agrees within tolerance.
@@ -125,6 +125,7 @@ def test_views_rotate_about_several_axes(tmp_path):
     cfg = _cfg(tmp_path)
     planner = build_planner(cfg)
     devices = build_devices(cfg, attach_board=True)
+    devices.camera.connect()
     views = plan_views(cfg.calibration, planner, devices.camera.intrinsics, planner.home_rad, 8, seed=3)
     assert len(views) == 8
     R = np.array([v.T_base_flange[:3, :3] for v in views])
@@ -143,6 +144,7 @@ def test_bad_camera_guess_is_refused_with_the_keys_to_fix(tmp_path):
     cfg = _cfg(tmp_path, ["calibration.camera_guess_look_at_m=[0.56, 0.0, 2.0]"])
     planner = build_planner(cfg)
     devices = build_devices(cfg, attach_board=True)
+    devices.camera.connect()
     with pytest.raises(CalibrationError, match="camera_guess_position_m"):
         plan_views(cfg.calibration, planner, devices.camera.intrinsics, planner.home_rad, 8, seed=0)
 

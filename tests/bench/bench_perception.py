@@ -1,0 +1,268 @@
+"""Perception benchmark: grasp-network latency per backbone, GraspDetector.detect, and training steps.
+
+    python tests/bench/bench_perception.py [--json] [--quick] [--runs N] [--threads N]
+
+Models come from the shipped training configs (`cell/configs/train-light.yaml`: ResNet-18 at width 0.5;
+`train-vgg16.yaml`: the paper's VGG16) plus MobileNetV2, all with fusion + attention at C3, random
+weights and 11 classes (background + the simulator's 10 objects). Latencies are forward passes in eval
+mode at 480x480 on the CPU with `torch.set_num_threads(2)`, medians over N runs after warm-up.
+
+Baseline measured in the same run: a plain VGG16 conv stack (`perception.backbones.build_backbone
+("vgg16")`, no fusion, no heads) at the same size, so the ratios compare across machines. With CUDA
+the forward latencies are measured on the GPU too (skipped otherwise). The header and the JSON carry
+the 1-minute load average: with another CPU job running, torch's threads contend for the cores and the
+times inflate many-fold, so compare only runs on an otherwise idle machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+from cell.commands.train import load_train_config
+from drivers.sim import OBJECT_CLASSES
+from perception.backbones import build_backbone
+from perception.detector import GraspDetector
+from perception.grasp import GraspRect
+from perception.model import AttentionGraspNet, build_model
+from perception.targets import encode_grasps
+from perception.train import compute_loss
+
+ROOT = Path(__file__).resolve().parents[2]
+CLASS_NAMES = list(OBJECT_CLASSES)  # background + the simulator's 10 objects
+N_CLASSES = len(CLASS_NAMES)
+TARGET = "cup"
+TARGET_CLASS = CLASS_NAMES.index(TARGET)
+LATENCY_SIZE_PX = 480
+DETECT_SIZE_PX = (640, 480)  # width, height: a camera frame
+CONFIGS = ROOT / "cell" / "configs"
+
+
+def _ms(samples: list[float]) -> float:
+    return 1e3 * statistics.median(samples)
+
+
+def _timed(fn: Callable[[], object], runs: int, warmup: int, sync: Callable[[], None] = lambda: None) -> list[float]:
+    for _ in range(warmup):  # first calls pick kernels and allocate buffers
+        fn()
+    sync()
+    out = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        fn()
+        sync()
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def _model_configs() -> dict[str, dict[str, Any]]:
+    light = load_train_config(str(CONFIGS / "train-light.yaml")).model
+    vgg16 = load_train_config(str(CONFIGS / "train-vgg16.yaml")).model
+    return {
+        "light": {**light, "n_classes": N_CLASSES},
+        "vgg16": {**vgg16, "n_classes": N_CLASSES},
+        "mobilenet_v2": {"backbone": "mobilenet_v2", "variant": "both_c3", "n_classes": N_CLASSES},
+    }
+
+
+def _n_params(module: torch.nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def _forward_latency(model: torch.nn.Module, size_px: int, runs: int, warmup: int, device: torch.device,
+                     target: bool) -> list[float]:
+    model = model.to(device).eval()
+    x = torch.rand(1, 3, size_px, size_px, generator=torch.Generator().manual_seed(0)).to(device)
+    tc = torch.tensor([TARGET_CLASS], device=device)
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+
+    def step() -> None:
+        with torch.inference_mode():
+            if target:
+                model(x, tc)
+            else:
+                model(x)
+
+    return _timed(step, runs, warmup, sync)
+
+
+def _train_batch(
+    model: AttentionGraspNet, batch: int, size_px: int, rng: np.random.Generator
+) -> dict[str, torch.Tensor]:
+    """A synthetic training batch in the layout `GraspTrainingSet` produces: a few objects per image,
+    the target's ground-truth mask as the attention mask, grasps on the target encoded per cell."""
+    images, masks, targets, atts, scores, offsets, angles = [], [], [], [], [], [], []
+    for _ in range(batch):
+        mask = np.zeros((size_px, size_px), np.int64)
+        boxes = []
+        for _ in range(3):
+            w, h = rng.integers(size_px // 8, size_px // 3, size=2)
+            x0, y0 = rng.integers(0, size_px - w), rng.integers(0, size_px - h)
+            cls = int(rng.integers(1, N_CLASSES))
+            mask[y0 : y0 + h, x0 : x0 + w] = cls
+            boxes.append((cls, x0, y0, w, h))
+        cls, x0, y0, w, h = boxes[-1]  # drawn last: fully visible
+        grasps = [
+            GraspRect(x0 + w * f, y0 + h / 2, float(rng.uniform(-1.5, 1.5)), 0.6 * w, 0.3 * h)
+            for f in (0.3, 0.5, 0.7)
+        ]
+        enc = encode_grasps(grasps, height=size_px, width=size_px, stride=model.grasp_stride,
+                            size_ref_px=model.size_ref_px, n_angle_classes=model.n_angle_classes)
+        images.append(torch.from_numpy(rng.random((3, size_px, size_px), dtype=np.float32)))
+        masks.append(torch.from_numpy(mask))
+        targets.append(cls)
+        atts.append(torch.from_numpy((mask == cls).astype(np.float32)))
+        scores.append(torch.from_numpy(enc["score"]))
+        offsets.append(torch.from_numpy(enc["offsets"]))
+        angles.append(torch.from_numpy(enc["angle"]))
+    return {
+        "image": torch.stack(images),
+        "mask": torch.stack(masks),
+        "target_class": torch.tensor(targets, dtype=torch.long),
+        "attention_mask": torch.stack(atts),
+        "score": torch.stack(scores),
+        "offsets": torch.stack(offsets),
+        "angle": torch.stack(angles),
+    }
+
+
+def _train_step_time(cfg: dict[str, Any], lr: float, batch: int, size_px: int, runs: int, warmup: int) -> list[float]:
+    """One optimiser step as `perception.train` takes it: teacher-forced forward, loss, backward, Adam."""
+    torch.manual_seed(0)
+    model = build_model(cfg).train()
+    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+    data = _train_batch(model, batch, size_px, np.random.default_rng(0))
+
+    def step() -> None:
+        outputs = model(data["image"], data["target_class"], data["attention_mask"])
+        loss, _ = compute_loss(outputs, data)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+
+    return _timed(step, runs, warmup)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    ap.add_argument("--quick", action="store_true", help="2 runs after 1 warm-up each: checks that it works")
+    ap.add_argument("--runs", type=int, default=10, help="timed runs per forward-latency measurement")
+    ap.add_argument("--train-runs", type=int, default=5, help="timed training steps per measurement")
+    ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    args = ap.parse_args()
+    runs, train_runs, warmup = (2, 2, 1) if args.quick else (args.runs, args.train_runs, 2)
+    torch.set_num_threads(args.threads)
+    cpu = torch.device("cpu")
+    configs = _model_configs()
+    light_train = load_train_config(str(CONFIGS / "train-light.yaml"))
+
+    torch.manual_seed(0)
+    baseline = build_backbone("vgg16")
+    r: dict[str, Any] = {}
+    r["vgg16_backbone_median_ms"] = _ms(_forward_latency(baseline, LATENCY_SIZE_PX, runs, warmup, cpu, target=False))
+    r["vgg16_backbone_params_m"] = _n_params(baseline) / 1e6
+    models = {}
+    for name, cfg in configs.items():
+        torch.manual_seed(0)
+        models[name] = build_model(cfg)
+        r[f"{name}_latency_median_ms"] = _ms(_forward_latency(models[name], LATENCY_SIZE_PX, runs, warmup, cpu, True))
+        r[f"{name}_params_m"] = _n_params(models[name]) / 1e6
+
+    detector = GraspDetector(models["light"], CLASS_NAMES)
+    w, h = DETECT_SIZE_PX
+    rgb = np.random.default_rng(0).integers(0, 256, size=(h, w, 3), dtype=np.uint8)
+    r["light_detect_median_ms"] = _ms(_timed(lambda: detector.detect(rgb), runs, warmup))
+    r["light_detect_target_median_ms"] = _ms(_timed(lambda: detector.detect(rgb, TARGET), runs, warmup))
+    r["light_detections_on_noise"] = len(detector.detect(rgb))
+
+    r["light_train_step_b1_480_median_ms"] = _ms(_train_step_time(configs["light"], light_train.lr, 1, 480,
+                                                                   train_runs, warmup))
+    r["light_train_step_b8_240_median_ms"] = _ms(_train_step_time(configs["light"], light_train.lr, 8, 240,
+                                                                   train_runs, warmup))
+    # The headline training number is the shipped light config's own batch and crop (8 at 240x240).
+    shipped = (light_train.batch_size, light_train.input_size)
+    r["light_train_step_median_ms"] = (
+        r["light_train_step_b8_240_median_ms"] if shipped == (8, 240)
+        else _ms(_train_step_time(configs["light"], light_train.lr, *shipped, train_runs, warmup))
+    )
+    r["light_train_step_batch_size"], r["light_train_step_input_px"] = shipped
+
+    base = r["vgg16_backbone_median_ms"]
+    for key in ("light_latency", "vgg16_latency", "mobilenet_v2_latency", "light_detect", "light_detect_target",
+                "light_train_step_b1_480", "light_train_step_b8_240"):
+        r[f"{key}_vs_vgg16_backbone"] = r[f"{key}_median_ms"] / base
+
+    if torch.cuda.is_available():
+        gpu = torch.device("cuda")
+        r["gpu_name"] = torch.cuda.get_device_name(gpu)
+        gpu_runs = max(runs, 20) if not args.quick else runs
+        r["gpu_vgg16_backbone_median_ms"] = _ms(_forward_latency(baseline, LATENCY_SIZE_PX, gpu_runs, 3, gpu, False))
+        for name, model in models.items():
+            r[f"gpu_{name}_latency_median_ms"] = _ms(
+                _forward_latency(model, LATENCY_SIZE_PX, gpu_runs, 3, gpu, True)
+            )
+            r[f"gpu_{name}_latency_vs_vgg16_backbone"] = (
+                r[f"gpu_{name}_latency_median_ms"] / r["gpu_vgg16_backbone_median_ms"]
+            )
+    else:
+        r["gpu_name"] = None
+
+    r.update(threads=torch.get_num_threads(), cpu_count=os.cpu_count(), load_average_1min=os.getloadavg()[0],
+             runs=runs, train_runs=train_runs, warmup=warmup,
+             latency_size_px=[LATENCY_SIZE_PX, LATENCY_SIZE_PX], detect_size_px=list(DETECT_SIZE_PX),
+             n_classes=N_CLASSES, torch_version=torch.__version__)
+    if args.json:
+        print(json.dumps(r))
+        return 0
+
+    def row(label: str, key: str, ratio_key: str | None = None, note: str = "") -> tuple[str, str, str]:
+        ratio = f"{r[ratio_key]:.2f}x" if ratio_key else ""
+        return label, f"{r[key]:.1f} ms", f"{ratio} {note}".strip()
+
+    rows = [
+        row("VGG16 conv stack alone (baseline)", "vgg16_backbone_median_ms", note="1.00x"),
+        row("light model (resnet18 x0.5)", "light_latency_median_ms", "light_latency_vs_vgg16_backbone",
+            f"{r['light_params_m']:.2f} M params"),
+        row("mobilenet_v2 model", "mobilenet_v2_latency_median_ms", "mobilenet_v2_latency_vs_vgg16_backbone",
+            f"{r['mobilenet_v2_params_m']:.2f} M params"),
+        row("vgg16 model (paper)", "vgg16_latency_median_ms", "vgg16_latency_vs_vgg16_backbone",
+            f"{r['vgg16_params_m']:.2f} M params"),
+        row(f"light detect {w}x{h}, all classes", "light_detect_median_ms", "light_detect_vs_vgg16_backbone",
+            f"{r['light_detections_on_noise']} detections"),
+        row(f"light detect {w}x{h}, target {TARGET}", "light_detect_target_median_ms",
+            "light_detect_target_vs_vgg16_backbone"),
+        row("light train step, batch 1 at 480x480", "light_train_step_b1_480_median_ms",
+            "light_train_step_b1_480_vs_vgg16_backbone"),
+        row("light train step, batch 8 at 240x240", "light_train_step_b8_240_median_ms",
+            "light_train_step_b8_240_vs_vgg16_backbone"),
+    ]
+    if r["gpu_name"]:
+        rows.append(row("GPU: VGG16 conv stack (baseline)", "gpu_vgg16_backbone_median_ms", note="1.00x"))
+        for name in models:
+            rows.append(row(f"GPU: {name} model", f"gpu_{name}_latency_median_ms",
+                            f"gpu_{name}_latency_vs_vgg16_backbone"))
+    print(f"perception benchmark: forward at {LATENCY_SIZE_PX}x{LATENCY_SIZE_PX}, {r['threads']} CPU threads, "
+          f"median of {runs} runs ({train_runs} training steps) after {warmup} warm-up, torch {torch.__version__}, "
+          f"GPU: {r['gpu_name'] or 'none (skipped)'}; load average {r['load_average_1min']:.2f} "
+          f"on {r['cpu_count']} cores")
+    width = max(len(x[0]) for x in rows)
+    for label, value, ratio in rows:
+        print(f"  {label:<{width}}  {value:>10}  {ratio}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
