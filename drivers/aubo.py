@@ -91,10 +91,10 @@ class AuboConfig:
             if lo is None and hi is None:
                 continue
             if isinstance(value, float) and not math.isfinite(value):
-                raise ConfigError(f"arm.{f.name} = {value!r} must be a finite number")
+                raise ConfigError(f"devices.arm.{f.name} = {value!r} must be a finite number")
             if (lo is not None and value < lo) or (hi is not None and value > hi):
                 raise ConfigError(
-                    f"arm.{f.name} = {value!r} is out of range [{lo}, {hi if hi is not None else 'inf'}]; "
+                    f"devices.arm.{f.name} = {value!r} is out of range [{lo}, {hi if hi is not None else 'inf'}]; "
                     f"default {f.default!r}"
                 )
 
@@ -146,8 +146,8 @@ class _JsonRpcTransport:
             sock = socket.create_connection((self._host, self._port), timeout=self._timeout_s)
         except OSError as exc:
             raise DeviceError(
-                f"cannot connect to the AUBO controller at {self.address}: {exc}; check arm.host and "
-                f"arm.port, and that the controller is powered and reachable"
+                f"cannot connect to the AUBO controller at {self.address}: {exc}; check devices.arm.host and "
+                f"devices.arm.port, and that the controller is powered and reachable"
             ) from exc
         # servoJoint is a small request per period: Nagle's delay would wreck the stream's timing.
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
@@ -185,12 +185,12 @@ class _JsonRpcTransport:
             message = str(exc).replace(password, "***") if password else str(exc)
             raise DeviceError(
                 f"login to the AUBO controller at {self.address} as user {user!r} was refused ({message}); "
-                f"check arm.user and the password in the environment variable named by arm.password_env"
+                f"check devices.arm.user and the password in the environment variable named by devices.arm.password_env"
             ) from None
         if result is False:
             raise DeviceError(
                 f"login to the AUBO controller at {self.address} as user {user!r} was refused; check "
-                f"arm.user and the password in the environment variable named by arm.password_env"
+                f"devices.arm.user and the password in the environment variable named by devices.arm.password_env"
             )
 
     def call(self, method: str, params: list[Any], timeout_s: float | None = None) -> Any:
@@ -264,12 +264,12 @@ class _JsonRpcTransport:
                 )
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                raise DeviceError(f"{method} timed out after {timeout_s} s (arm.call_timeout_s)")
+                raise DeviceError(f"{method} timed out after {timeout_s} s (devices.arm.call_timeout_s)")
             try:
                 sock.settimeout(remaining)
                 chunk = sock.recv(65536)
             except TimeoutError:
-                raise DeviceError(f"{method} timed out after {timeout_s} s (arm.call_timeout_s)") from None
+                raise DeviceError(f"{method} timed out after {timeout_s} s (devices.arm.call_timeout_s)") from None
             except OSError as exc:
                 self.close()
                 raise _ConnectionLostError(
@@ -334,8 +334,8 @@ class AuboArm(Arm):
             cfg = self._config
             if not cfg.host:
                 raise DeviceError(
-                    "arm.host is not set: set `arm.host` to the AUBO controller's IP address "
-                    f"(JSON-RPC port arm.port, default {AuboConfig.port})"
+                    "devices.arm.host is not set: set `devices.arm.host` to the AUBO controller's IP address "
+                    f"(JSON-RPC port devices.arm.port, default {AuboConfig.port})"
                 )
             transport = _JsonRpcTransport(cfg.host, cfg.port, cfg.call_timeout_s)
             self._open_and_login(transport)
@@ -361,7 +361,7 @@ class AuboArm(Arm):
         if password is None:
             raise DeviceError(
                 f"environment variable {self._config.password_env} is not set: export it with the "
-                f"controller password of user {self._config.user!r} (arm.password_env names the variable)"
+                f"controller password of user {self._config.user!r} (devices.arm.password_env names the variable)"
             )
         return password
 
@@ -494,7 +494,7 @@ class AuboArm(Arm):
         self._abort.set()
 
     def stop(self) -> None:
-        """Decelerate to standstill now at `arm.stop_acc_rad_s2`; also ends a running `execute`."""
+        """Decelerate to standstill now at `devices.arm.stop_acc_rad_s2`; also ends a running `execute`."""
         self._abort.set()
         code = self._command("MotionControl.stopJoint", self._config.stop_acc_rad_s2)
         if code != _OK:
@@ -522,7 +522,7 @@ class AuboArm(Arm):
             ("vel_rad_s", vel_rad_s, cfg.max_joint_speed_rad_s, "max_joint_speed_rad_s"),
         ):
             if not (math.isfinite(value) and 0.0 < value <= limit):
-                raise SafetyError(f"move_joint {label} = {value!r} must be in (0, {limit}] (arm.{cfg_name})")
+                raise SafetyError(f"move_joint {label} = {value!r} must be in (0, {limit}] (devices.arm.{cfg_name})")
         self._abort.clear()
         self._require_can_move("move_joint")
         t0 = time.monotonic()
@@ -540,7 +540,7 @@ class AuboArm(Arm):
         if error.max() > cfg.goal_tolerance_rad:
             raise DeviceError(
                 f"moveJoint ended {error.max():.4f} rad from the goal at joint {int(error.argmax()) + 1} "
-                f"(arm.goal_tolerance_rad = {cfg.goal_tolerance_rad}); {self._safety_note()}"
+                f"(devices.arm.goal_tolerance_rad = {cfg.goal_tolerance_rad}); {self._safety_note()}"
             )
         return ExecutionResult(True, 1, duration, final)
 
@@ -563,14 +563,14 @@ class AuboArm(Arm):
             elif now - t0 > cfg.move_start_timeout_s:
                 raise DeviceError(
                     f"moveJoint was accepted but did not start within {cfg.move_start_timeout_s} s "
-                    f"(arm.move_start_timeout_s); {self._safety_note()}"
+                    f"(devices.arm.move_start_timeout_s); {self._safety_note()}"
                 )
             if now - t0 > cfg.move_timeout_s:
                 self._best_effort(
                     "stopping a move that timed out", "MotionControl.stopJoint", cfg.stop_acc_rad_s2
                 )
                 raise DeviceError(
-                    f"moveJoint did not finish within {cfg.move_timeout_s} s (arm.move_timeout_s); "
+                    f"moveJoint did not finish within {cfg.move_timeout_s} s (devices.arm.move_timeout_s); "
                     f"sent stopJoint"
                 )
             time.sleep(cfg.poll_period_s)
@@ -588,7 +588,7 @@ class AuboArm(Arm):
             row, col = np.unravel_index(int(np.abs(q).argmax()), q.shape)
             raise SafetyError(
                 f"{what}: joint {col + 1} at sample {row} is {q[row, col]:.4f} rad, beyond the limit "
-                f"+-{limit:.4f} rad (arm.joint_limit_rad)"
+                f"+-{limit:.4f} rad (devices.arm.joint_limit_rad)"
             )
         return q
 
@@ -600,8 +600,8 @@ class AuboArm(Arm):
         # A small relative slack absorbs rounding of periods written as decimals in config files.
         if not (math.isfinite(period) and period >= cfg.servo_period_s * (1 - 1e-9)):
             raise DeviceError(
-                f"{what}: period {period} s is shorter than arm.servo_period_s = {cfg.servo_period_s} s; "
-                f"resample the trajectory or lower arm.servo_period_s"
+                f"{what}: period {period} s is shorter than devices.arm.servo_period_s = {cfg.servo_period_s} s; "
+                f"resample the trajectory or lower devices.arm.servo_period_s"
             )
         t = np.asarray(trajectory.t_s, dtype=float)
         if len(t) > 1 and not np.allclose(np.diff(t), period, rtol=1e-3, atol=1e-9):
@@ -612,7 +612,7 @@ class AuboArm(Arm):
                 row, col = np.unravel_index(int(speed.argmax()), speed.shape)
                 raise SafetyError(
                     f"{what}: joint {col + 1} moves at {speed[row, col]:.3f} rad/s between samples {row} "
-                    f"and {row + 1}, above arm.max_joint_speed_rad_s = {cfg.max_joint_speed_rad_s}"
+                    f"and {row + 1}, above devices.arm.max_joint_speed_rad_s = {cfg.max_joint_speed_rad_s}"
                 )
         return q
 
@@ -636,7 +636,7 @@ class AuboArm(Arm):
         if offset.max() > cfg.start_tolerance_rad:
             raise SafetyError(
                 f"trajectory {label!r} starts {offset.max():.4f} rad from the measured position at joint "
-                f"{int(offset.argmax()) + 1} (arm.start_tolerance_rad = {cfg.start_tolerance_rad}); plan "
+                f"{int(offset.argmax()) + 1} (devices.arm.start_tolerance_rad = {cfg.start_tolerance_rad}); plan "
                 f"it from joint_positions()"
             )
         code = self._command("MotionControl.setServoMode", True)
@@ -732,7 +732,7 @@ class AuboArm(Arm):
             if time.monotonic() > deadline:
                 raise DeviceError(
                     f"the arm was not steady {cfg.settle_timeout_s} s after the last sample "
-                    f"(arm.settle_timeout_s); {self._safety_note()}"
+                    f"(devices.arm.settle_timeout_s); {self._safety_note()}"
                 )
             time.sleep(cfg.poll_period_s)
 

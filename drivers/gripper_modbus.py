@@ -64,12 +64,12 @@ def _check_fields(cfg: Any) -> None:
         value = getattr(cfg, f.name)
         lo, hi, choices = f.metadata.get("min"), f.metadata.get("max"), f.metadata.get("choices")
         if choices is not None and value not in choices:
-            raise ConfigError(f"gripper.{f.name} = {value!r} is not one of {', '.join(map(repr, choices))}")
+            raise ConfigError(f"devices.gripper.{f.name} = {value!r} is not one of {', '.join(map(repr, choices))}")
         if isinstance(value, float) and not math.isfinite(value):
-            raise ConfigError(f"gripper.{f.name} = {value!r} must be a finite number; default {f.default!r}")
+            raise ConfigError(f"devices.gripper.{f.name} = {value!r} must be a finite number; default {f.default!r}")
         if (lo is not None and value < lo) or (hi is not None and value > hi):
             raise ConfigError(
-                f"gripper.{f.name} = {value!r} is out of range [{lo}, {hi}]; default {f.default!r}"
+                f"devices.gripper.{f.name} = {value!r} is out of range [{lo}, {hi}]; default {f.default!r}"
             )
 
 
@@ -173,7 +173,7 @@ class ModbusGripper(Gripper):
             client.close()
             raise DeviceError(
                 f"{self.name}: cannot open {self._where()}; check power, cabling and "
-                f"gripper.{'host/port' if self.config.transport == 'tcp' else 'serial_port'}"
+                f"devices.gripper.{'host/port' if self.config.transport == 'tcp' else 'serial_port'}"
             )
         self._client = client
         try:
@@ -221,7 +221,7 @@ class ModbusGripper(Gripper):
             if time.monotonic() >= deadline:
                 raise DeviceError(
                     f"{self._who()}: activation did not complete within {timeout:.2f} s; "
-                    "check the power supply and raise gripper.activate_timeout_s if the stroke is slow"
+                    "check the power supply and raise devices.gripper.activate_timeout_s if the stroke is slow"
                 )
             time.sleep(self.config.poll_period_s)
 
@@ -298,7 +298,7 @@ class ModbusGripper(Gripper):
                     f"{self._who()}: fingers did not stop within {timeout:.2f} s "
                     f"(width {self._width_for_count(status.position):.4f} m, target "
                     f"{self._width_for_count(target):.4f} m); check for a jam or raise "
-                    "gripper.motion_timeout_s"
+                    "devices.gripper.motion_timeout_s"
                 )
             time.sleep(self.config.poll_period_s)
 
@@ -346,7 +346,7 @@ class ModbusGripper(Gripper):
         if cfg.transport == "tcp":
             if not cfg.host:
                 raise DeviceError(
-                    f"{self.name}: gripper.host is empty; set it to the gripper's (or its Modbus TCP "
+                    f"{self.name}: devices.gripper.host is empty; set it to the gripper's (or its Modbus TCP "
                     "gateway's) address, or use gripper.transport 'rtu' with gripper.serial_port"
                 )
             from pymodbus.client import ModbusTcpClient
@@ -354,7 +354,7 @@ class ModbusGripper(Gripper):
             return ModbusTcpClient(cfg.host, port=cfg.port, timeout=cfg.timeout_s, retries=cfg.retries)
         if not cfg.serial_port:
             raise DeviceError(
-                f"{self.name}: gripper.serial_port is empty; set it to the RS-485 adapter's device, "
+                f"{self.name}: devices.gripper.serial_port is empty; set it to the RS-485 adapter's device, "
                 "e.g. /dev/ttyUSB0 (ls /dev/serial/by-id/ lists them)"
             )
         try:

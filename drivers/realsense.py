@@ -49,14 +49,14 @@ class RealSenseConfig:
             value = getattr(self, f.name)
             lo, hi = f.metadata.get("min"), f.metadata.get("max")
             if isinstance(value, float) and not math.isfinite(value):
-                raise ConfigError(f"camera.{f.name} = {value!r} must be a finite number")
+                raise ConfigError(f"devices.camera.{f.name} = {value!r} must be a finite number")
             if (lo is not None and value < lo) or (hi is not None and value > hi):
                 raise ConfigError(
-                    f"camera.{f.name} = {value!r} is out of range [{lo}, {hi}]; default {f.default!r}"
+                    f"devices.camera.{f.name} = {value!r} is out of range [{lo}, {hi}]; default {f.default!r}"
                 )
         if self.depth_min_m >= self.depth_max_m:
             raise ConfigError(
-                f"camera.depth_min_m = {self.depth_min_m} must be below camera.depth_max_m = "
+                f"devices.camera.depth_min_m = {self.depth_min_m} must be below devices.camera.depth_max_m = "
                 f"{self.depth_max_m}"
             )
 
@@ -115,7 +115,7 @@ class RealSenseCamera(Camera):
             raise DeviceError(
                 f"{self.name}: cannot start {self._which()} at {cfg.width_px}x{cfg.height_px} "
                 f"{cfg.fps} fps: {exc}; cameras found: {', '.join(found) or 'none'} "
-                "(set camera.serial to one of them, or check the USB 3 cable)"
+                "(set devices.camera.serial to one of them, or check the USB 3 cable)"
             ) from exc
         try:
             self._depth_scale_m = float(
@@ -224,7 +224,7 @@ class RealSenseCamera(Camera):
         except RuntimeError as exc:
             raise DeviceError(
                 f"{self.name}: no frames within {timeout_s:.2f} s ({exc}); check the USB 3 connection "
-                f"(rs-enumerate-devices lists cameras) or raise camera.{key}"
+                f"(rs-enumerate-devices lists cameras) or raise devices.camera.{key}"
             ) from exc
 
     def _sdk(self, what: str, call: Callable[[], _T]) -> _T:

@@ -126,13 +126,13 @@ class SimArm(Arm):
             self._hold()
             self._connected = False
             raise ArmStoppedError(
-                f"sim arm: connection lost at t = {now:.3f} s (fault injected by arm.lose_connection_at_s); "
+                f"sim arm: connection lost at t = {now:.3f} s (fault injected by devices.arm.lose_connection_at_s); "
                 "call connect() again",
                 self._result(False, sent, t0, "connection lost"),
             )
         if cfg.protective_stop_at_s is not None and not self._protective_stop_fired and now >= cfg.protective_stop_at_s:
             self._protective_stop_fired = True
-            self._enter_protective_stop(sent, t0, f"injected by arm.protective_stop_at_s at t = {now:.3f} s")
+            self._enter_protective_stop(sent, t0, f"injected by devices.arm.protective_stop_at_s at t = {now:.3f} s")
 
     def _enter_protective_stop(self, sent: int, t0: float, why: str) -> None:
         self._mode = SafetyMode.PROTECTIVE_STOP
@@ -164,8 +164,8 @@ class SimArm(Arm):
             j = int(err.argmax())
             raise SafetyError(
                 f"sim arm: trajectory {traj.label!r} starts {err[j]:.4f} rad away from the measured position of "
-                f"joint {j + 1} (tolerance arm.start_tolerance_rad = {self.config.start_tolerance_rad}); plan from "
-                "joint_positions()"
+                f"joint {j + 1} (tolerance devices.arm.start_tolerance_rad = {self.config.start_tolerance_rad}); "
+                "plan from joint_positions()"
             )
 
     def execute(self, trajectory: JointTrajectory) -> ExecutionResult:
@@ -204,7 +204,7 @@ class SimArm(Arm):
                 self.last_max_tracking_error_rad = max_err
                 contacts = ", ".join(f"{a}-{b}" for a, b in w.arm_contacts()[:4]) or "no contact seen"
                 self._enter_protective_stop(
-                    sent, t0, f"tracking error {err:.3f} rad > arm.collision_error_rad = {cd} ({contacts})"
+                    sent, t0, f"tracking error {err:.3f} rad > devices.arm.collision_error_rad = {cd} ({contacts})"
                 )
             if self.config.pace_realtime:
                 ahead = (w.time_s - t0) - (time.perf_counter() - wall0)

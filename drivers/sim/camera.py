@@ -95,11 +95,12 @@ class SimCamera(Camera):
         if index in self.config.fail_on_capture:
             raise DeviceError(
                 f"sim camera: capture {index} timed out after {timeout_s if timeout_s is not None else 'the default'}"
-                " s (fault injected by camera.fail_on_capture)"
+                " s (fault injected by devices.camera.fail_on_capture)"
             )
         if self.config.drop_every and (index + 1) % self.config.drop_every == 0:
             raise DeviceError(
-                f"sim camera: frame {index} dropped (fault injected by camera.drop_every = {self.config.drop_every})"
+                f"sim camera: frame {index} dropped "
+                f"(fault injected by devices.camera.drop_every = {self.config.drop_every})"
             )
         out = self.world.render(self.config.width_px, self.config.height_px, rgb=True, depth=True)
         if out.rgb is None or out.depth_m is None:

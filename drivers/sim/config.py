@@ -263,7 +263,7 @@ class SimCameraConfig:
         _check_ranges(self, "camera")
         if self.min_range_m >= self.max_range_m:
             raise ConfigError(
-                f"camera.min_range_m = {self.min_range_m} must be below max_range_m = {self.max_range_m}"
+                f"devices.camera.min_range_m = {self.min_range_m} must be below max_range_m = {self.max_range_m}"
             )
 
 

@@ -89,7 +89,7 @@ class SimGripper(Gripper):
         index = self._closes
         self._closes += 1
         if index in self.config.fault_on_close:
-            self._fault = f"overcurrent on close {index} (fault injected by gripper.fault_on_close)"
+            self._fault = f"overcurrent on close {index} (fault injected by devices.gripper.fault_on_close)"
             raise DeviceError(f"sim gripper faulted: {self._fault}")
         self.world.set_gripper_force_limit(force_frac * self.config.max_force_n)
         self._move(-GRIPPER_CLOSE_OVERTRAVEL_M, closing=True, timeout_s=timeout_s)
@@ -125,7 +125,7 @@ class SimGripper(Gripper):
                     return
             raise DeviceError(
                 f"sim gripper: jaws still moving after {limit:.2f} s of sim time (width "
-                f"{w.gripper_width_m() * 1e3:.1f} mm); raise gripper.timeout_s or check for a jam"
+                f"{w.gripper_width_m() * 1e3:.1f} mm); raise devices.gripper.timeout_s or check for a jam"
             )
 
 

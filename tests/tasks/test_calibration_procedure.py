@@ -161,3 +161,22 @@ def test_cli_from_dir_without_samples(tmp_path, capsys):
     code = main(["calibrate", "--sim", "--from", str(tmp_path)])
     err = capsys.readouterr().err
     assert code == 1 and "samples.json" in err
+
+
+def test_cli_intrinsics_from_board_views(tmp_path, capsys):
+    """`cell calibrate --intrinsics` estimates the simulated camera's focal length within 1 %."""
+    code = main(["calibrate", "--sim", "--intrinsics", "--poses", "10", "--set", f"paths.logs_dir={tmp_path}",
+                 "--set", "calibration.settle_s=0.1"])
+    out = capsys.readouterr().out
+    assert code == 0
+    written = list(tmp_path.glob("intrinsics-*/intrinsics.yaml"))
+    assert len(written) == 1
+    import yaml
+
+    data = yaml.safe_load(written[0].read_text())
+    from drivers.sim import SimCameraConfig
+    from drivers.sim.camera import intrinsics_from_fovy
+
+    true = intrinsics_from_fovy(640, 480, SimCameraConfig().fovy_deg)
+    assert abs(data["fx_px"] - true.fx_px) / true.fx_px < 0.01
+    assert "focal error" in out
