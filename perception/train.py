@@ -214,6 +214,7 @@ def train(
     augment: bool = True,
     num_workers: int = 0,
     preprocess: dict[str, Any] | None = None,
+    init_checkpoint: str | Path | None = None,
 ) -> dict[str, Any]:
     """Train, validate each epoch, write ``last.pt``/``best.pt`` and ``run.json`` into out_dir.
 
@@ -222,6 +223,8 @@ def train(
     (val_set may be None: best.pt then follows the lowest training loss). Under torchrun
     (``WORLD_SIZE`` > 1) the data is sharded with a DistributedSampler and the model wrapped in
     DistributedDataParallel; rank 0 validates and writes. AMP (float16) is used on CUDA.
+    ``init_checkpoint``: start from that checkpoint's weights (same architecture and classes) with a
+    fresh optimizer, e.g. to fine-tune at a lower learning rate; ignored when resuming.
     Returns ``{"history": [per-epoch dicts], "best": metric, "best_path", "last_path", "epochs_run"}``.
     """
     if epochs < 1:
@@ -270,6 +273,7 @@ def train(
             augment=augment,
             num_workers=num_workers,
             preprocess=preprocess,
+            init_checkpoint=init_checkpoint,
             distributed=distributed,
             rank=rank,
             world=world,
@@ -301,6 +305,7 @@ def _train(
     augment: bool,
     num_workers: int,
     preprocess: dict[str, Any] | None,
+    init_checkpoint: str | Path | None,
     distributed: bool,
     rank: int,
     world: int,
@@ -330,6 +335,12 @@ def _train(
         log.info("resuming from %s at epoch %d", last_path, start_epoch)
     elif resume:
         log.info("resume asked but %s does not exist; starting from scratch", last_path)
+    if init_checkpoint is not None and start_epoch == 0:
+        init = load_checkpoint(
+            init_checkpoint, expected_config=cfg, expected_class_names=class_names, map_location=device
+        )
+        load_state(model, init["state_dict"], where=str(init_checkpoint))
+        log.info("starting from the weights of %s (epoch %s)", init_checkpoint, init["epoch"])
 
     if rank == 0:
         out_dir.mkdir(parents=True, exist_ok=True)

@@ -49,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
             continue
         targs = argparse.Namespace(
             config=args.config, data=args.data, out=str(out / variant), resume=args.resume, epochs=args.epochs,
-            variant=variant, device=args.device, split="image", no_progress=False,
+            variant=variant, device=args.device, split="image", no_progress=False, init=None,
             argv=[*args.argv, "#", variant],
         )
         train_cmd.run(targs)

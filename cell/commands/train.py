@@ -38,6 +38,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="dataset folder in the Cornell layout with splits/ (repeatable)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder for last.pt, best.pt, run.json")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument("--init", metavar="CKPT", help="start from this checkpoint's weights with a fresh optimizer "
+                                                  "(fine-tuning, e.g. at a lower lr)")
     p.add_argument("--epochs", type=int, help="override the config's epochs")
     p.add_argument("--variant", help="override model.variant (a Table I row: baseline_f3, attention_f3, "
                                      "fusion_c3, both_c4, both_c3)")
@@ -116,7 +118,7 @@ def run(args: argparse.Namespace) -> int:
         epochs=cfg.epochs, lr=cfg.lr, lr_decay_per_epoch=cfg.lr_decay_per_epoch, batch_size=cfg.batch_size,
         seed=cfg.seed, resume=args.resume, device=device, command=command, progress=not args.no_progress,
         input_size=cfg.input_size, augment=cfg.augment, num_workers=cfg.num_workers,
-        preprocess={"input_width_px": width},
+        preprocess={"input_width_px": width}, init_checkpoint=args.init,
     )
     for rec in res["history"]:
         val = rec.get("val", {})

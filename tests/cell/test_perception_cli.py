@@ -68,6 +68,12 @@ def test_train_then_eval(synth_dir, tmp_path, capsys):
     ck = load_checkpoint(out / "best.pt")
     assert "cell train" in ck["command"] and ck["preprocess"]["input_width_px"] == 128
 
+    # Fine-tuning starts from those weights with a fresh optimizer.
+    out2 = tmp_path / "finetune"
+    assert main(["train", "--config", str(cfg), "--data", str(synth_dir), "--out", str(out2), "--no-progress",
+                 "--init", str(out / "best.pt")]) == 0
+    assert "--init" in load_checkpoint(out2 / "last.pt")["command"]
+
 
 @pytest.mark.parametrize(
     ("argv", "message"),

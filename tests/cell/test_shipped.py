@@ -1,0 +1,62 @@
+"""What ships with the package: the checkpoint and the calibration of the simulated cell, and the
+preflight that loads them."""
+
+import numpy as np
+
+from calibration import load_calibration
+from cell.cli import main
+from cell.config import load_config, shipped_checkpoint_path, shipped_config_path
+from perception.checkpoint import load_checkpoint
+from perception.detector import GraspDetector
+
+
+def test_shipped_checkpoint_is_small_and_says_how_it_was_made():
+    """The shipped checkpoint is at most 30 MB and records its training command, seed and metrics."""
+    path = shipped_checkpoint_path()
+    assert path.stat().st_size <= 30 * 1024 * 1024
+    ck = load_checkpoint(path)
+    assert ck["command"].startswith("cell train")
+    assert ck["seed"] is not None
+    assert ck["metrics"]["val"]["image_accuracy"] > 0
+    assert ck["class_names"][0] == "background" and "cup" in ck["class_names"]
+
+
+def test_shipped_checkpoint_detects_in_a_simulated_frame():
+    """The shipped detector finds the target in a rendered single-object scene, at full camera resolution."""
+    from cell.wiring import build_devices
+    from drivers.sim import sample_scene, world_from_context
+
+    cfg = load_config(shipped_config_path("sim.yaml"))
+    devices = build_devices(cfg)
+    with devices.camera:
+        world = world_from_context(devices.context)
+        world.reset(sample_scene(world.spec, mode="single", target="cup", seed=11), arm_q_rad=cfg.robot.home_rad)
+        frame = devices.camera.capture()
+        truth = world.render_masks().class_id
+    det = GraspDetector.from_checkpoint(shipped_checkpoint_path())
+    found = det.detect(frame.rgb, target="cup")
+    assert len(found) == 1 and found[0].class_name == "cup"
+    assert found[0].mask.shape == frame.rgb.shape[:2]
+    g = found[0].grasp
+    cup_id = det.class_names.index("cup")
+    assert truth[round(g.y), round(g.x)] == cup_id  # the grasp centre lies on the cup
+
+
+def test_shipped_sim_calibration_was_made_by_the_calibrate_command():
+    """The simulated cell's calibration file exists, was made by `cell calibrate --sim` and is close to truth."""
+    from drivers.sim import camera_pose
+
+    cfg = load_config(shipped_config_path("sim.yaml"))
+    rec = load_calibration(cfg.calibration_path)
+    assert rec.metadata["command"].startswith("cell calibrate --sim")
+    assert np.linalg.norm(rec.T_base_camera[:3, 3] - camera_pose(cfg.sim)[:3, 3]) < 0.002
+
+
+def test_check_sim_is_all_ok(capsys):
+    """`cell check --sim` (the main job until the grasp task exists) reports every component ok."""
+    code = main(["check", "--sim"])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    for component in ("config", "robot", "motion", "calibration", "checkpoint", "drivers", "arm", "gripper",
+                      "camera"):
+        assert any(line.startswith(component) and " ok " in line for line in out.splitlines()), component
