@@ -468,28 +468,11 @@ def _train(
                 "scheduler": scheduler.state_dict(),
                 "scaler": scaler.state_dict() if use_amp else None,
             }
-            save_checkpoint(
-                last_path,
-                model=net,
-                class_names=class_names,
-                metrics=metrics,
-                command=command,
-                seed=seed,
-                epoch=epoch + 1,
-                preprocess=preprocess,
-                **state,
-            )
+            common = {"model": net, "class_names": class_names, "metrics": metrics, "command": command,
+                      "seed": seed, "epoch": epoch + 1, "preprocess": preprocess}
+            save_checkpoint(last_path, **common, **state)  # last.pt also holds what resuming needs
             if improved:
-                save_checkpoint(
-                    best_path,
-                    model=net,
-                    class_names=class_names,
-                    metrics=metrics,
-                    command=command,
-                    seed=seed,
-                    epoch=epoch + 1,
-                    preprocess=preprocess,
-                )
+                save_checkpoint(best_path, **common)
             log.info(
                 "epoch %d/%d: loss %.4f, val metric %.4f (best %.4f)",
                 epoch + 1,

@@ -259,6 +259,21 @@ def _hold(q: np.ndarray, duration_s: float, period_s: float) -> JointTrajectory:
     return JointTrajectory(np.arange(n) * period_s, q_rep, zeros, zeros.copy(), period_s, "settle")
 
 
+def visit(arm: Arm, camera: Camera, planner: MotionPlanner, q_rad: np.ndarray, settle_s: float, label: str):
+    """Move to `q_rad`, hold it for `settle_s`, then read the joints and capture: (measured q (6,), frame)."""
+    arm.execute(planner.joint_segment(arm.joint_positions(), q_rad, label))
+    arm.execute(_hold(q_rad, settle_s, planner.limits.period_s))
+    return arm.joint_positions(), camera.capture()
+
+
+def go_home(arm: Arm, planner: MotionPlanner, after: str) -> None:
+    """Return to the home pose; a failure is logged, not raised, so it never hides the original error."""
+    try:
+        arm.execute(planner.joint_segment(arm.joint_positions(), planner.home_rad, "home"))
+    except CellError as e:
+        log.warning("could not return home after %s: %s", after, e)
+
+
 @dataclass
 class CalibrationProcedure:
     """Moves the board through planned views and solves T_base_camera (eye-to-hand)."""
@@ -316,21 +331,19 @@ class CalibrationProcedure:
             self.fail()
             raise
         finally:
-            self._go_home()
+            go_home(self.arm, self.planner, "calibration")
 
     def _visit_one(self, i: int, view: PlannedView) -> None:
         q_now = self.arm.joint_positions()
         try:
-            traj = self.planner.joint_segment(q_now, view.q_rad, f"calibration pose {i}")
+            q, frame = visit(
+                self.arm, self.camera, self.planner, view.q_rad, self.cfg.settle_s, f"calibration pose {i}"
+            )
         except PlanningError as e:
             log.warning("skipping calibration pose %d: %s", i, e)
             self.samples.append(Sample(i, q_now, self.model.fk(q_now, "flange").homogeneous, "", reason=str(e)))
             return
-        self.arm.execute(traj)
-        self.arm.execute(_hold(view.q_rad, self.cfg.settle_s, self.planner.limits.period_s))
-        q = self.arm.joint_positions()
         T_base_flange = self.model.fk(q, "flange").homogeneous
-        frame = self.camera.capture()
         name = f"samples/{i:02d}.png"
         (self.run_dir / "samples").mkdir(parents=True, exist_ok=True)
         cv2.imwrite(str(self.run_dir / name), cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
@@ -367,13 +380,6 @@ class CalibrationProcedure:
         )
         save_calibration(self.run_dir / "calibration.yaml", record)
         return store_if_better(record, calibration_file)
-
-    def _go_home(self) -> None:
-        try:
-            q = self.arm.joint_positions()
-            self.arm.execute(self.planner.joint_segment(q, self.planner.home_rad, "home"))
-        except CellError as e:
-            log.warning("could not return home after calibration: %s", e)
 
 
 def _detect_into(sample: Sample, rgb: np.ndarray, spec: CharucoBoardSpec, intr: Intrinsics) -> None:
@@ -461,10 +467,8 @@ def check_calibration(
     T_camera_base = invert(record.T_base_camera)
     try:
         for i, view in enumerate(views):
-            arm.execute(planner.joint_segment(arm.joint_positions(), view.q_rad, f"check pose {i}"))
-            arm.execute(_hold(view.q_rad, cfg.settle_s, planner.limits.period_s))
-            T_base_flange = planner.robot.fk(arm.joint_positions(), "flange").homogeneous
-            frame = camera.capture()
+            q, frame = visit(arm, camera, planner, view.q_rad, cfg.settle_s, f"check pose {i}")
+            T_base_flange = planner.robot.fk(q, "flange").homogeneous
             obs = detect_board(frame.rgb, spec, frame.intrinsics.K, np.asarray(frame.intrinsics.distortion, float))
             if not isinstance(obs, BoardObservation):
                 skipped.append(f"pose {i}: {obs.reason}")
@@ -473,10 +477,7 @@ def check_calibration(
             pos.append(float(np.linalg.norm(predicted[:3, 3] - obs.T_camera_board[:3, 3])) * 1000)
             rot.append(_rotation_angle_deg(predicted[:3, :3], obs.T_camera_board[:3, :3]))
     finally:
-        try:
-            arm.execute(planner.joint_segment(arm.joint_positions(), planner.home_rad, "home"))
-        except CellError as e:
-            log.warning("could not return home after the check: %s", e)
+        go_home(arm, planner, "the check")
     if not pos:
         raise CalibrationError(f"the board was not found in any check pose ({'; '.join(skipped)})")
     return CheckResult(pos, rot, skipped)

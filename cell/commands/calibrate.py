@@ -171,7 +171,7 @@ def _intrinsics(cfg, argv: list[str]) -> int:
     from calibration import calibrate_intrinsics
     from cell.rundir import new_run_dir
     from cell.wiring import build_planner
-    from tasks.calibration import _hold, board_spec, plan_views
+    from tasks.calibration import board_spec, go_home, plan_views, visit
 
     planner = build_planner(cfg)
     run_dir = new_run_dir(cfg, "intrinsics", argv)
@@ -183,12 +183,10 @@ def _intrinsics(cfg, argv: list[str]) -> int:
         views = plan_views(cfg.calibration, planner, devices.camera.intrinsics, devices.arm.joint_positions(),
                            cfg.calibration.poses, cfg.calibration.seed + 2000)
         for i, v in enumerate(views):
-            devices.arm.execute(planner.joint_segment(devices.arm.joint_positions(), v.q_rad, f"view {i}"))
-            devices.arm.execute(_hold(v.q_rad, cfg.calibration.settle_s, planner.limits.period_s))
-            rgb = devices.camera.capture().rgb
-            cv2.imwrite(str(run_dir / f"view-{i:02d}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-            images.append(rgb)
-        devices.arm.execute(planner.joint_segment(devices.arm.joint_positions(), planner.home_rad, "home"))
+            _, frame = visit(devices.arm, devices.camera, planner, v.q_rad, cfg.calibration.settle_s, f"view {i}")
+            cv2.imwrite(str(run_dir / f"view-{i:02d}.png"), cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
+            images.append(frame.rgb)
+        go_home(devices.arm, planner, "the intrinsics views")
         true = devices.camera.intrinsics
     finally:
         devices.disconnect()
