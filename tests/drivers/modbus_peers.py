@@ -8,6 +8,7 @@ import asyncio
 import math
 import threading
 import time
+from contextlib import contextmanager
 from types import SimpleNamespace
 
 from pymodbus.constants import ExcCodes
@@ -289,4 +290,14 @@ def make_rig(model: str):
     gripper = gripper_cls(tcp_config(config_cls, server.port))
     return SimpleNamespace(model=model, sim=sim, server=server, gripper=gripper, stroke_m=sim.stroke_m)
 
+
+@contextmanager
+def rig(model: str):
+    """A gripper of `model` wired to its running peer; the gripper disconnects and the peer stops after."""
+    r = make_rig(model)
+    try:
+        yield r
+    finally:
+        r.gripper.disconnect()
+        r.server.__exit__()
 

@@ -20,33 +20,27 @@ from drivers.gripper_modbus import (
 )
 from tests.drivers.modbus_peers import (
     MODELS,
-    make_rig,
     tcp_config,
 )
+from tests.drivers.modbus_peers import rig as peer_rig
 
 
 @pytest.fixture(params=sorted(MODELS))
 def rig(request):
-    r = make_rig(request.param)
-    yield r
-    r.gripper.disconnect()
-    r.server.__exit__()
+    with peer_rig(request.param) as r:
+        yield r
 
 
 @pytest.fixture
 def ag95():
-    r = make_rig("ag95")
-    yield r
-    r.gripper.disconnect()
-    r.server.__exit__()
+    with peer_rig("ag95") as r:
+        yield r
 
 
 @pytest.fixture
 def robotiq():
-    r = make_rig("robotiq")
-    yield r
-    r.gripper.disconnect()
-    r.server.__exit__()
+    with peer_rig("robotiq") as r:
+        yield r
 
 
 def wait_until_stopped(gripper, timeout_s: float = 2.0):
