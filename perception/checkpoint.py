@@ -50,12 +50,15 @@ def save_checkpoint(
     scheduler: dict[str, Any] | None = None,
     scaler: dict[str, Any] | None = None,
     preprocess: dict[str, Any] | None = None,
+    training_objects: Sequence[str] | None = None,
 ) -> Path:
     """Write a checkpoint atomically; ``model`` may be wrapped (DDP), its ``.module`` is saved.
 
     ``optimizer``/``scheduler``/``scaler`` are state dicts (for resuming). ``preprocess`` records how
     images are prepared for the network, e.g. ``{"input_width_px": 320}`` when it was trained on images
-    of that width (the detector resizes other images to it). Returns the path.
+    of that width (the detector resizes other images to it). ``training_objects``: the object
+    instances (dataset object ids) the model was trained on, so that an evaluation can tell images of
+    unseen instances (object-wise) from the rest. Returns the path.
     """
     net = getattr(model, "module", model)
     if not isinstance(net, AttentionGraspNet):
@@ -76,6 +79,7 @@ def save_checkpoint(
         "epoch": int(epoch),
         "torch_version": str(torch.__version__),
         "preprocess": _plain(preprocess or {}),
+        "training_objects": sorted({str(o) for o in training_objects or ()}),
     }
     for key, value in (("optimizer", optimizer), ("scheduler", scheduler), ("scaler", scaler)):
         if value is not None:

@@ -118,6 +118,7 @@ class GraspDetector:
             "metrics": ckpt.get("metrics", {}),
             "command": ckpt.get("command", ""),
             "seed": ckpt.get("seed"),
+            "training_objects": list(ckpt.get("training_objects") or []),
         }
         return cls(
             model, ckpt["class_names"], device=device, min_object_fraction=min_object_fraction,

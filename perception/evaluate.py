@@ -13,6 +13,11 @@ its pairs are correct: the image-wise figure used for validation), ``accuracy_ja
 Table IV), ``per_class_accuracy``, segmentation ``miou`` (classes present in truth or prediction,
 background included) and ``miou_objects`` (background left out), ``latency_ms_median`` of
 `GraspDetector.detect` (None when not measured).
+
+Object-wise: when the detector knows the object instances it was trained on (``training_objects``,
+recorded by `cell train`) and the dataset names each image's object (objects.txt), ``by_instance``
+gives the image-wise accuracy separately over images of ``seen`` and of ``unseen`` instances; the
+unseen figure is the object-wise one (instances never shown in training).
 """
 
 from __future__ import annotations
@@ -82,6 +87,9 @@ def evaluate(
     pairs: list[tuple[GraspRect | None, list[GraspRect]]] = []
     pair_classes: list[int] = []
     image_ok: list[bool] = []
+    seen_set = set(det.info.get("training_objects") or [])
+    by_instance_ok: dict[str, list[bool]] = {"seen": [], "unseen": []}
+    instance_of = dataset.object_id if seen_set and getattr(dataset, "has_object_ids", False) else None
     confusion = np.zeros((n_classes, n_classes), np.int64)
     any_mask = False
     latencies_ms: list[float] = []
@@ -106,6 +114,8 @@ def evaluate(
             ok_all &= pred is not None and rectangle_match(pred, gts, 0.25, 30.0)
         if truths:
             image_ok.append(ok_all)
+            if instance_of is not None:
+                by_instance_ok["seen" if instance_of(i) in seen_set else "unseen"].append(ok_all)
     if not pairs:
         raise PerceptionError("evaluate found no ground-truth grasp owned by an object class in the dataset")
 
@@ -127,6 +137,11 @@ def evaluate(
         "n_images": n,
         "n_pairs": len(pairs),
     }
+    if instance_of is not None:
+        result["by_instance"] = {
+            k: {"images": len(v), "image_accuracy": float(np.mean(v)) if v else math.nan}
+            for k, v in by_instance_ok.items()
+        }
     log.info(
         "evaluated %d images / %d pairs: accuracy %.4f, image accuracy %.4f, mIoU %.4f",
         n,

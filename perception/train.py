@@ -215,6 +215,7 @@ def train(
     num_workers: int = 0,
     preprocess: dict[str, Any] | None = None,
     init_checkpoint: str | Path | None = None,
+    training_objects: Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """Train, validate each epoch, write ``last.pt``/``best.pt`` and ``run.json`` into out_dir.
 
@@ -225,6 +226,7 @@ def train(
     DistributedDataParallel; rank 0 validates and writes. AMP (float16) is used on CUDA.
     ``init_checkpoint``: start from that checkpoint's weights (same architecture and classes) with a
     fresh optimizer, e.g. to fine-tune at a lower learning rate; ignored when resuming.
+    ``training_objects``: object ids of the training data, recorded in the checkpoints.
     Returns ``{"history": [per-epoch dicts], "best": metric, "best_path", "last_path", "epochs_run"}``.
     """
     if epochs < 1:
@@ -274,6 +276,7 @@ def train(
             num_workers=num_workers,
             preprocess=preprocess,
             init_checkpoint=init_checkpoint,
+            training_objects=training_objects,
             distributed=distributed,
             rank=rank,
             world=world,
@@ -306,6 +309,7 @@ def _train(
     num_workers: int,
     preprocess: dict[str, Any] | None,
     init_checkpoint: str | Path | None,
+    training_objects: Sequence[str] | None,
     distributed: bool,
     rank: int,
     world: int,
@@ -469,7 +473,8 @@ def _train(
                 "scaler": scaler.state_dict() if use_amp else None,
             }
             common = {"model": net, "class_names": class_names, "metrics": metrics, "command": command,
-                      "seed": seed, "epoch": epoch + 1, "preprocess": preprocess}
+                      "seed": seed, "epoch": epoch + 1, "preprocess": preprocess,
+                      "training_objects": training_objects}
             save_checkpoint(last_path, **common, **state)  # last.pt also holds what resuming needs
             if improved:
                 save_checkpoint(best_path, **common)

@@ -26,6 +26,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     syn.add_argument("--width", type=int, default=640, help="image width in pixels (height follows --height)")
     syn.add_argument("--height", type=int, default=480, help="image height in pixels")
     syn.add_argument("--config", metavar="FILE", help="a simulated cell config (default: the shipped sim.yaml)")
+    syn.add_argument("--variants", metavar="K,K,...",
+                     help="colour variants objects may wear, e.g. 0,1,3,4 (default all five); a training set "
+                          "without one leaves every instance in that tint unseen, for object-wise figures")
     syn.add_argument("--no-splits", action="store_true", help="do not write the image/object split lists")
     ins = sub.add_parser("inspect", help="validate a dataset folder and print its counts",
                          description="validate a dataset folder and print its counts")
@@ -50,6 +53,14 @@ def _synth(args: argparse.Namespace) -> int:
         raise ConfigError(f"{cfg.source}: has no sim section; `cell dataset synth` renders in the simulated cell")
     if not (32 <= args.width <= 4096 and 32 <= args.height <= 4096):
         raise ConfigError(f"--width/--height must be within 32..4096 px, got {args.width}x{args.height}")
+    variants = None
+    if args.variants is not None:
+        try:
+            variants = [int(v) for v in args.variants.split(",") if v.strip()]
+        except ValueError:
+            raise ConfigError(
+                f"--variants expects comma-separated integers such as 0,1,3,4, got {args.variants!r}"
+            ) from None
     world = SimWorld(description_of(cfg), sim_world_spec(cfg))
     from cell.cli import command_line
 
@@ -58,7 +69,7 @@ def _synth(args: argparse.Namespace) -> int:
         stats = write_synthetic(
             world, args.out, n_images=args.images, scene_mode=args.scene, seed=args.seed,
             width_px=args.width, height_px=args.height, max_opening_m=cfg.robot.gripper.stroke_m,
-            arm_q_rad=cfg.robot.home_rad, command=command,
+            arm_q_rad=cfg.robot.home_rad, command=command, variants=variants,
         )
     finally:
         world.close()

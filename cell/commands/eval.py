@@ -54,6 +54,11 @@ def run(args: argparse.Namespace) -> int:
     print(f"checkpoint {ckpt} ({det.describe()})")
     print(f"data       {args.data} ({args.split}), {res['n_images']} images, {res['n_pairs']} (image, class) pairs")
     print(f"image-wise accuracy (J 0.25, 30 deg): {res['image_accuracy'] * 100:.2f}%")
+    inst = res.get("by_instance")
+    if inst:
+        seen, unseen = inst["seen"], inst["unseen"]
+        print(f"  instances seen in training:   {_pct(seen['image_accuracy'])} of {seen['images']} images")
+        print(f"  unseen (object-wise):         {_pct(unseen['image_accuracy'])} of {unseen['images']} images")
     print("accuracy at Jaccard (angle 30 deg):  " + "  ".join(
         f"{k}: {v * 100:.2f}%" for k, v in res["accuracy_jaccard"].items()))
     print("accuracy at angle (Jaccard 0.25):    " + "  ".join(
@@ -65,3 +70,7 @@ def run(args: argparse.Namespace) -> int:
     if res.get("latency_ms_median") is not None:
         print(f"latency median {res['latency_ms_median']:.1f} ms per image on {device}")
     return 0
+
+
+def _pct(x: float) -> str:
+    return "n/a" if x != x else f"{x * 100:.2f}%"

@@ -110,6 +110,8 @@ def run(args: argparse.Namespace) -> int:
     train_set = ConcatSamples(train_parts)
     val_set = ConcatSamples(val_parts, limit=cfg.val_max_images, seed=cfg.seed)
     width = int(np.asarray(train_set[0].image).shape[1])
+    # The object instances trained on: `cell eval` reports images of any other instance object-wise.
+    training_objects = sorted(set().union(*(p.object_ids() for p in train_parts)))
     from cell.cli import command_line
 
     command = command_line(args)
@@ -118,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
         epochs=cfg.epochs, lr=cfg.lr, lr_decay_per_epoch=cfg.lr_decay_per_epoch, batch_size=cfg.batch_size,
         seed=cfg.seed, resume=args.resume, device=device, command=command, progress=not args.no_progress,
         input_size=cfg.input_size, augment=cfg.augment, num_workers=cfg.num_workers,
-        preprocess={"input_width_px": width}, init_checkpoint=args.init,
+        preprocess={"input_width_px": width}, init_checkpoint=args.init, training_objects=training_objects,
     )
     for rec in res["history"]:
         val = rec.get("val", {})

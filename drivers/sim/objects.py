@@ -6,6 +6,12 @@ object lists grasp frames in its own coordinates (TCP convention: z = approach d
 direction) with the jaw opening each needs: the source of synthetic grasp labels and the ground truth
 for scoring. A parallel-plate grasp is symmetric under a half turn about its approach axis; only one
 of the two frames is listed (`flipped` gives the other).
+
+Labels cover each object's good grasps densely, as a careful annotator covers a Cornell object: a
+family of grasps along a handle or a body is listed every `LABEL_SPACING_M` (under half a plate
+width, so any grasp on the family lies within a few pixels of a label), a family of angles about an
+axis every `LABEL_ANGLE_STEP_DEG`. Sparse labels made the rectangle metric fail grasps as good as the
+labelled ones because they fell between two of them.
 """
 
 from __future__ import annotations
@@ -36,6 +42,9 @@ _TIP_CLEARANCE_M = 0.004
 _LOW_TCP_Z_M = _TCP_INSET_M + _TIP_CLEARANCE_M
 
 _IDENTITY_QUAT = (1.0, 0.0, 0.0, 0.0)
+
+LABEL_SPACING_M = 0.01  # between neighbouring labels of a family of grasps along a line
+LABEL_ANGLE_STEP_DEG = 15.0  # between neighbouring labels of a family of grasps about an axis
 
 
 def _quat_about(axis: tuple[float, float, float], angle_rad: float) -> tuple[float, float, float, float]:
@@ -233,6 +242,16 @@ def _angles(n: int, skip_deg: tuple[float, ...] = (), skip_within_deg: float = 0
     return out
 
 
+def _along(x0_m: float, x1_m: float) -> list[float]:
+    """Positions from x0 to x1 (both included) at most `LABEL_SPACING_M` apart, evenly spaced."""
+    n = max(1, math.ceil(round((x1_m - x0_m) / LABEL_SPACING_M, 9)))
+    return [x0_m + (x1_m - x0_m) * k / n for k in range(n + 1)]
+
+
+def _n_angles(span_deg: float = 180.0) -> int:
+    return round(span_deg / LABEL_ANGLE_STEP_DEG)
+
+
 def _rod(p0_m, p1_m, radius_m: float, rgba: tuple[float, ...]) -> Part:
     """A capsule from `p0_m` to `p1_m` (segment end points, object frame)."""
     a, b = np.asarray(p0_m, float), np.asarray(p1_m, float)
@@ -247,7 +266,7 @@ def _stapler(cid: int) -> ObjectModel:
         Part("box", (0.015, 0.017, 0.012), (-0.06, 0.0, 0.024), rgba=black),  # hinge block
         Part("box", (0.008, 0.016, 0.004), (0.06, 0.0, 0.016), rgba=black),  # anvil nose
     )
-    grasps = tuple(_top_down(x, 0.0, _LOW_TCP_Z_M, math.pi / 2, 0.036) for x in (-0.02, 0.01, 0.035))
+    grasps = tuple(_top_down(x, 0.0, _LOW_TCP_Z_M, math.pi / 2, 0.036) for x in _along(-0.03, 0.045))
     return ObjectModel("stapler", cid, 0.25, 0.7, parts, grasps)
 
 
@@ -262,10 +281,13 @@ def _cup(cid: int) -> ObjectModel:
         _rod((r_out - 0.002, 0.0, 0.028), (handle_x, 0.0, 0.028), handle_r, blue),
         _rod((handle_x, 0.0, 0.028), (handle_x, 0.0, 0.072), handle_r, blue),
     )
-    diameter = [_top_down(0.0, 0.0, h - 0.03, a, 2 * r_out) for a in _angles(6, skip_deg=(0.0,), skip_within_deg=35)]
+    diameter = [
+        _top_down(0.0, 0.0, h - 0.03, a, 2 * r_out) for a in _angles(_n_angles(), skip_deg=(0.0,), skip_within_deg=35)
+    ]
+    # Rim grasps (one finger inside) all round but the handle's side.
     rim = [
         _top_down((r_out + r_in) / 2 * math.cos(th), (r_out + r_in) / 2 * math.sin(th), h - 0.008, th, r_out - r_in)
-        for th in (math.pi / 2, math.pi, -math.pi / 2)
+        for th in (math.radians(d) for d in range(60, 301, 30))
     ]
     return ObjectModel("cup", cid, 0.2, 0.6, parts, (*diameter, *rim))
 
@@ -278,7 +300,11 @@ def _mouse(cid: int) -> ObjectModel:
         Part("ellipsoid", (0.052, 0.029, 0.02), (0.0, 0.0, 0.02), rgba=grey, texture="grain"),
         Part("cylinder", (0.005, 0.003), (0.03, 0.0, 0.0335), _ALONG_Y, dark, contact="none"),  # wheel
     )
-    grasps = tuple(_top_down(x, 0.0, _LOW_TCP_Z_M, math.pi / 2, 0.058) for x in (-0.015, 0.01))
+    # Across the shell, the opening following the ellipse's width at x.
+    grasps = tuple(
+        _top_down(x, 0.0, _LOW_TCP_Z_M, math.pi / 2, 2 * 0.029 * math.sqrt(1 - (x / 0.052) ** 2))
+        for x in _along(-0.02, 0.02)
+    )
     return ObjectModel("mouse", cid, 0.09, 0.5, parts, grasps)
 
 
@@ -289,7 +315,7 @@ def _ring_pull_can(cid: int) -> ObjectModel:
         Part("cylinder", (r - 0.003, 0.003), (0.0, 0.0, h - 0.003), rgba=silver),  # lid
         Part("box", (0.012, 0.006, 0.0008), (0.008, 0.0, h + 0.0008), rgba=silver, contact="none"),  # ring pull
     )
-    grasps = tuple(_top_down(0.0, 0.0, h - 0.03, a, 2 * r) for a in _angles(6))
+    grasps = tuple(_top_down(0.0, 0.0, h - 0.03, a, 2 * r) for a in _angles(_n_angles()))
     return ObjectModel("ring-pull-can", cid, 0.35, 0.5, parts, grasps)
 
 
@@ -301,7 +327,7 @@ def _toothbrush(cid: int) -> ObjectModel:
         Part("box", (0.016, 0.006, 0.004), (0.084, 0.0, 0.004), rgba=cyan),  # head
         Part("box", (0.013, 0.0055, 0.006), (0.084, 0.0, 0.014), rgba=white),  # bristles
     )
-    grasps = tuple(_top_down(x, 0.0, _LOW_TCP_Z_M, math.pi / 2, 0.014) for x in (-0.06, -0.03, 0.0))
+    grasps = tuple(_top_down(x, 0.0, _LOW_TCP_Z_M, math.pi / 2, 0.014) for x in _along(-0.075, 0.015))
     return ObjectModel("toothbrush", cid, 0.02, 0.5, parts, grasps)
 
 
@@ -313,7 +339,10 @@ def _corkscrew(cid: int) -> ObjectModel:
         Part("capsule", (r, 0.045), (0.0, 0.0, r), _ALONG_X, wood),
         _rod((0.0, 0.01, r), (0.0, 0.075, 0.0045), 0.0045, steel),
     )
-    grasps = tuple(_top_down(x, 0.0, _LOW_TCP_Z_M, math.pi / 2, 2 * r) for x in (-0.027, 0.027))
+    # Either side of the worm (a pad over it would land on the steel).
+    grasps = tuple(
+        _top_down(x, 0.0, _LOW_TCP_Z_M, math.pi / 2, 2 * r) for x in (*_along(-0.04, -0.02), *_along(0.02, 0.04))
+    )
     return ObjectModel("corkscrew", cid, 0.07, 0.6, parts, grasps, condim=6)
 
 
@@ -323,7 +352,7 @@ def _lipstick(cid: int) -> ObjectModel:
         Part("cylinder", (r, 0.025), (-0.0125, 0.0, r), _ALONG_X, gold),  # case
         Part("cylinder", (r, 0.0125), (0.025, 0.0, r), _ALONG_X, black),  # cap
     )
-    grasps = tuple(_top_down(x, 0.0, _LOW_TCP_Z_M, math.pi / 2, 2 * r) for x in (-0.02, 0.0, 0.02))
+    grasps = tuple(_top_down(x, 0.0, _LOW_TCP_Z_M, math.pi / 2, 2 * r) for x in _along(-0.025, 0.025))
     return ObjectModel("lipstick", cid, 0.03, 0.5, parts, grasps, condim=6)
 
 
@@ -333,7 +362,7 @@ def _screwdriver(cid: int) -> ObjectModel:
         Part("capsule", (r, 0.035), (-0.04, 0.0, r), _ALONG_X, yellow),  # handle
         Part("capsule", (0.003, 0.05), (0.05, 0.0, r), _ALONG_X, steel),  # shaft
     )
-    grasps = tuple(_top_down(x, 0.0, _LOW_TCP_Z_M, math.pi / 2, 2 * r) for x in (-0.06, -0.04, -0.02))
+    grasps = tuple(_top_down(x, 0.0, _LOW_TCP_Z_M, math.pi / 2, 2 * r) for x in _along(-0.065, -0.015))
     return ObjectModel("screwdriver", cid, 0.1, 0.6, parts, grasps, condim=6)
 
 
@@ -346,11 +375,11 @@ def _tape(cid: int) -> ObjectModel:
         Part("cylinder", (r_out, 0.0005), (0.0, 0.0, 0.0005), rgba=(0, 0, 0, 0), contact="table_only"),
         Part("cylinder", (r_out, 0.0005), (0.0, 0.0, h - 0.0005), rgba=(0, 0, 0, 0), contact="table_only"),
     )
-    diameter = [_top_down(0.0, 0.0, _LOW_TCP_Z_M, a, 2 * r_out) for a in _angles(6)]
+    diameter = [_top_down(0.0, 0.0, _LOW_TCP_Z_M, a, 2 * r_out) for a in _angles(_n_angles())]
     r_mid = (r_out + r_in) / 2
     rim = [
         _top_down(r_mid * math.cos(th), r_mid * math.sin(th), _LOW_TCP_Z_M, th, r_out - r_in)
-        for th in (0.0, math.pi / 2, math.pi, -math.pi / 2)
+        for th in (math.radians(d) for d in range(0, 360, 30))
     ]
     return ObjectModel("tape", cid, 0.06, 0.8, parts, (*diameter, *rim))
 
@@ -363,7 +392,7 @@ def _spectacle_case(cid: int) -> ObjectModel:
         Part("cylinder", (half_w, half_h), (-0.0625, 0.0, half_h), rgba=purple, texture="grain"),
         Part("cylinder", (half_w, half_h), (0.0625, 0.0, half_h), rgba=purple, texture="grain"),
     )
-    grasps = tuple(_top_down(x, 0.0, 0.02, math.pi / 2, 2 * half_w) for x in (-0.04, 0.0, 0.04))
+    grasps = tuple(_top_down(x, 0.0, 0.02, math.pi / 2, 2 * half_w) for x in _along(-0.06, 0.06))
     return ObjectModel("spectacle-case", cid, 0.12, 0.6, parts, grasps)
 
 

@@ -300,6 +300,16 @@ class CornellDataset:
     def _objects(self) -> dict[str, str] | None:
         return _read_objects_txt(self.root)
 
+    @property
+    def has_object_ids(self) -> bool:
+        """True when an objects.txt names each image's object (synthetic data, curated Cornell)."""
+        return self._objects is not None
+
+    def object_ids(self) -> set[str]:
+        """The object ids named by objects.txt for this dataset's images (empty without one)."""
+        objects = self._objects or {}
+        return {objects[e.stem] for e in self._entries if e.stem in objects}
+
     @cached_property
     def class_names(self) -> list[str]:
         """Index 0 = "background"; from classes.txt, else "class_<id>" up to the largest mask id.

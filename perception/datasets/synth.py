@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -129,17 +130,25 @@ def write_synthetic(
     arm_q_rad: np.ndarray | None = None,
     progress: bool = True,
     command: str = "",
+    variants: Sequence[int] | None = None,
 ) -> SynthStats:
     """Render `n_images` scenes from `world` (a `drivers.sim.SimWorld`) into `out` in the Cornell layout.
 
     Files: `<out>/<NN>/pcdNNNNr.png`, `pcdNNNNcpos.txt`, `pcdNNNNcneg.txt`, `pcdNNNNd.tiff` (depth in
     metres, float32), `pcdNNNNmask.png` (class ids), and at the root `classes.txt`, `objects.txt`,
-    `synth.txt` (how it was made). Deterministic by `seed`.
+    `synth.txt` (how it was made). Deterministic by `seed`. ``variants``: the indices into
+    `COLOUR_VARIANTS` that objects may wear (default all); leaving one out of a training set makes
+    every instance in that tint unseen, for an object-wise figure on a test set that has it.
     """
     from drivers.sim import OBJECT_CLASSES, object_model, sample_scene  # rendering only (see DESIGN)
 
     if n_images < 1:
         raise PerceptionError(f"--images must be at least 1, got {n_images}")
+    allowed = list(range(len(COLOUR_VARIANTS))) if variants is None else sorted({int(v) for v in variants})
+    if not allowed or any(not 0 <= v < len(COLOUR_VARIANTS) for v in allowed):
+        raise PerceptionError(
+            f"colour variants must be a non-empty subset of 0..{len(COLOUR_VARIANTS) - 1}, got {list(variants or [])}"
+        )
     if scene_mode not in ("single", "multi"):
         raise PerceptionError(f"--scene must be single or multi, got {scene_mode!r}")
     out = Path(out)
@@ -166,8 +175,8 @@ def write_synthetic(
             d = out / f"{folder:02d}"
             d.mkdir(exist_ok=True)
             scene = sample_scene(world.spec, mode=scene_mode, seed=int(rng.integers(2**31)))
-            variants = {p.name: int(rng.integers(len(COLOUR_VARIANTS))) for p in scene.objects}
-            for name, v in variants.items():
+            tints = {p.name: allowed[int(rng.integers(len(allowed)))] for p in scene.objects}
+            for name, v in tints.items():
                 world.set_object_tint(name, COLOUR_VARIANTS[v])
             world.reset(scene, arm_q_rad=arm_q_rad)
             r = world.render(width_px, height_px, rgb=True, depth=True, masks=True)
@@ -197,7 +206,7 @@ def write_synthetic(
             _write_rects(d / f"{stem}cpos.txt", pos)
             _write_rects(d / f"{stem}cneg.txt", neg)
             target = scene.objects[0].name
-            objects_lines.append(f"{stem} {target}#{variants[target]}")
+            objects_lines.append(f"{stem} {target}#{tints[target]}")
             stats.images += 1
             stats.positives += len(pos)
             stats.negatives += len(neg)
@@ -209,6 +218,7 @@ def write_synthetic(
     (out / "objects.txt").write_text("\n".join(objects_lines) + "\n")
     (out / "synth.txt").write_text(
         f"command: {command}\nimages: {n_images}\nscene: {scene_mode}\nseed: {seed}\n"
+        f"variants: {' '.join(map(str, allowed))}\n"
         f"positives: {stats.positives}\nnegatives: {stats.negatives}\n"
     )
     return stats

@@ -47,6 +47,20 @@ def test_synth_refuses_a_folder_holding_data(synth_dir, capsys):
     assert sorted(p.name for p in synth_dir.glob("01/*")) == before
 
 
+def test_synth_colour_variants_can_be_left_out(tmp_path, capsys):
+    """--variants limits the tints objects wear (recorded in synth.txt); a bad list is one line."""
+    out = tmp_path / "two"
+    assert main(["dataset", "synth", "--out", str(out), "--images", "6", "--scene", "multi", "--seed", "5",
+                 "--width", "64", "--height", "48", "--variants", "1,3", "--no-splits"]) == 0
+    tints = {line.split()[1].split("#")[1] for line in (out / "objects.txt").read_text().splitlines()}
+    assert tints <= {"1", "3"} and "variants: 1 3" in (out / "synth.txt").read_text()
+    capsys.readouterr()
+    for bad, message in (("7", "subset of 0..4"), ("a,b", "comma-separated integers")):
+        code = main(["dataset", "synth", "--out", str(tmp_path / bad), "--images", "1", "--variants", bad])
+        err = capsys.readouterr().err
+        assert code != 0 and message in err and "Traceback" not in err
+
+
 def test_train_then_eval(synth_dir, tmp_path, capsys):
     """`cell train` writes checkpoints with the command recorded; `cell eval --json` reports the tables."""
     cfg = tmp_path / "tiny.yaml"
@@ -67,6 +81,12 @@ def test_train_then_eval(synth_dir, tmp_path, capsys):
 
     ck = load_checkpoint(out / "best.pt")
     assert "cell train" in ck["command"] and ck["preprocess"]["input_width_px"] == 128
+    # The instances trained on are those of the training list, and eval splits its figure by them.
+    objects = dict(line.split() for line in (synth_dir / "objects.txt").read_text().splitlines())
+    train_keys = (synth_dir / "splits" / "image_train.txt").read_text().split()
+    assert ck["training_objects"] == sorted({objects[k.split("/")[-1].removesuffix("r.png")] for k in train_keys})
+    inst = res["by_instance"]
+    assert inst["seen"]["images"] + inst["unseen"]["images"] == res["n_images"]
 
     # Fine-tuning starts from those weights with a fresh optimizer.
     out2 = tmp_path / "finetune"
