@@ -113,7 +113,8 @@ def decode_grasp_maps(
     """Inverse of `encode_grasps` for one image's network output, every cell at once.
 
     offsets (4, h, w), angle_logits (n_angle, h, w), score_logits (h, w) -> flat (h*w,) tensors
-    ``x``, ``y`` (pixels), ``angle_rad``, ``opening_px``, ``jaw_px``, ``score`` (sigmoid).
+    ``x``, ``y`` (pixels), ``angle_rad``, ``opening_px``, ``jaw_px``, ``score`` (sigmoid) and
+    ``logit`` (the score before the sigmoid, which ranks cells whose sigmoid rounds to 1.0).
     """
     n_angle, h, w = angle_logits.shape
     ii, jj = torch.meshgrid(
@@ -136,6 +137,7 @@ def decode_grasp_maps(
         "opening_px": opening.reshape(-1),
         "jaw_px": jaw.reshape(-1),
         "score": torch.sigmoid(score_logits.float()).reshape(-1),
+        "logit": score_logits.float().reshape(-1),
     }
 
 
@@ -144,7 +146,10 @@ def best_grasp_on_class(
 ) -> tuple[float, GraspRect] | None:
     """The highest-scoring decoded grasp whose centre pixel is labelled ``class_id`` in ``labels`` (H, W).
 
-    Returns (score, GraspRect) or None when no grasp centre lies on that class.
+    Cells are ranked by their logit where ``decoded`` has one: a trained head saturates the sigmoid of
+    many cells to exactly 1.0 in float32, and ranking those by probability would pick the first in
+    raster order instead of the most confident. Returns (score, GraspRect) or None when no grasp
+    centre lies on that class.
     """
     H, W = labels.shape
     x, y = decoded["x"], decoded["y"]
@@ -156,8 +161,8 @@ def best_grasp_on_class(
     on[inside] = labels[row[inside], col[inside]] == class_id
     if not bool(on.any()):
         return None
-    score = torch.where(on, decoded["score"], torch.full_like(decoded["score"], -1.0))
-    k = int(score.argmax())
+    rank = decoded.get("logit", decoded["score"])
+    k = int(torch.where(on, rank, torch.full_like(rank, -math.inf)).argmax())
     rect = GraspRect(
         float(x[k]),
         float(y[k]),

@@ -193,6 +193,21 @@ def test_encode_decode_round_trip() -> None:
     assert best_grasp_on_class(dec, labels, 3) is None
 
 
+def test_most_confident_cell_wins_when_sigmoids_saturate() -> None:
+    """Two cells whose sigmoid rounds to 1.0 in float32: the one with the larger logit is chosen, not
+    the first in raster order."""
+    h, w, stride = 4, 4, 8
+    offsets = torch.zeros(4, h, w)
+    angle_logits = torch.zeros(19, h, w)
+    score_logits = torch.full((1, h, w), -20.0)
+    score_logits[0, 0, 0], score_logits[0, 2, 3] = 30.0, 40.0
+    dec = decode_grasp_maps(offsets, angle_logits, score_logits[0], stride=stride, size_ref_px=32.0)
+    assert float(dec["score"][0]) == float(dec["score"][2 * w + 3]) == 1.0
+    labels = torch.ones(h * stride, w * stride, dtype=torch.long)
+    _, rect = best_grasp_on_class(dec, labels, 1)
+    assert (rect.x, rect.y) == (3.5 * stride, 2.5 * stride)
+
+
 def test_grasp_owner_is_mask_class_at_centre() -> None:
     """A grasp belongs to the object under its centre; one centred on background goes to the covering object."""
     mask = np.zeros((50, 50), np.uint8)
