@@ -8,14 +8,22 @@
   two is pooled (``-log(p0 + p18)``); elsewhere it is the plain cross-entropy.
 * ``L_score``: cross-entropy of the graspable score (binary, on the logit), balanced: the mean over
   positive cells and the mean over negative cells are averaged, as positives are ~1 % of cells.
+  With ``split_negatives`` the negatives are split in two: cells on the target object (the
+  attention mask) and the rest, and the three means are averaged. Behind the attention the cells off
+  the object see blanked features and are trivially negative; pooled with them, the negatives that
+  matter (a corkscrew's worm, the gap between two handles) carry almost no weight.
 
 A term with no cells to average over (no positive cell in the batch) is 0 and keeps the graph.
 """
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as nnf
+
+from cell.errors import PerceptionError
 
 __all__ = ["GRASP_WEIGHT", "IGNORE_INDEX", "angle_cross_entropy", "grasp_net_loss"]
 
@@ -33,11 +41,14 @@ def angle_cross_entropy(logits: torch.Tensor, target: torch.Tensor) -> torch.Ten
     return -torch.where(at_end, pooled, picked)
 
 
-def _balanced_bce(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+def _balanced_bce(
+    logits: torch.Tensor, target: torch.Tensor, on_object: torch.Tensor | None = None
+) -> torch.Tensor:
     bce = nnf.binary_cross_entropy_with_logits(logits.float(), target.float(), reduction="none")
     pos = target > 0.5
+    groups = (pos, ~pos) if on_object is None else (pos, ~pos & on_object, ~pos & ~on_object)
     terms = []
-    for sel in (pos, ~pos):
+    for sel in groups:
         if bool(sel.any()):
             terms.append(bce[sel].mean())
     if not terms:
@@ -50,13 +61,15 @@ def grasp_net_loss(
     targets: dict[str, torch.Tensor],
     *,
     grasp_weight: float = GRASP_WEIGHT,
+    split_negatives: bool = False,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """Total loss and its parts (as floats, for logging).
 
     outputs: the model's forward dict (``seg_logits`` (B, K, H, W), ``grasp_offsets`` (B, 4, h, w),
     ``angle_logits`` (B, A, h, w), ``score_logits`` (B, 1, h, w)).
     targets: ``mask`` (B, H, W) long (255 = ignore), ``score`` (B, h, w) float, ``offsets``
-    (B, 4, h, w) float, ``angle`` (B, h, w) long (-1 off positives).
+    (B, 4, h, w) float, ``angle`` (B, h, w) long (-1 off positives); with ``split_negatives`` also
+    ``attention_mask`` (B, H, W) {0, 1} (a cell is on the object when any of its pixels is).
     """
     seg_target = targets["mask"].long()
     if bool((seg_target != IGNORE_INDEX).any()):
@@ -73,7 +86,15 @@ def grasp_net_loss(
     else:
         l_reg = outputs["grasp_offsets"].sum() * 0.0
         l_ang = outputs["angle_logits"].sum() * 0.0
-    l_score = _balanced_bce(outputs["score_logits"][:, 0], targets["score"])
+    on_object = None
+    if split_negatives:
+        if "attention_mask" not in targets:
+            raise PerceptionError("split_negatives needs the batch's attention_mask")
+        h, w = targets["score"].shape[-2:]
+        att = targets["attention_mask"].float()[:, None]
+        stride = math.ceil(att.shape[-1] / w)
+        on_object = nnf.max_pool2d(att, stride, stride, ceil_mode=True)[:, 0, :h, :w] > 0.5
+    l_score = _balanced_bce(outputs["score_logits"][:, 0], targets["score"], on_object)
     total = l_seg + grasp_weight * (l_reg + l_ang + l_score)
     parts = {
         "seg": float(l_seg.detach()),

@@ -151,10 +151,11 @@ class GraspTrainingSet(Dataset):
 
 
 def compute_loss(
-    outputs: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]
+    outputs: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], **options: Any
 ) -> tuple[torch.Tensor, dict]:
-    """The training loss of one batch (module-level so tests can wrap it)."""
-    return grasp_net_loss(outputs, batch)
+    """The training loss of one batch (module-level so tests can wrap it); ``options`` go to
+    `grasp_net_loss` (``split_negatives``)."""
+    return grasp_net_loss(outputs, batch, **options)
 
 
 def _seed_everything(seed: int) -> None:
@@ -216,6 +217,7 @@ def train(
     preprocess: dict[str, Any] | None = None,
     init_checkpoint: str | Path | None = None,
     training_objects: Sequence[str] | None = None,
+    split_negatives: bool = False,
 ) -> dict[str, Any]:
     """Train, validate each epoch, write ``last.pt``/``best.pt`` and ``run.json`` into out_dir.
 
@@ -227,6 +229,8 @@ def train(
     ``init_checkpoint``: start from that checkpoint's weights (same architecture and classes) with a
     fresh optimizer, e.g. to fine-tune at a lower learning rate; ignored when resuming.
     ``training_objects``: object ids of the training data, recorded in the checkpoints.
+    ``split_negatives``: weigh the negatives on the target object apart from the rest in the score
+    loss (see `perception.loss`); only with attention, where the two differ.
     Returns ``{"history": [per-epoch dicts], "best": metric, "best_path", "last_path", "epochs_run"}``.
     """
     if epochs < 1:
@@ -277,6 +281,7 @@ def train(
             preprocess=preprocess,
             init_checkpoint=init_checkpoint,
             training_objects=training_objects,
+            loss_options={"split_negatives": bool(split_negatives and cfg["attention"])},
             distributed=distributed,
             rank=rank,
             world=world,
@@ -310,6 +315,7 @@ def _train(
     preprocess: dict[str, Any] | None,
     init_checkpoint: str | Path | None,
     training_objects: Sequence[str] | None,
+    loss_options: dict[str, Any],
     distributed: bool,
     rank: int,
     world: int,
@@ -415,7 +421,7 @@ def _train(
                 outputs = model(
                     batch["image"], batch["target_class"], batch["attention_mask"] if net.attention else None
                 )
-            loss, parts = compute_loss(outputs, batch)
+            loss, parts = compute_loss(outputs, batch, **loss_options)
             check = loss.detach().float().reshape(1).clone()
             if distributed:
                 dist.all_reduce(check)

@@ -30,6 +30,8 @@ class TrainConfig:
     augment: bool = True
     num_workers: int = field(default=0, metadata={"min": 0, "max": 64})
     val_max_images: int = field(default=500, metadata={"min": 1})
+    # Score loss: average the negatives on the target object apart from those off it (perception.loss).
+    split_negatives: bool = False
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -121,6 +123,7 @@ def run(args: argparse.Namespace) -> int:
         seed=cfg.seed, resume=args.resume, device=device, command=command, progress=not args.no_progress,
         input_size=cfg.input_size, augment=cfg.augment, num_workers=cfg.num_workers,
         preprocess={"input_width_px": width}, init_checkpoint=args.init, training_objects=training_objects,
+        split_negatives=cfg.split_negatives,
     )
     for rec in res["history"]:
         val = rec.get("val", {})

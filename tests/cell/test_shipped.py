@@ -19,6 +19,9 @@ def test_shipped_checkpoint_is_small_and_says_how_it_was_made():
     assert ck["seed"] is not None
     assert ck["metrics"]["val"]["image_accuracy"] > 0
     assert ck["class_names"][0] == "background" and "cup" in ck["class_names"]
+    # Trained with colour variant 2 left out (see the README): its instances are the object-wise test.
+    seen = ck["training_objects"]
+    assert len(seen) == 40 and not any(o.endswith("#2") for o in seen)
 
 
 def test_shipped_checkpoint_detects_in_a_simulated_frame():

@@ -250,6 +250,35 @@ def test_loss_weights_grasp_terms_by_half() -> None:
     assert model.grasp_head[0][0].weight.grad is not None
 
 
+def test_split_negatives_weigh_the_object_apart_from_the_background() -> None:
+    """With split_negatives, a wrongly confident cell on the target object costs as much as all the
+    background cells together, instead of one cell's share among them."""
+    h = w = 8
+    score = torch.zeros(1, h, w)
+    score[0, 2, 2] = 1.0  # the one labelled grasp
+    logits = torch.full((1, 1, h, w), -8.0)
+    logits[0, 0, 2, 2] = 8.0
+    logits[0, 0, 2, 4] = 6.0  # on the object, no grasp: a hard negative the head gets wrong
+    att = torch.zeros(1, h * 8, w * 8)
+    att[:, 8:32, 8:48] = 1.0  # the target object covers cells (1..3, 1..5)
+    outputs = {
+        "seg_logits": torch.zeros(1, 2, h * 8, w * 8),
+        "grasp_offsets": torch.zeros(1, 4, h, w),
+        "angle_logits": torch.zeros(1, 19, h, w),
+        "score_logits": logits,
+    }
+    targets = {"mask": torch.zeros(1, h * 8, w * 8, dtype=torch.long), "score": score,
+               "offsets": torch.zeros(1, 4, h, w), "angle": torch.zeros(1, h, w, dtype=torch.long),
+               "attention_mask": att}
+    _, pooled = grasp_net_loss(outputs, targets)
+    _, split = grasp_net_loss(outputs, targets, split_negatives=True)
+    # Pooled: the hard cell is 1 of 63 negatives; split: 1 of the 14 negatives on the object.
+    assert split["score"] > 2.5 * pooled["score"]
+    del targets["attention_mask"]
+    with pytest.raises(PerceptionError, match="attention_mask"):
+        grasp_net_loss(outputs, targets, split_negatives=True)
+
+
 def _background_only(model: AttentionGraspNet) -> AttentionGraspNet:
     with torch.no_grad():
         model.seg_head[-1].weight.zero_()

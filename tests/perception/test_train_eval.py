@@ -194,9 +194,9 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path: Path, monkeypat
     calls = {"n": 0}
     real = train_mod.compute_loss
 
-    def flaky(outputs, batch):
+    def flaky(outputs, batch, **options):
         calls["n"] += 1
-        loss, parts = real(outputs, batch)
+        loss, parts = real(outputs, batch, **options)
         if calls["n"] > 2:  # epoch 1 = 2 steps of batch 1
             loss = loss * float("nan")
         return loss, parts
