@@ -146,7 +146,7 @@ def best_grasp_on_class(
 ) -> tuple[float, GraspRect] | None:
     """The highest-scoring decoded grasp whose centre pixel is labelled ``class_id`` in ``labels`` (H, W).
 
-    Cells are ranked by their logit where ``decoded`` has one: a trained head saturates the sigmoid of
+    Cells are ranked by their logit (``decoded["logit"]``): a trained head saturates the sigmoid of
     many cells to exactly 1.0 in float32, and ranking those by probability would pick the first in
     raster order instead of the most confident. Returns (score, GraspRect) or None when no grasp
     centre lies on that class.
@@ -161,7 +161,7 @@ def best_grasp_on_class(
     on[inside] = labels[row[inside], col[inside]] == class_id
     if not bool(on.any()):
         return None
-    rank = decoded.get("logit", decoded["score"])
+    rank = decoded["logit"]
     k = int(torch.where(on, rank, torch.full_like(rank, -math.inf)).argmax())
     rect = GraspRect(
         float(x[k]),
