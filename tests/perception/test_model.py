@@ -19,13 +19,7 @@ TINY = {"mobilenet_v2": 0.25, "vgg16": 0.125, "resnet18": 0.125}
 CLASSES = ["background", "cup", "mouse", "stapler"]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Run torch single-threaded here: tiny tensors gain nothing from 2 threads, and a busy core stalls them."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _tiny(variant: str = "both_c3", backbone: str = "mobilenet_v2") -> AttentionGraspNet:

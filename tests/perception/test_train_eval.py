@@ -26,13 +26,7 @@ CLASSES = ["background", "red", "blue"]
 TINY_CFG = {"backbone": "mobilenet_v2", "width": 0.25, "variant": "both_c3"}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Run torch single-threaded here: tiny tensors gain nothing from 2 threads, and a busy core stalls them."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 class ListDataset:
