@@ -1,7 +1,7 @@
 """calibration room: camera intrinsics, ChArUco detection, eye-to-hand solve, storing T_base_camera.
 
 Poses are 4x4 float64 numpy arrays named by frames: `T_base_camera` maps camera coordinates to base
-coordinates. This room imports only numpy, cv2 and `cell.errors`.
+coordinates. This room imports only numpy, cv2 and `cell.core.errors`.
 """
 
 from calibration.board import (

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from cell.errors import CalibrationError
+from cell.core.errors import CalibrationError
 
 __all__ = [
     "BoardMiss",

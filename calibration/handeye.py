@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 
 from calibration.transforms import check_rigid, invert, make_pose, mean_pose, project_to_so3, so3_exp, so3_log
-from cell.errors import CalibrationError
+from cell.core.errors import CalibrationError
 
 __all__ = [
     "CLOSED_FORM_METHODS",

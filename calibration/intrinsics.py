@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 
 from calibration.board import DEFAULT_MIN_CORNERS, CharucoBoardSpec, CharucoCorners, detect_charuco_corners
-from cell.errors import CalibrationError
+from cell.core.errors import CalibrationError
 
 __all__ = ["MIN_VIEWS", "IntrinsicsResult", "calibrate_intrinsics", "calibrate_intrinsics_from_corners"]
 

@@ -36,7 +36,7 @@ import numpy as np
 
 from calibration.handeye import HandEyeResult
 from calibration.transforms import check_rigid
-from cell.errors import CalibrationError
+from cell.core.errors import CalibrationError
 
 __all__ = [
     "REQUIRED_METADATA",

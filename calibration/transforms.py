@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cell.errors import CalibrationError
+from cell.core.errors import CalibrationError
 
 __all__ = [
     "RIGID_TOLERANCE",

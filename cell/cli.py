@@ -13,7 +13,7 @@ import shlex
 import sys
 from collections.abc import Sequence
 
-from cell.errors import CellError, ConfigError
+from cell.core.errors import CellError, ConfigError
 
 __all__ = ["main"]
 

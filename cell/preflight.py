@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from cell.errors import CellError, ConfigError
+from cell.core.errors import CellError, ConfigError
 
 __all__ = ["run_preflight"]
 

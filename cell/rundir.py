@@ -3,32 +3,16 @@
 from __future__ import annotations
 
 import json
-import platform
 import shlex
 import time
-from importlib import metadata
 from pathlib import Path
 
 import yaml
 
 from cell.config import CellConfig
+from cell.core.provenance import versions
 
-__all__ = ["new_run_dir", "versions"]
-
-_PACKAGES = ("cell", "torch", "numpy", "opencv-python-headless", "pin", "ruckig", "rerun-sdk", "mujoco",
-             "transitions", "pymodbus", "pyyaml")
-
-
-def versions() -> dict[str, str]:
-    """Python, platform and the versions of the packages the cell depends on."""
-    out = {"python": platform.python_version(), "platform": platform.platform()}
-    for name in _PACKAGES:
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = "not installed"
-    return out
-
+__all__ = ["new_run_dir"]
 
 def new_run_dir(cfg: CellConfig, kind: str, argv: list[str]) -> Path:
     """Create `<logs_dir>/<kind>-<UTC time>/` holding config.yaml, command.txt and versions.json."""

@@ -10,9 +10,10 @@ from typing import Any
 from cell.config import CellConfig
 from cell.robot.description import RobotDescription, aubo_i5
 from cell.robot.model import RobotModel
-from cell.safety import SafeArm, SafetyEnvelope
+from cell.robot.safety import SafetyEnvelope
 from drivers import registry
 from drivers.base import Arm, Camera, Gripper
+from drivers.safety import SafeArm
 
 __all__ = [
     "Devices",

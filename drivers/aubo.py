@@ -27,8 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from cell.errors import ConfigError, DeviceError, DeviceNotConnectedError, SafetyError
-from drivers.base import Arm, ExecutionResult, JointTrajectory, SafetyMode
+from cell.core.errors import ConfigError, DeviceError, DeviceNotConnectedError, SafetyError
+from cell.robot.trajectory import JointTrajectory
+from drivers.base import Arm, ExecutionResult, SafetyMode
 from drivers.registry import register
 
 __all__ = ["AuboArm", "AuboConfig", "TrajectoryInterruptedError"]

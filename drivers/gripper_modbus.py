@@ -20,7 +20,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
-from cell.errors import ConfigError, DeviceError
+from cell.core.errors import ConfigError, DeviceError
 from drivers.base import Gripper, GripperState
 from drivers.registry import register
 

@@ -15,7 +15,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from cell.errors import ConfigError, DeviceError
+from cell.core.errors import ConfigError, DeviceError
 from drivers.base import Camera, Frame, Intrinsics
 from drivers.registry import register
 

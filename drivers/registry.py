@@ -11,7 +11,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from cell.errors import ConfigError
+from cell.core.errors import ConfigError
 
 __all__ = ["KINDS", "DriverSpec", "build", "get", "register", "types_of"]
 

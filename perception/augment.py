@@ -15,7 +15,7 @@ from collections.abc import Iterator, Sequence
 import cv2
 import numpy as np
 
-from cell.errors import PerceptionError
+from cell.core.errors import PerceptionError
 from perception.datasets.common import Sample
 from perception.grasp import GraspRect
 

@@ -24,7 +24,7 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
-from cell.errors import PerceptionError
+from cell.core.errors import PerceptionError
 
 __all__ = ["BACKBONES", "MobileNetV2Backbone", "ResNet18Backbone", "VGG16Backbone", "build_backbone"]
 

@@ -19,7 +19,7 @@ from typing import Any
 
 import torch
 
-from cell.errors import PerceptionError
+from cell.core.errors import PerceptionError
 from perception.model import AttentionGraspNet, resolve_config
 
 __all__ = [

@@ -20,7 +20,7 @@ import torch
 from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
-from cell.errors import PerceptionError
+from cell.core.errors import PerceptionError
 from perception.checkpoint import model_from_checkpoint
 from perception.grasp import GraspRect
 from perception.model import AttentionGraspNet

@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from cell.errors import PerceptionError
+from cell.core.errors import PerceptionError
 from perception.detector import GraspDetector
 from perception.grasp import GraspRect
 from perception.metrics import (

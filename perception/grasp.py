@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cell.errors import PerceptionError
+from cell.core.errors import PerceptionError
 
 __all__ = ["N_ANGLE_CLASSES", "GraspRect", "normalize_angle_rad", "rects_from_array", "rects_to_array"]
 

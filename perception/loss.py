@@ -23,7 +23,7 @@ import math
 import torch
 import torch.nn.functional as nnf
 
-from cell.errors import PerceptionError
+from cell.core.errors import PerceptionError
 
 __all__ = ["GRASP_WEIGHT", "IGNORE_INDEX", "angle_cross_entropy", "grasp_net_loss"]
 

@@ -12,7 +12,7 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
-from cell.errors import PerceptionError
+from cell.core.errors import PerceptionError
 from perception.grasp import GraspRect
 
 __all__ = [

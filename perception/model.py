@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as nnf
 from torch import nn
 
-from cell.errors import PerceptionError
+from cell.core.errors import PerceptionError
 from perception.backbones import BACKBONES, build_backbone, conv_bn_relu
 from perception.grasp import N_ANGLE_CLASSES, GraspRect
 from perception.targets import best_grasp_on_class, decode_grasp_maps

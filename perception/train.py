@@ -41,7 +41,7 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, RandomSampler, SequentialSampler
 from tqdm import tqdm
 
-from cell.errors import PerceptionError
+from cell.core.errors import PerceptionError
 from perception.augment import crop, random_augment
 from perception.checkpoint import load_checkpoint, load_state, save_checkpoint
 from perception.evaluate import evaluate

@@ -32,13 +32,14 @@ from calibration import (
     save_calibration,
     solve_eye_to_hand,
 )
+from calibration.config import CalibrationConfig
 from calibration.transforms import invert, rotation_angle_deg
-from cell.config import CalibrationConfig
-from cell.errors import CalibrationError, CellError, PlanningError
-from cell.robot.description import rpy_matrix
+from cell.core.errors import CalibrationError, CellError, PlanningError
+from cell.core.geometry import rpy_matrix
 from cell.robot.model import RobotModel
 from cell.robot.motion import MotionPlanner
-from drivers.base import Arm, Camera, Intrinsics, JointTrajectory
+from cell.robot.trajectory import JointTrajectory
+from drivers.base import Arm, Camera, Intrinsics
 
 __all__ = [
     "CalibrationProcedure",

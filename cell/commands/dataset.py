@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _synth(args: argparse.Namespace) -> int:
     from cell.config import load_config, shipped_config_path
-    from cell.errors import ConfigError
+    from cell.core.errors import ConfigError
     from cell.wiring import description_of, sim_world_spec
     from drivers.sim import SimWorld
     from perception.datasets import make_splits

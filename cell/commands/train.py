@@ -55,8 +55,8 @@ def load_train_config(path: str, epochs: int | None = None, variant: str | None 
     import dataclasses
 
     from cell.config import read_yaml
-    from cell.errors import ConfigError
-    from cell.schema import from_data
+    from cell.core.errors import ConfigError
+    from cell.core.validate import from_data
 
     p = Path(path)
     data = read_yaml(p, "training config")
@@ -73,7 +73,7 @@ def load_train_config(path: str, epochs: int | None = None, variant: str | None 
 def resolve_device(name: str) -> str:
     import torch
 
-    from cell.errors import ConfigError
+    from cell.core.errors import ConfigError
 
     if name == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
@@ -89,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from cell.errors import PerceptionError
+    from cell.core.errors import PerceptionError
     from perception.datasets import CornellDataset
     from perception.datasets.concat import ConcatSamples
     from perception.model import resolve_config

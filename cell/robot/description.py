@@ -24,7 +24,6 @@ __all__ = [
     "RobotDescription",
     "aubo_i5",
     "dh_flange_pose",
-    "rpy_matrix",
 ]
 
 PI = math.pi
@@ -48,19 +47,6 @@ DH_TABLE = (
     (-PI / 2, 0.0, 0.1025, 0.0),
     (PI / 2, 0.0, 0.094, 0.0),
 )
-
-
-def rpy_matrix(rpy: tuple[float, float, float] | np.ndarray) -> np.ndarray:
-    """URDF roll-pitch-yaw (fixed axes x, y, z) -> rotation matrix. # (3, 3)"""
-    r, p, y = rpy
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
-    return np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ]
-    )
 
 
 def _dh_link(alpha: float, a: float, d: float, theta: float) -> np.ndarray:

@@ -15,8 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from cell.config import PlanningConfig
-from cell.errors import PlanningError
+from cell.core.errors import PlanningError
+from cell.robot.config import PlanningConfig
 from cell.robot.description import DH_TABLE
 from cell.robot.model import RobotModel
 

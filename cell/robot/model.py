@@ -13,9 +13,10 @@ import coal
 import numpy as np
 import pinocchio as pin
 
-from cell.config import RobotConfig, WorkspaceConfig
-from cell.errors import PlanningError
-from cell.robot.description import Capsule, RobotDescription, aubo_i5, rpy_matrix
+from cell.core.errors import PlanningError
+from cell.core.geometry import rpy_matrix
+from cell.robot.config import RobotConfig, WorkspaceConfig
+from cell.robot.description import Capsule, RobotDescription, aubo_i5
 from cell.robot.urdf import capsule_frame, to_urdf
 
 __all__ = ["Collision", "RobotModel"]

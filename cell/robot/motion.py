@@ -16,11 +16,12 @@ import numpy as np
 import pinocchio as pin
 from ruckig import InputParameter, Result, Ruckig, Trajectory
 
-from cell.config import PlanningConfig, RobotConfig, SafetyConfig
-from cell.errors import PlanningError
+from cell.core.errors import PlanningError
+from cell.core.geometry import hermite_spline
+from cell.robot.config import PlanningConfig, RobotConfig, SafetyConfig
 from cell.robot.ik import IkSolver, check_pose
 from cell.robot.model import RobotModel
-from drivers.base import JointTrajectory
+from cell.robot.trajectory import JointTrajectory
 
 __all__ = ["GraspPlan", "Limits", "MotionPlanner"]
 
@@ -82,20 +83,6 @@ def _sample_ruckig(traj: Trajectory, dof: int, period_s: float, goal: np.ndarray
     # The last sample is the goal itself, at rest: no round-off drift into the next segment.
     q[-1], qd[-1], qdd[-1] = goal, 0.0, 0.0
     return t, q, qd, qdd
-
-
-def _hermite(u_k: np.ndarray, q_k: np.ndarray, dq_k: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Cubic Hermite spline through knots (u_k, q_k) with tangents dq_k: value, first and second
-    derivative with respect to u at `u`. # each (N, 6)"""
-    i = np.clip(np.searchsorted(u_k, u, side="right") - 1, 0, len(u_k) - 2)
-    h = (u_k[i + 1] - u_k[i])[:, None]
-    s = (u[:, None] - u_k[i][:, None]) / h
-    p0, p1, m0, m1 = q_k[i], q_k[i + 1], dq_k[i] * h, dq_k[i + 1] * h
-    s2, s3 = s * s, s * s * s
-    q = (2 * s3 - 3 * s2 + 1) * p0 + (s3 - 2 * s2 + s) * m0 + (-2 * s3 + 3 * s2) * p1 + (s3 - s2) * m1
-    qs = (6 * s2 - 6 * s) * p0 + (3 * s2 - 4 * s + 1) * m0 + (-6 * s2 + 6 * s) * p1 + (3 * s2 - 2 * s) * m1
-    qss = (12 * s - 6) * p0 + (6 * s - 4) * m0 + (-12 * s + 6) * p1 + (6 * s - 2) * m1
-    return q, qs / h, qss / h**2
 
 
 class MotionPlanner:
@@ -237,7 +224,7 @@ class MotionPlanner:
                 [lim.cartesian_acceleration_m_s2 * scale / length], [lim.cartesian_jerk_m_s3 * scale / length],
             )
             t, u, ud, udd = _sample_ruckig(traj, 1, lim.period_s, np.array([1.0]))
-            q, qu, quu = _hermite(u_k, q_k, dq_k, u[:, 0])
+            q, qu, quu = hermite_spline(u_k, q_k, dq_k, u[:, 0])
             qd = qu * ud
             qdd = quu * ud**2 + qu * udd
             q[-1], qd[-1], qdd[-1] = q_k[-1], 0.0, 0.0

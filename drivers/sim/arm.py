@@ -15,8 +15,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from cell.errors import DeviceError, SafetyError
-from drivers.base import Arm, ExecutionResult, JointTrajectory, SafetyMode
+from cell.core.errors import DeviceError, SafetyError
+from cell.robot.trajectory import JointTrajectory
+from drivers.base import Arm, ExecutionResult, SafetyMode
 from drivers.registry import register
 from drivers.sim.config import SimArmConfig
 from drivers.sim.world import world_from_context

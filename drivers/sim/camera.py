@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from cell.errors import DeviceError
+from cell.core.errors import DeviceError
 from drivers.base import Camera, Frame, Intrinsics
 from drivers.registry import register
 from drivers.sim.config import SimCameraConfig

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from cell.errors import ConfigError
+from cell.core.errors import ConfigError
 
 __all__ = [
     "FixtureBox",

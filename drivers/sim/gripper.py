@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 from typing import TYPE_CHECKING, Any
 
-from cell.errors import DeviceError
+from cell.core.errors import DeviceError
 from drivers.base import Gripper, GripperState
 from drivers.registry import register
 from drivers.sim.config import SimGripperConfig

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cell.errors import ConfigError
+from cell.core.errors import ConfigError
 
 __all__ = [
     "OBJECTS",

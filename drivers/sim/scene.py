@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cell.errors import ConfigError
+from cell.core.errors import ConfigError
 from drivers.sim._math import convex_hull_2d, rpy_matrix
 from drivers.sim.config import FixtureBox, SimWorldSpec
 from drivers.sim.objects import OBJECT_NAMES, object_model

@@ -19,7 +19,7 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from cell.errors import ConfigError, DeviceError
+from cell.core.errors import ConfigError, DeviceError
 from drivers.base import Intrinsics
 from drivers.sim._math import rpy_matrix
 from drivers.sim.config import SimArmConfig, SimCameraConfig, SimWorldSpec, camera_pose

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from cell.errors import PerceptionError
+from cell.core.errors import PerceptionError
 from perception.datasets.common import Sample
 from perception.datasets.cornell import CornellDataset, inspect_cornell, looks_like_cornell, make_splits
 from perception.datasets.ocid import OcidDataset, inspect_ocid, looks_like_ocid

@@ -15,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from cell.errors import PerceptionError
+from cell.core.errors import PerceptionError
 from perception.grasp import GraspRect
 
 __all__ = [

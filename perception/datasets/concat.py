@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from cell.errors import PerceptionError
+from cell.core.errors import PerceptionError
 
 __all__ = ["ConcatSamples"]
 

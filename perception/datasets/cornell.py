@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from cell.errors import PerceptionError
+from cell.core.errors import PerceptionError
 from perception.datasets.common import (
     BACKGROUND,
     Sample,

@@ -22,7 +22,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from cell.errors import PerceptionError
+from cell.core.errors import PerceptionError
 from perception.grasp import GraspRect
 
 __all__ = ["COLOUR_VARIANTS", "SynthStats", "project_grasp", "write_synthetic"]

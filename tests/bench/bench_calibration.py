@@ -38,7 +38,7 @@ import numpy as np
 
 from calibration.transforms import rotation_angle_deg
 from cell.config import load_config, shipped_config_path
-from cell.errors import CellError
+from cell.core.errors import CellError
 from cell.wiring import build_devices, build_planner, sim_world_spec
 from drivers.base import Camera, Frame, Intrinsics
 from drivers.sim import camera_pose

@@ -21,8 +21,8 @@ import pinocchio as pin
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from cell.config import PlanningConfig, RobotConfig, WorkspaceConfig
-from cell.errors import PlanningError
+from cell.core.errors import PlanningError
+from cell.robot.config import PlanningConfig, RobotConfig, WorkspaceConfig
 from cell.robot.model import RobotModel
 from cell.robot.motion import MotionPlanner
 

@@ -28,9 +28,9 @@ import mujoco
 import numpy as np
 
 from cell.robot.description import aubo_i5
+from cell.robot.trajectory import JointTrajectory
 from drivers.aubo import AuboArm, AuboConfig
 from drivers.aubo_fake import FakeAuboController
-from drivers.base import JointTrajectory
 from drivers.sim import SimArmConfig, SimCameraConfig, SimGripperConfig, SimWorld, SimWorldSpec, sample_scene
 from drivers.sim.arm import SimArm
 from drivers.sim.camera import SimCamera

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from calibration.board import BoardMiss, CharucoBoardSpec, detect_board, detect_charuco_corners
-from cell.errors import CalibrationError
+from cell.core.errors import CalibrationError
 from tests.calibration.synthetic import board_pose_facing_camera, camera_matrix, pose_error, render_board_view
 
 SPEC = CharucoBoardSpec()

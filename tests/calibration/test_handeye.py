@@ -6,7 +6,7 @@ import pytest
 from calibration.board import CharucoBoardSpec, detect_board
 from calibration.handeye import CLOSED_FORM_METHODS, check_motion_diversity, loop_residuals, solve_eye_to_hand
 from calibration.transforms import invert, make_pose, so3_exp
-from cell.errors import CalibrationError
+from cell.core.errors import CalibrationError
 from tests.calibration.synthetic import (
     EyeToHandCell,
     camera_matrix,

@@ -6,7 +6,7 @@ import pytest
 from calibration.board import CharucoBoardSpec, detect_charuco_corners
 from calibration.intrinsics import calibrate_intrinsics, calibrate_intrinsics_from_corners
 from calibration.transforms import so3_log
-from cell.errors import CalibrationError
+from cell.core.errors import CalibrationError
 from tests.calibration.synthetic import board_pose_facing_camera, camera_matrix, random_rotation, render_board_view
 
 SPEC = CharucoBoardSpec()

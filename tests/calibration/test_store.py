@@ -16,7 +16,7 @@ from calibration.store import (
     save_calibration,
 )
 from calibration.transforms import make_pose, so3_exp
-from cell.errors import CalibrationError
+from cell.core.errors import CalibrationError
 from tests.calibration.synthetic import EyeToHandCell
 
 

@@ -12,7 +12,7 @@ from calibration.transforms import (
     so3_exp,
     so3_log,
 )
-from cell.errors import CalibrationError
+from cell.core.errors import CalibrationError
 
 
 def test_so3_log_inverts_exp_over_all_angles():

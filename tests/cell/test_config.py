@@ -7,7 +7,7 @@ import yaml
 
 from cell.cli import main
 from cell.config import apply_override, load_config, shipped_config_path
-from cell.errors import ConfigError
+from cell.core.errors import ConfigError
 
 REAL = shipped_config_path("aubo-real.yaml")
 

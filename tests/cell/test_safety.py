@@ -3,14 +3,15 @@
 import numpy as np
 import pytest
 
-from cell.config import PlanningConfig, RobotConfig, SafetyConfig, WorkspaceConfig
-from cell.errors import SafetyError
+from cell.core.errors import SafetyError
+from cell.robot.config import PlanningConfig, RobotConfig, SafetyConfig, WorkspaceConfig
 from cell.robot.model import RobotModel
 from cell.robot.motion import MotionPlanner
-from cell.safety import SafeArm, SafetyEnvelope
+from cell.robot.safety import SafetyEnvelope
+from cell.robot.trajectory import JointTrajectory
 from drivers.aubo import AuboArm, AuboConfig
 from drivers.aubo_fake import FakeAuboController
-from drivers.base import JointTrajectory
+from drivers.safety import SafeArm
 
 ROBOT = RobotConfig(controller_period_s=0.005)
 

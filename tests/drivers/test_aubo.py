@@ -10,11 +10,12 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from cell.errors import ConfigError, DeviceError, DeviceNotConnectedError, SafetyError
+from cell.core.errors import ConfigError, DeviceError, DeviceNotConnectedError, SafetyError
+from cell.robot.trajectory import JointTrajectory
 from drivers import registry
 from drivers.aubo import AuboArm, AuboConfig, TrajectoryInterruptedError
 from drivers.aubo_fake import FakeAuboController
-from drivers.base import JointTrajectory, SafetyMode
+from drivers.base import SafetyMode
 
 PASSWORD = "Zq7-unlikely-s3cret"
 Q0 = np.array([0.1, -0.2, 0.3, -0.4, 0.5, -0.6])

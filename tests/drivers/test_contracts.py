@@ -21,14 +21,15 @@ import numpy as np
 import pytest
 
 from cell.config import load_config, shipped_config_path
-from cell.errors import DeviceNotConnectedError
-from cell.safety import SafeArm
+from cell.core.errors import DeviceNotConnectedError
+from cell.robot.trajectory import JointTrajectory
 from cell.wiring import build_devices
 from drivers import registry
 from drivers.aubo import AuboArm, AuboConfig
 from drivers.aubo_fake import FakeAuboController
-from drivers.base import Arm, Camera, ExecutionResult, Frame, Gripper, GripperState, JointTrajectory, SafetyMode
+from drivers.base import Arm, Camera, ExecutionResult, Frame, Gripper, GripperState, SafetyMode
 from drivers.realsense import RealSenseCamera
+from drivers.safety import SafeArm
 from tests.drivers.modbus_peers import make_rig
 from tests.drivers.test_realsense import FakeSdk, record_frames
 from tests.drivers.test_realsense import config as realsense_config

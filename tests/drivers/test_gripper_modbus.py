@@ -10,7 +10,7 @@ import time
 
 import pytest
 
-from cell.errors import ConfigError, DeviceError, DeviceNotConnectedError
+from cell.core.errors import ConfigError, DeviceError, DeviceNotConnectedError
 from drivers import registry
 from drivers.gripper_modbus import (
     Ag95Config,

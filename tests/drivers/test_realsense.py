@@ -10,7 +10,7 @@ import types
 import numpy as np
 import pytest
 
-from cell.errors import ConfigError, DeviceError, DeviceNotConnectedError
+from cell.core.errors import ConfigError, DeviceError, DeviceNotConnectedError
 from drivers import registry
 from drivers.realsense import RealSenseCamera, RealSenseConfig, depth_to_metres
 

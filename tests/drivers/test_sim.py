@@ -20,12 +20,13 @@ import numpy as np  # noqa: E402
 import pinocchio as pin  # noqa: E402
 import pytest  # noqa: E402
 
-from cell.errors import ConfigError, DeviceError, DeviceNotConnectedError, SafetyError  # noqa: E402
+from cell.core.errors import ConfigError, DeviceError, DeviceNotConnectedError, SafetyError  # noqa: E402
+from cell.core.validate import from_data  # noqa: E402
 from cell.robot.description import aubo_i5  # noqa: E402
+from cell.robot.trajectory import JointTrajectory  # noqa: E402
 from cell.robot.urdf import to_urdf  # noqa: E402
-from cell.schema import from_data  # noqa: E402
 from drivers import registry  # noqa: E402
-from drivers.base import JointTrajectory, SafetyMode  # noqa: E402
+from drivers.base import SafetyMode  # noqa: E402
 from drivers.sim import (  # noqa: E402
     OBJECT_CLASSES,
     OBJECT_NAMES,

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from cell.errors import PerceptionError
+from cell.core.errors import PerceptionError
 from perception.augment import (
     ROTATIONS_DEG,
     augment_views,

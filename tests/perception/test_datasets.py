@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from cell.errors import PerceptionError
+from cell.core.errors import PerceptionError
 from perception.datasets import CornellDataset, OcidDataset, detect_format, inspect_dataset, make_splits
 from perception.datasets.common import read_rect_file
 from perception.datasets.cornell import read_pcd_depth

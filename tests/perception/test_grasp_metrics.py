@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from cell.errors import PerceptionError
+from cell.core.errors import PerceptionError
 from perception.grasp import GraspRect, normalize_angle_rad, rects_from_array, rects_to_array
 from perception.metrics import (
     accuracy_table,

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from cell.errors import PerceptionError
+from cell.core.errors import PerceptionError
 from perception.detector import GraspDetector
 from perception.grasp import GraspRect
 from perception.loss import angle_cross_entropy, grasp_net_loss

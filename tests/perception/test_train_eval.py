@@ -11,7 +11,7 @@ import pytest
 import torch
 
 import perception.train as train_mod
-from cell.errors import PerceptionError
+from cell.core.errors import PerceptionError
 from perception.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
 from perception.datasets.common import Sample
 from perception.datasets.cornell import CornellDataset

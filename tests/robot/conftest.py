@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from cell.config import PlanningConfig, RobotConfig, WorkspaceConfig
+from cell.robot.config import PlanningConfig, RobotConfig, WorkspaceConfig
 from cell.robot.model import RobotModel
 from cell.robot.motion import MotionPlanner
 

@@ -4,7 +4,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from cell.errors import PlanningError
+from cell.core.errors import PlanningError
 from cell.robot.description import dh_flange_pose
 from cell.robot.ik import IkSolver, closed_form_flange
 from tests.robot.conftest import random_free_q

@@ -4,8 +4,8 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from cell.config import RobotConfig, WorkspaceConfig
-from cell.errors import PlanningError
+from cell.core.errors import PlanningError
+from cell.robot.config import RobotConfig, WorkspaceConfig
 from cell.robot.model import RobotModel
 from cell.robot.motion import MotionPlanner
 from tests.robot.conftest import random_free_q
@@ -49,7 +49,7 @@ def test_speed_scale_slows_motion(model):
 
 
 def planner_cfg():
-    from cell.config import PlanningConfig
+    from cell.robot.config import PlanningConfig
 
     return PlanningConfig()
 
@@ -106,7 +106,7 @@ def test_grasp_through_table_is_refused(planner):
 
 def test_segment_through_obstacle_is_caught(robot_cfg):
     """A joint motion sweeping through a fixture is caught between its collision-free end points."""
-    from cell.config import BoxConfig, PlanningConfig
+    from cell.robot.config import BoxConfig, PlanningConfig
 
     ws = WorkspaceConfig(fixtures=(BoxConfig("post", (0.08, 0.08, 1.0), (0.24, 0.24, 0.5)),))
     model = RobotModel.from_config(robot_cfg, ws, margin_m=0.0)

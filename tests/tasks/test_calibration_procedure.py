@@ -10,7 +10,7 @@ from calibration import load_calibration
 from calibration.transforms import rotation_angle_deg
 from cell.cli import main
 from cell.config import load_config, shipped_config_path
-from cell.errors import CalibrationError
+from cell.core.errors import CalibrationError
 from cell.wiring import build_devices, build_planner
 from drivers.sim import camera_pose
 from tasks.calibration import (

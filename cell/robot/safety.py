@@ -1,8 +1,8 @@
 """The safety envelope: every trajectory is checked here before any sample leaves the process.
 
-`SafeArm` wraps any `Arm` driver; the wiring always hands tasks the wrapped arm, so a trajectory
-outside the joint limits, too fast, leaving the TCP workspace box or jumping between samples is
-refused with a `SafetyError` and never reaches the controller.
+`drivers.safety.SafeArm` wraps any `Arm` driver with it; the wiring always hands tasks the wrapped
+arm, so a trajectory outside the joint limits, too fast, leaving the TCP workspace box or jumping
+between samples is refused with a `SafetyError` and never reaches the controller.
 """
 
 from __future__ import annotations
@@ -11,12 +11,12 @@ import logging
 
 import numpy as np
 
-from cell.config import RobotConfig, SafetyConfig
-from cell.errors import SafetyError
+from cell.core.errors import SafetyError
+from cell.robot.config import RobotConfig, SafetyConfig
 from cell.robot.model import RobotModel
-from drivers.base import Arm, ExecutionResult, JointTrajectory, SafetyMode
+from cell.robot.trajectory import JointTrajectory
 
-__all__ = ["SafeArm", "SafetyEnvelope"]
+__all__ = ["SafetyEnvelope"]
 
 log = logging.getLogger(__name__)
 
@@ -81,38 +81,3 @@ class SafetyEnvelope:
                 f"{name}: joint {j + 1} {what} {values[i, j]:.4f} {unit} at sample {i} exceeds the limit "
                 f"{limit:.4f} {unit} ({key})"
             )
-
-
-class SafeArm(Arm):
-    """An `Arm` whose every trajectory passes the `SafetyEnvelope` first."""
-
-    def __init__(self, arm: Arm, envelope: SafetyEnvelope) -> None:
-        self.inner = arm
-        self.envelope = envelope
-        self.name = arm.name
-
-    def connect(self) -> None:
-        self.inner.connect()
-
-    def disconnect(self) -> None:
-        self.inner.disconnect()
-
-    @property
-    def is_connected(self) -> bool:
-        return self.inner.is_connected
-
-    def joint_positions(self) -> np.ndarray:
-        return self.inner.joint_positions()
-
-    def execute(self, trajectory: JointTrajectory) -> ExecutionResult:
-        self.envelope.check(trajectory, self.inner.joint_positions())
-        return self.inner.execute(trajectory)
-
-    def abort(self) -> None:
-        self.inner.abort()
-
-    def stop(self) -> None:
-        self.inner.stop()
-
-    def safety_mode(self) -> SafetyMode:
-        return self.inner.safety_mode()
