@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
-import shlex
 import sys
 from collections.abc import Sequence
 
@@ -20,27 +19,6 @@ __all__ = ["main"]
 log = logging.getLogger("cell")
 
 COMMANDS = ("check", "calibrate", "dataset", "train", "eval", "ablation")
-
-
-def add_config_args(p: argparse.ArgumentParser) -> None:
-    """--sim | --config FILE, plus repeated --set key.path=value."""
-    g = p.add_mutually_exclusive_group()
-    g.add_argument("--sim", action="store_true", help="use the shipped simulated cell (sim.yaml)")
-    g.add_argument("--config", metavar="FILE", help="a cell config YAML file (see cell/configs/aubo-real.yaml)")
-    p.add_argument(
-        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-        help="override one config value, e.g. --set robot.speed_scale=0.3 (repeatable)",
-    )
-
-
-def config_from_args(args: argparse.Namespace):
-    from cell.config import load_config, shipped_config_path
-
-    if args.config:
-        return load_config(args.config, args.overrides)
-    if args.sim:
-        return load_config(shipped_config_path("sim.yaml"), args.overrides)
-    raise ConfigError("no cell config given: pass --sim for the simulated cell or --config FILE for a real one")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -61,11 +39,6 @@ def _parser() -> argparse.ArgumentParser:
         m.add_arguments(p)
         p.set_defaults(func=m.run)
     return parser
-
-
-def command_line(args: argparse.Namespace) -> str:
-    """The command as typed, for recording in checkpoints, calibrations and run folders."""
-    return "cell " + shlex.join(args.argv)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -39,7 +39,7 @@ class _Report:
 
 
 def run_preflight(args: argparse.Namespace) -> int:
-    from cell.cli import config_from_args
+    from cell.args import config_from_args
 
     rep = _Report()
     try:

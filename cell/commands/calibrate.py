@@ -21,7 +21,7 @@ log = logging.getLogger(__name__)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from cell.cli import add_config_args
+    from cell.args import add_config_args
 
     add_config_args(p)
     mode = p.add_mutually_exclusive_group()
@@ -35,7 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cell.cli import command_line, config_from_args
+    from cell.args import command_line, config_from_args
 
     cfg = config_from_args(args)
     if args.poses is not None:

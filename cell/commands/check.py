@@ -9,7 +9,7 @@ EXAMPLE = "cell check --sim\ncell check --config my-cell.yaml --set robot.speed_
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from cell.cli import add_config_args
+    from cell.args import add_config_args
 
     add_config_args(p)
     p.add_argument("--no-connect", action="store_true", help="build the drivers but do not connect to them")

@@ -62,7 +62,7 @@ def _synth(args: argparse.Namespace) -> int:
                 f"--variants expects comma-separated integers such as 0,1,3,4, got {args.variants!r}"
             ) from None
     world = SimWorld(description_of(cfg), sim_world_spec(cfg))
-    from cell.cli import command_line
+    from cell.args import command_line
 
     command = command_line(args)
     try:

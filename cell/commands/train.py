@@ -114,7 +114,7 @@ def run(args: argparse.Namespace) -> int:
     width = int(np.asarray(train_set[0].image).shape[1])
     # The object instances trained on: `cell eval` reports images of any other instance object-wise.
     training_objects = sorted(set().union(*(p.object_ids() for p in train_parts)))
-    from cell.cli import command_line
+    from cell.args import command_line
 
     command = command_line(args)
     res = train(
