@@ -1,4 +1,5 @@
-"""The grasp rectangle: one oriented parallel-jaw grasp in image pixels.
+"""The grasp rectangle (one oriented parallel-jaw grasp in image pixels) and a detection (an object
+with its best grasp). Numpy only, so the task room can hold these types without torch.
 
 Conventions (everything else in `perception/` follows them):
 
@@ -32,7 +33,7 @@ import numpy as np
 
 from cell.core.errors import PerceptionError
 
-__all__ = ["N_ANGLE_CLASSES", "GraspRect", "normalize_angle_rad", "rects_from_array", "rects_to_array"]
+__all__ = ["N_ANGLE_CLASSES", "Detection", "GraspRect", "normalize_angle_rad", "rects_from_array", "rects_to_array"]
 
 N_ANGLE_CLASSES = 19
 _HALF_PI = math.pi / 2.0
@@ -214,3 +215,19 @@ def rects_from_array(a: np.ndarray) -> list[GraspRect]:
     """Inverse of `rects_to_array` for an (N, 5) array."""
     arr = np.asarray(a, dtype=np.float64).reshape(-1, 5)
     return [GraspRect.from_array(row) for row in arr]
+
+
+@dataclass
+class Detection:
+    """One detected object and its best grasp (pixel coordinates of the input image)."""
+
+    class_name: str
+    score: float  # graspable probability of the chosen grasp, in [0, 1]
+    mask: np.ndarray  # (H, W) bool, the object's predicted segmentation
+    grasp: GraspRect
+    # The next-best grasps on the same object as (score, GraspRect), best first (`top_k` > 1).
+    alternatives: tuple[tuple[float, GraspRect], ...] = ()
+
+    def candidates(self) -> list[tuple[float, GraspRect]]:
+        """The chosen grasp then the alternatives, as (score, GraspRect)."""
+        return [(self.score, self.grasp), *self.alternatives]

@@ -32,7 +32,7 @@ from torch import nn
 from cell.core.errors import PerceptionError
 from perception.backbones import BACKBONES, build_backbone, conv_bn_relu
 from perception.grasp import N_ANGLE_CLASSES, GraspRect
-from perception.targets import best_grasp_on_class, decode_grasp_maps
+from perception.targets import decode_grasp_maps, ranked_grasps_on_class
 
 __all__ = [
     "DEFAULT_BACKBONE",
@@ -208,6 +208,7 @@ class ObjectGrasp:
     score: float  # graspable probability of the chosen cell, in [0, 1]
     mask: np.ndarray  # (H, W) bool: the predicted segmentation of this class
     grasp: GraspRect
+    alternatives: tuple[tuple[float, GraspRect], ...] = ()  # the next-best (score, grasp), best first
 
 
 class AttentionGraspNet(nn.Module):
@@ -423,6 +424,7 @@ class AttentionGraspNet(nn.Module):
         *,
         min_object_px: int = 1,
         return_labels: bool = False,
+        top_k: int = 1,
     ) -> list[list[ObjectGrasp]] | tuple[list[list[ObjectGrasp]], torch.Tensor]:
         """One best grasp per object, per image (the model must be in eval mode for sensible output).
 
@@ -430,7 +432,8 @@ class AttentionGraspNet(nn.Module):
         class (with attention, only that class's mask gates the grasp head); None = every class
         with at least ``min_object_px`` predicted pixels, each in its own attention pass.
         A grasp belongs to an object when its decoded centre lies on that class in the predicted
-        segmentation; each object keeps its highest-scoring such grasp. Objects with no such
+        segmentation; each object keeps its highest-scoring such grasp (and with ``top_k`` > 1 the next
+        best ones as `alternatives`, for re-planning when the best is unreachable). Objects with no such
         grasp are left out. Returns, per image, a list of `ObjectGrasp` sorted by descending score;
         with ``return_labels`` also the predicted segmentation (B, H, W) long.
         """
@@ -470,12 +473,13 @@ class AttentionGraspNet(nn.Module):
                     stride=self.grasp_stride,
                     size_ref_px=self.size_ref_px,
                 )
-                best = best_grasp_on_class(dec, labels, c)
-                if best is None:
+                ranked = ranked_grasps_on_class(dec, labels, c, max(1, top_k))
+                if not ranked:
                     continue
-                score, rect = best
+                score, rect = ranked[0]
                 found.append(
-                    ObjectGrasp(class_id=c, score=score, mask=(labels == c).cpu().numpy(), grasp=rect)
+                    ObjectGrasp(class_id=c, score=score, mask=(labels == c).cpu().numpy(), grasp=rect,
+                                alternatives=tuple(ranked[1:]))
                 )
             found.sort(key=lambda o: -o.score)
             results.append(found)

@@ -40,6 +40,7 @@ __all__ = [
     "encode_grasps",
     "grasp_owners",
     "grid_size",
+    "ranked_grasps_on_class",
 ]
 
 POSITIVE_FRACTION = 0.5  # share of opening and jaw width (about the centre) whose cells are positive
@@ -141,15 +142,17 @@ def decode_grasp_maps(
     }
 
 
-def best_grasp_on_class(
-    decoded: dict[str, torch.Tensor], labels: torch.Tensor, class_id: int
-) -> tuple[float, GraspRect] | None:
-    """The highest-scoring decoded grasp whose centre pixel is labelled ``class_id`` in ``labels`` (H, W).
+def ranked_grasps_on_class(
+    decoded: dict[str, torch.Tensor], labels: torch.Tensor, class_id: int, k: int = 1, min_separation_px: float = 4.0
+) -> list[tuple[float, GraspRect]]:
+    """The `k` highest-scoring decoded grasps whose centre pixel is labelled ``class_id`` in ``labels``
+    (H, W), best first, each centre at least `min_separation_px` from those ranked above it (so that the
+    next-best grasp is another grasp, not the neighbouring cell's copy of the best).
 
     Cells are ranked by their logit (``decoded["logit"]``): a trained head saturates the sigmoid of
     many cells to exactly 1.0 in float32, and ranking those by probability would pick the first in
-    raster order instead of the most confident. Returns (score, GraspRect) or None when no grasp
-    centre lies on that class.
+    raster order instead of the most confident. Returns [(score, GraspRect)], empty when no grasp centre
+    lies on that class.
     """
     H, W = labels.shape
     x, y = decoded["x"], decoded["y"]
@@ -160,17 +163,29 @@ def best_grasp_on_class(
     on = torch.zeros_like(inside)
     on[inside] = labels[row[inside], col[inside]] == class_id
     if not bool(on.any()):
-        return None
-    rank = decoded["logit"]
-    k = int(torch.where(on, rank, torch.full_like(rank, -math.inf)).argmax())
-    rect = GraspRect(
-        float(x[k]),
-        float(y[k]),
-        float(decoded["angle_rad"][k]),
-        float(decoded["opening_px"][k]),
-        float(decoded["jaw_px"][k]),
-    )
-    return float(decoded["score"][k]), rect
+        return []
+    rank = torch.where(on, decoded["logit"], torch.full_like(decoded["logit"], -math.inf))
+    order = torch.argsort(rank, descending=True)[: int(on.sum())]
+    out: list[tuple[float, GraspRect]] = []
+    for i in order.tolist():
+        if len(out) >= k:
+            break
+        xi, yi = float(x[i]), float(y[i])
+        if any(math.hypot(xi - r.x, yi - r.y) < min_separation_px for _, r in out):
+            continue
+        rect = GraspRect(xi, yi, float(decoded["angle_rad"][i]), float(decoded["opening_px"][i]),
+                         float(decoded["jaw_px"][i]))
+        out.append((float(decoded["score"][i]), rect))
+    return out
+
+
+def best_grasp_on_class(
+    decoded: dict[str, torch.Tensor], labels: torch.Tensor, class_id: int
+) -> tuple[float, GraspRect] | None:
+    """The highest-scoring decoded grasp whose centre pixel is labelled ``class_id`` (see
+    `ranked_grasps_on_class`); None when no grasp centre lies on that class."""
+    ranked = ranked_grasps_on_class(decoded, labels, class_id, 1)
+    return ranked[0] if ranked else None
 
 
 def grasp_owners(

@@ -19,7 +19,11 @@ from cell.robot.config import RobotConfig, WorkspaceConfig
 from cell.robot.description import Capsule, RobotDescription, aubo_i5
 from cell.robot.urdf import capsule_frame, to_urdf
 
-__all__ = ["Collision", "RobotModel"]
+__all__ = [
+    "Collision",
+    "HeightMap",
+    "RobotModel",
+]
 
 log = logging.getLogger(__name__)
 
@@ -31,6 +35,32 @@ class Collision:
 
     def __str__(self) -> str:
         return f"{self.first} <-> {self.second}"
+
+
+@dataclass(frozen=True)
+class HeightMap:
+    """Heights above the table on a grid of square cells, base frame: cell (j, i) spans
+    x in [x0 + i * cell, x0 + (i + 1) * cell), y likewise with j."""
+
+    origin_xy_m: tuple[float, float]  # (x0, y0), the grid's minimum corner
+    cell_m: float
+    heights_m: np.ndarray  # (ny, nx) metres above `table_z_m`, 0 = free
+    table_z_m: float = 0.0
+
+    def coal_shape(self) -> tuple[coal.HeightFieldAABB, pin.SE3]:
+        """A coal height field covering every cell (vertex heights = the highest adjacent cell, so the
+        field never dips below a cell's height) and its placement in the base frame."""
+        h = np.asarray(self.heights_m, float)
+        ny, nx = h.shape
+        v = np.zeros((ny + 1, nx + 1))
+        for dj in (0, 1):
+            for di in (0, 1):
+                v[dj:dj + ny, di:di + nx] = np.maximum(v[dj:dj + ny, di:di + nx], h)
+        x_dim, y_dim = nx * self.cell_m, ny * self.cell_m
+        # coal's row 0 lies at +y/2, ours at the minimum y.
+        field = coal.HeightFieldAABB(x_dim, y_dim, np.ascontiguousarray(v[::-1]), -0.01)
+        x0, y0 = self.origin_xy_m
+        return field, pin.SE3(np.eye(3), np.array([x0 + x_dim / 2, y0 + y_dim / 2, self.table_z_m]))
 
 
 class RobotModel:
@@ -69,6 +99,25 @@ class RobotModel:
         self._add_robot_geometry()
         self._n_robot_geoms = len(self._link_of)
         self._add_workspace(workspace)
+        self._fixed_geoms = [(o.name, o.parentJoint, o.placement, o.geometry) for o in self.geom_model.geometryObjects]
+        self._fixed_links = list(self._link_of)
+        self.n_obstacles = 0
+        self._add_pairs()
+        self.geom_data = pin.GeometryData(self.geom_model)
+        self._set_margins()
+
+    def set_obstacles(self, height_map: HeightMap | None = None) -> None:
+        """Replace the scene's obstacles (what the camera sees on the table besides the target) with
+        `height_map`, one coal height field; None clears them. The table and the fixtures stay."""
+        self.geom_model = pin.GeometryModel()
+        self._link_of = []
+        for (name, joint, placement, shape), link in zip(self._fixed_geoms, self._fixed_links, strict=True):
+            self._add_shape(name, link, joint, placement, shape)
+        self.n_obstacles = 0
+        if height_map is not None and np.any(height_map.heights_m > 0):
+            shape, placement = height_map.coal_shape()
+            self._add_shape("obstacle/height_map", "obstacle/height_map", 0, placement, shape)
+            self.n_obstacles = 1
         self._add_pairs()
         self.geom_data = pin.GeometryData(self.geom_model)
         self._set_margins()
@@ -129,7 +178,9 @@ class RobotModel:
                     continue  # two obstacles
                 if robot_i and robot_j and (a == b or frozenset((a, b)) in allowed):
                     continue
-                if robot_i != robot_j and (a in mounted or b in mounted) and "table" in (a, b):
+                if robot_i != robot_j and (a in mounted or b in mounted) and (
+                    "table" in (a, b) or a.startswith("obstacle/") or b.startswith("obstacle/")
+                ):
                     continue
                 self.geom_model.addCollisionPair(pin.CollisionPair(i, j))
                 self._env_pair.append(not (robot_i and robot_j))
