@@ -11,7 +11,6 @@ import copy
 import itertools
 import logging
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -22,7 +21,7 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from cell.core.errors import PerceptionError
 from perception.checkpoint import model_from_checkpoint
-from perception.grasp import GraspRect
+from perception.grasp import Detection, GraspRect
 from perception.model import AttentionGraspNet
 
 __all__ = ["MIN_OBJECT_FRACTION", "Detection", "GraspDetector", "fuse_batchnorm"]
@@ -30,16 +29,6 @@ __all__ = ["MIN_OBJECT_FRACTION", "Detection", "GraspDetector", "fuse_batchnorm"
 log = logging.getLogger(__name__)
 
 MIN_OBJECT_FRACTION = 5e-4  # an object needs this share of the image's pixels (115 px at 480x480)
-
-
-@dataclass
-class Detection:
-    """One detected object and its best grasp (pixel coordinates of the input image)."""
-
-    class_name: str
-    score: float  # graspable probability of the chosen grasp, in [0, 1]
-    mask: np.ndarray  # (H, W) bool, the object's predicted segmentation
-    grasp: GraspRect
 
 
 def fuse_batchnorm(model: nn.Module) -> nn.Module:
