@@ -1,0 +1,88 @@
+"""What the simulator knows about a trial, for scoring it (the grasp trial never decides on it).
+
+"Detected" follows the paper's Table V: the chosen grasp matches a ground-truth grasp of the target by
+the rectangle metric (Jaccard > 0.25, angle < 30 deg) and the class is right. The ground-truth grasps
+are the target's grasp frames seen from the true camera, filtered as the synthetic data's labels are
+(centre visible on the object, approach tilt, pads clear of other objects).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+__all__ = ["SimTruth"]
+
+
+class SimTruth:
+    """Ground truth of the simulated world `world` (a `drivers.sim.SimWorld`) at `width_px` x `height_px`."""
+
+    def __init__(self, world: Any, width_px: int, height_px: int, max_opening_m: float) -> None:
+        self.world = world
+        self.width_px, self.height_px = width_px, height_px
+        self.max_opening_m = max_opening_m
+        self._masks = None
+        self._start_z: dict[str, float] = {}
+
+    def new_scene(self) -> None:
+        """Call after a reset: remembers where the objects stand."""
+        self._masks = None
+        self._start_z = {n: float(T[2, 3]) for n, T in self.world.object_poses().items()}
+
+    def truth_mask(self) -> np.ndarray:
+        self._masks = self.world.render_masks(self.width_px, self.height_px)
+        return self._masks.class_id
+
+    def true_grasps(self, target: str) -> list:
+        from drivers.sim import object_model
+        from perception.datasets.synth import MAX_APPROACH_TILT_DEG, PAD_THICKNESS_M, _pads_free, project_grasp
+
+        masks = self._masks or self.world.render_masks(self.width_px, self.height_px)
+        poses = self.world.object_poses()
+        if target not in poses:
+            return []
+        T_world_camera = self.world.camera_pose()
+        fovy = math.radians(self.world.camera_fovy_deg())
+        f = self.height_px / 2 / math.tan(fovy / 2)
+        K = np.array([[f, 0, (self.width_px - 1) / 2], [0, f, (self.height_px - 1) / 2], [0, 0, 1.0]])
+        inst = masks.instance_id
+        own = masks.instance_names.index(target) if target in masks.instance_names else -1
+        dist = float(np.linalg.norm(poses[target][:3, 3] - T_world_camera[:3, 3]))
+        pad_px = PAD_THICKNESS_M * f / max(dist, 0.1)
+        rects = []
+        for g in object_model(target).grasps:
+            rect, tilt = project_grasp(poses[target] @ g.T_object_grasp, g.width_m, T_world_camera, K,
+                                       self.max_opening_m)
+            u, v = round(rect.x), round(rect.y)
+            if not (0 <= u < self.width_px and 0 <= v < self.height_px) or inst[v, u] != own:
+                continue
+            if tilt > MAX_APPROACH_TILT_DEG or not _pads_free(rect, inst, own, pad_px):
+                continue
+            rects.append(rect)
+        return rects
+
+    def score_detection(self, detection: Any, labels: np.ndarray, target: str) -> tuple[bool, float]:
+        from drivers.sim import OBJECT_CLASSES
+        from perception.metrics import rectangle_match
+
+        masks = self._masks or self.world.render_masks(self.width_px, self.height_px)
+        cid = OBJECT_CLASSES.index(target) if target in OBJECT_CLASSES else -1
+        true_mask = masks.class_id == cid
+        pred = np.asarray(detection.mask, bool)
+        if pred.shape != true_mask.shape:
+            import cv2
+
+            pred = cv2.resize(pred.astype(np.uint8), true_mask.shape[::-1], interpolation=cv2.INTER_NEAREST) > 0
+        union = np.logical_or(pred, true_mask).sum()
+        iou = float(np.logical_and(pred, true_mask).sum() / union) if union else float("nan")
+        truths = self.true_grasps(target)
+        ok = detection.class_name == target and bool(truths) and rectangle_match(detection.grasp, truths)
+        return bool(ok), iou
+
+    def target_lifted(self, target: str) -> bool:
+        poses = self.world.object_poses()
+        if target not in poses or target not in self._start_z:
+            return False
+        return float(poses[target][2, 3]) > self._start_z[target] + 0.05

@@ -1,0 +1,259 @@
+"""From a detection to a grasp the arm can execute: `T_base_grasp`, the opening, the width to expect.
+
+The camera looks down at the table at about 80 deg, not straight down, so a rectangle's centre pixel is
+where the grasp point *projects*, not a surface point: a depth read at the centre of a cup lands on its
+inside bottom, 15 mm off the axis. Instead:
+
+1. the object's top is a high percentile of the heights of its mask's depth points inside the rectangle
+   (NaN-robust);
+2. the grasp point lies `grasp_depth_m` below the top, never lower than the table plus the fingers'
+   clearance;
+3. the centre pixel's ray is intersected with that horizontal plane, and so are the rectangle's two ends
+   along its closing direction: the closing direction and the opening come from those two points, not
+   from the pixel angle;
+4. the opening is clamped to the stroke and checked against the depth along the closing line, so that
+   a pad does not land on the object;
+5. the approach is straight down the table normal.
+
+`obstacles_from_depth` turns the rest of the capture (everything but the target) into boxes the planner
+avoids, since scenes keep 20 mm between objects: room for a finger, not for the gripper body.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+import numpy as np
+
+from cell.core.errors import PlanningError
+from cell.core.validate import ConfigSection
+from cell.robot.model import HeightMap
+from drivers.base import Intrinsics
+
+__all__ = ["GraspGeometryConfig", "GraspPose", "grasp_pose", "obstacles_from_depth", "points_in_base"]
+
+
+@dataclass(frozen=True)
+class GraspGeometryConfig(ConfigSection):
+    """How a detection becomes a grasp (`task.grasp` in a cell config)."""
+
+    SECTION: ClassVar[str] = "task.grasp"
+
+    # Grasp point this far below the object's top (the pads' centre line).
+    grasp_depth_m: float = field(default=0.02, metadata={"min": 0.0, "max": 0.2})
+    # The fingertips stay this far above the table.
+    table_clearance_m: float = field(default=0.004, metadata={"min": 0.0, "max": 0.05})
+    # Percentile of the mask's heights inside the rectangle taken as the object's top.
+    top_percentile: float = field(default=90.0, metadata={"min": 50.0, "max": 100.0})
+    # Added to the measured width before closing, each side gets half.
+    opening_margin_m: float = field(default=0.02, metadata={"min": 0.0, "max": 0.1})
+    # A pad footprint may hold surface points at most this far above the fingertip (depth noise).
+    pad_tolerance_m: float = field(default=0.004, metadata={"min": 0.0, "max": 0.05})
+    # Widen the opening in these steps (up to the stroke) while a pad would land on the object.
+    widen_step_m: float = field(default=0.005, metadata={"gt": 0.0, "max": 0.05})
+    # Largest tilt of the approach away from straight down that the planner may try, degrees.
+    max_tilt_deg: float = field(default=0.0, metadata={"min": 0.0, "max": 45.0})
+    # Closed on an object, the jaws should read at least this share of the expected width, minus
+    # `width_tolerance_m`; below that the gripper holds nothing or a sliver.
+    min_width_ratio: float = field(default=0.5, metadata={"min": 0.0, "max": 1.0})
+    width_tolerance_m: float = field(default=0.006, metadata={"min": 0.0, "max": 0.05})
+    # Obstacles: height-map cell size, the target mask's dilation, heights below this are the table.
+    obstacle_cell_m: float = field(default=0.01, metadata={"gt": 0.002, "max": 0.1})
+    obstacle_min_height_m: float = field(default=0.008, metadata={"min": 0.0, "max": 0.1})
+    target_dilate_px: int = field(default=4, metadata={"min": 0, "max": 50})
+
+
+@dataclass(frozen=True)
+class GraspPose:
+    """A grasp in the robot base frame."""
+
+    T_base_grasp: np.ndarray  # (4, 4) TCP pose: z = approach (down), y = closing direction
+    opening_m: float  # jaw opening to pre-open to
+    expected_width_m: float  # object width along the closing direction at the grasp height
+    top_z_m: float  # the object's top, base frame
+    centre_m: np.ndarray  # (3,) grasp point, base frame
+    ends_m: np.ndarray  # (2, 3) the rectangle's ends mapped onto the grasp plane
+
+
+def _rays_base(u: np.ndarray, v: np.ndarray, K: Intrinsics, T_base_camera: np.ndarray) -> np.ndarray:
+    """Unit-less ray directions (camera z = 1) of pixels, rotated into the base frame. # (N, 3)"""
+    d = np.stack([(u - K.cx_px) / K.fx_px, (v - K.cy_px) / K.fy_px, np.ones_like(u, dtype=float)], axis=-1)
+    return d @ T_base_camera[:3, :3].T
+
+
+_RAYS: dict[tuple, np.ndarray] = {}
+
+
+def points_in_base(depth_m: np.ndarray, K: Intrinsics, T_base_camera: np.ndarray) -> np.ndarray:
+    """Every pixel's 3D point in the base frame (NaN where depth is missing). # (H, W, 3)"""
+    h, w = depth_m.shape
+    # The camera stands still between captures: its rays are computed once per intrinsics and pose.
+    key = (h, w, K.fx_px, K.fy_px, K.cx_px, K.cy_px, np.asarray(T_base_camera, float).tobytes())
+    rays = _RAYS.get(key)
+    if rays is None:
+        v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+        rays = _rays_base(u, v, K, T_base_camera).astype(np.float32)  # (H, W, 3)
+        _RAYS.clear()
+        _RAYS[key] = rays
+    return rays * depth_m[..., None].astype(np.float32) + T_base_camera[:3, 3].astype(np.float32)
+
+
+def _on_plane(u: float, v: float, z_m: float, K: Intrinsics, T_base_camera: np.ndarray) -> np.ndarray:
+    """Where pixel (u, v)'s ray meets the horizontal plane z = z_m in the base frame. # (3,)"""
+    d = _rays_base(np.array([u]), np.array([v]), K, T_base_camera)[0]
+    o = T_base_camera[:3, 3]
+    if abs(d[2]) < 1e-9:
+        raise PlanningError("the camera ray runs parallel to the table; the grasp cannot be placed")
+    s = (z_m - o[2]) / d[2]
+    if s <= 0:
+        raise PlanningError("the grasp plane lies behind the camera; check T_base_camera in the calibration")
+    return o + s * d
+
+
+def _rect_mask(shape: tuple[int, int], x: float, y: float, angle_rad: float, length_px: float,
+               width_px: float) -> np.ndarray:
+    """Pixels inside a rotated rectangle (length along the closing direction). # (H, W) bool"""
+    h, w = shape
+    c = np.array([math.cos(angle_rad), -math.sin(angle_rad)])  # closing direction in pixels
+    p = np.array([-c[1], c[0]])
+    v, u = np.mgrid[0:h, 0:w]
+    du, dv = u - x, v - y
+    a = du * c[0] + dv * c[1]
+    b = du * p[0] + dv * p[1]
+    return (np.abs(a) <= length_px / 2) & (np.abs(b) <= width_px / 2)
+
+
+def grasp_pose(
+    rect,
+    mask: np.ndarray,
+    depth_m: np.ndarray,
+    K: Intrinsics,
+    T_base_camera: np.ndarray,
+    *,
+    table_z_m: float,
+    stroke_m: float,
+    finger_thickness_m: float,
+    finger_width_m: float,
+    tcp_inset_m: float,
+    cfg: GraspGeometryConfig | None = None,
+    points_m: np.ndarray | None = None,
+) -> GraspPose:
+    """The grasp in the base frame for grasp rectangle `rect` (a `perception.GraspRect` in the pixels of
+    `depth_m`) on the object of `mask` (H, W bool). Raises `PlanningError` when no grasp can be placed
+    (no depth on the object, an opening beyond the stroke, pads that would land on the object).
+
+    `points_m` (H, W, 3), the capture's points in the base frame, may be passed when already computed.
+    """
+    cfg = cfg or GraspGeometryConfig()
+    if depth_m.shape != mask.shape:
+        raise PlanningError(f"mask {mask.shape} and depth {depth_m.shape} differ in size")
+    pts = points_in_base(depth_m, K, T_base_camera) if points_m is None else points_m
+    z = pts[..., 2]
+    # The rectangle grown by half its size: the object's top may show beyond the rectangle's ends.
+    inside = _rect_mask(mask.shape, rect.x, rect.y, rect.angle_rad, rect.opening_px * 1.5, max(rect.jaw_px * 1.5, 4))
+    on = mask & inside & np.isfinite(z)
+    if on.sum() < 5:
+        on = mask & np.isfinite(z)
+    if on.sum() < 5:
+        raise PlanningError(
+            f"no depth on the target ({int(mask.sum())} mask pixels, {int((mask & np.isfinite(z)).sum())} with depth)"
+        )
+    top = float(np.percentile(z[on], cfg.top_percentile))
+    floor = table_z_m + tcp_inset_m + cfg.table_clearance_m  # TCP height with the fingertips just clear
+    z_grasp = max(top - cfg.grasp_depth_m, floor)
+    centre = _on_plane(rect.x, rect.y, z_grasp, K, T_base_camera)
+    c_px = np.array([math.cos(rect.angle_rad), -math.sin(rect.angle_rad)])
+    half = rect.opening_px / 2
+    a = _on_plane(rect.x - c_px[0] * half, rect.y - c_px[1] * half, z_grasp, K, T_base_camera)
+    b = _on_plane(rect.x + c_px[0] * half, rect.y + c_px[1] * half, z_grasp, K, T_base_camera)
+    closing = b - a
+    closing[2] = 0.0
+    n = np.linalg.norm(closing)
+    if n < 1e-6:
+        raise PlanningError("the grasp rectangle has no opening")
+    closing /= n
+    # The object's width along the closing line, from its own points near the line and above the plane.
+    rel = pts - centre
+    along = rel[..., 0] * closing[0] + rel[..., 1] * closing[1]
+    plate = np.array([-closing[1], closing[0], 0.0])
+    across = rel[..., 0] * plate[0] + rel[..., 1] * plate[1]
+    band = mask & np.isfinite(z) & (np.abs(across) <= finger_width_m / 2) & (z >= z_grasp - 0.005)
+    if band.sum() >= 3:
+        lo, hi = np.percentile(along[band], [2, 98])
+        centre = centre + closing * (lo + hi) / 2  # centre the jaws on what is there
+        width = float(hi - lo)
+    else:
+        width = float(n)
+    width = max(width, float(n) * 0.5)
+    if width > stroke_m:
+        raise PlanningError(
+            f"the target is {width * 1000:.0f} mm wide here, more than the {stroke_m * 1000:.0f} mm stroke"
+        )
+    # Pads must not land on the object or a neighbour: try the planned opening, then narrower ones down
+    # to a few millimetres of play (neighbours stand 20 mm off), then wider ones up to the stroke, and
+    # keep the first whose two pad footprints hold no point above the fingertips.
+    tip_z = z_grasp - tcp_inset_m
+    rel = pts - centre
+    along = rel[..., 0] * closing[0] + rel[..., 1] * closing[1]
+    across = rel[..., 0] * plate[0] + rel[..., 1] * plate[1]
+    near = np.isfinite(z) & (np.abs(across) <= finger_width_m / 2) & (z > tip_z + cfg.pad_tolerance_m)
+    a_near = np.abs(along[near])
+    planned = min(width + cfg.opening_margin_m, stroke_m)
+    least = min(width + min(cfg.opening_margin_m, 0.006), stroke_m)
+    candidates = list(np.arange(planned, least - 1e-9, -cfg.widen_step_m / 2))
+    candidates += list(np.arange(planned + cfg.widen_step_m, stroke_m + 1e-9, cfg.widen_step_m)) + [stroke_m]
+    opening = None
+    for o in candidates:
+        if not np.any((a_near >= o / 2) & (a_near <= o / 2 + finger_thickness_m)):
+            opening = float(o)
+            break
+    if opening is None:
+        raise PlanningError(
+            "a finger pad would land on the object or a neighbour at every opening up to the "
+            f"{stroke_m * 1000:.0f} mm stroke"
+        )
+    approach = np.array([0.0, 0.0, -1.0])
+    x_axis = np.cross(closing, approach)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2] = x_axis, closing, approach
+    T[:3, 3] = centre
+    return GraspPose(T, float(opening), width, top, centre, np.stack([a, b]))
+
+
+def obstacles_from_depth(
+    points_m: np.ndarray,
+    exclude: np.ndarray,
+    *,
+    table_z_m: float,
+    region_min_m: tuple[float, float],
+    region_max_m: tuple[float, float],
+    cfg: GraspGeometryConfig | None = None,
+) -> HeightMap:
+    """A height map of everything the capture sees above the table inside the region (base frame x, y),
+    except the pixels of `exclude` (H, W bool: the target, dilated by `cfg.target_dilate_px`)."""
+    import cv2
+
+    cfg = cfg or GraspGeometryConfig()
+    keep = ~exclude
+    if cfg.target_dilate_px:
+        k = 2 * cfg.target_dilate_px + 1
+        keep = ~cv2.dilate(exclude.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+    p = points_m[keep]
+    p = p[np.all(np.isfinite(p), axis=1)]
+    (x0, y0), (x1, y1) = region_min_m, region_max_m
+    cell = cfg.obstacle_cell_m
+    nx, ny = max(1, math.ceil((x1 - x0) / cell)), max(1, math.ceil((y1 - y0) / cell))
+    p = p[(p[:, 0] >= x0) & (p[:, 0] < x1) & (p[:, 1] >= y0) & (p[:, 1] < y1)]
+    h = p[:, 2] - table_z_m
+    p, h = p[h > cfg.obstacle_min_height_m], h[h > cfg.obstacle_min_height_m]
+    grid = np.zeros((ny, nx))
+    if len(p):
+        ix = np.clip(((p[:, 0] - x0) / cell).astype(int), 0, nx - 1)
+        iy = np.clip(((p[:, 1] - y0) / cell).astype(int), 0, ny - 1)
+        np.maximum.at(grid, (iy, ix), h)
+        count = np.zeros((ny, nx), int)
+        np.add.at(count, (iy, ix), 1)
+        grid[count < 2] = 0.0  # a lone point is noise
+    return HeightMap((float(x0), float(y0)), float(cell), grid, float(table_z_m))
