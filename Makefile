@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 demo: $(STAMP)
-	MUJOCO_GL=$${MUJOCO_GL:-egl} $(BIN)/cell check --sim
+	MUJOCO_GL=$${MUJOCO_GL:-egl} $(BIN)/cell run --sim --target cup --trials 10
 
 test: $(STAMP)
 	$(BIN)/ruff check .
