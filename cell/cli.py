@@ -1,7 +1,9 @@
-"""The `cell` command line.
+"""The `cell` command line: the entry point only.
 
-Each command is a function taking parsed arguments; user mistakes (any `CellError`) become one line on
-stderr and a non-zero exit (2 for configuration errors), never a traceback.
+Each command module (`cell.commands.<name>`) has HELP, EXAMPLE, `add_arguments(p)`, `main(args)` (turns the
+parsed arguments into configs and options) and `run(cfg, ...)` (the work). This module parses, sets up
+logging and dispatches; user mistakes (any `CellError`) become one line on stderr and a non-zero exit (2 for
+configuration errors), never a traceback. Nothing imports this module but the `cell` script and tests.
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ def _parser() -> argparse.ArgumentParser:
             formatter_class=argparse.RawDescriptionHelpFormatter,
         )
         m.add_arguments(p)
-        p.set_defaults(func=m.run)
+        p.set_defaults(func=m.main)
     return parser
 
 

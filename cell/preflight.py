@@ -2,18 +2,20 @@
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from cell.core.errors import CellError, ConfigError
 
-__all__ = ["run_preflight"]
+if TYPE_CHECKING:
+    from cell.config import CellConfig
+
+__all__ = ["report_config_error", "run_preflight"]
 
 
 class _Report:
@@ -38,15 +40,16 @@ class _Report:
         return True
 
 
-def run_preflight(args: argparse.Namespace) -> int:
-    from cell.args import config_from_args
+def report_config_error(error: ConfigError) -> int:
+    """The preflight's line for a config that does not load; its exit status (2, a config error)."""
+    _Report().line("config", False, str(error))
+    return 2
 
+
+def run_preflight(cfg: CellConfig, *, connect: bool = True) -> int:
+    """Load and check every component of the cell `cfg`, one line each (connecting to the devices unless
+    `connect` is false); 0 when every component is ok, 1 otherwise."""
     rep = _Report()
-    try:
-        cfg = config_from_args(args)
-    except ConfigError as e:
-        rep.line("config", False, str(e))
-        return 2
     rep.line("config", True, f"{cfg.source}{' (simulated cell)' if cfg.is_sim else ''}")
 
     state: dict[str, Any] = {}
@@ -112,7 +115,7 @@ def run_preflight(args: argparse.Namespace) -> int:
             devices = build_devices(cfg, state.get("model"))
             return ", ".join(f"{k}: {d.type}" for k, d in cfg.devices.items())
 
-        if rep.run("drivers", build) and devices is not None and not args.no_connect:
+        if rep.run("drivers", build) and devices is not None and connect:
             try:
                 rep.run("arm", lambda: _check_arm(devices.arm))
                 rep.run("gripper", lambda: _check_gripper(devices.gripper))

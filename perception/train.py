@@ -29,9 +29,9 @@ import json
 import logging
 import math
 import os
-import platform
 import random
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -42,8 +42,11 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, RandomSamp
 from tqdm import tqdm
 
 from cell.core.errors import PerceptionError
+from cell.core.provenance import versions
+from cell.core.validate import to_data
 from perception.augment import crop, random_augment
 from perception.checkpoint import load_checkpoint, load_state, save_checkpoint
+from perception.config import TrainConfig
 from perception.evaluate import evaluate
 from perception.loss import IGNORE_INDEX, grasp_net_loss
 from perception.model import AttentionGraspNet, build_model, resolve_config
@@ -180,63 +183,149 @@ def _dist_setup(device: str | torch.device) -> tuple[bool, int, int, torch.devic
     return True, rank, dist.get_world_size(), device
 
 
-def _write_run_info(out_dir: Path, info: dict[str, Any]) -> None:
-    info = dict(info)
-    info["versions"] = {
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "numpy": np.__version__,
-    }
-    tmp = out_dir / ".run.json.tmp"
-    tmp.write_text(json.dumps(info, indent=2, default=str))
-    os.replace(tmp, out_dir / "run.json")
-
-
 def _all_finite(model: torch.nn.Module) -> bool:
     return all(bool(torch.isfinite(p).all()) for p in model.parameters())
 
 
 def train(
-    model_cfg: dict[str, Any],
+    cfg: TrainConfig,
     train_set: Any,
     val_set: Any,
     out_dir: str | Path,
     *,
-    epochs: int,
-    lr: float = 1e-4,
-    lr_decay_per_epoch: float = 8e-5,
-    batch_size: int = 1,
-    seed: int = 0,
     resume: bool = False,
+    init_checkpoint: str | Path | None = None,
     device: str | torch.device = "cpu",
     command: str = "",
     progress: bool = True,
-    input_size: int = 480,
-    augment: bool = True,
-    num_workers: int = 0,
     preprocess: dict[str, Any] | None = None,
-    init_checkpoint: str | Path | None = None,
     training_objects: Sequence[str] | None = None,
-    split_negatives: bool = False,
 ) -> dict[str, Any]:
-    """Train, validate each epoch, write ``last.pt``/``best.pt`` and ``run.json`` into out_dir.
+    """Train with the settings of `cfg`, validate each epoch, write ``last.pt``/``best.pt`` and ``run.json``
+    into out_dir.
 
-    model_cfg: see `perception.model.resolve_config`; ``n_classes`` defaults to the number of
+    cfg.model: see `perception.model.resolve_config`; ``n_classes`` defaults to the number of
     ``train_set.class_names``. train_set / val_set: datasets of `Sample` with ``class_names``
     (val_set may be None: best.pt then follows the lowest training loss). Under torchrun
     (``WORLD_SIZE`` > 1) the data is sharded with a DistributedSampler and the model wrapped in
     DistributedDataParallel; rank 0 validates and writes. AMP (float16) is used on CUDA.
-    ``init_checkpoint``: start from that checkpoint's weights (same architecture and classes) with a
-    fresh optimizer, e.g. to fine-tune at a lower learning rate; ignored when resuming.
-    ``training_objects``: object ids of the training data, recorded in the checkpoints.
-    ``split_negatives``: weigh the negatives on the target object apart from the rest in the score
-    loss (see `perception.loss`); only with attention, where the two differ.
+    ``resume``: continue from out_dir/last.pt when it exists. ``init_checkpoint``: start from that
+    checkpoint's weights (same architecture and classes) with a fresh optimizer, e.g. to fine-tune at a
+    lower learning rate; ignored when resuming. ``command``: the command line, recorded in the
+    checkpoints and run.json. ``preprocess`` (e.g. ``{"input_width_px": 320}``) and ``training_objects``
+    (the object ids of the training data) are recorded in the checkpoints for the detector and `cell eval`.
+    ``cfg.split_negatives`` applies only with attention, where the two kinds of negatives differ.
     Returns ``{"history": [per-epoch dicts], "best": metric, "best_path", "last_path", "epochs_run"}``.
     """
-    if epochs < 1:
-        raise PerceptionError(f"epochs must be >= 1, got {epochs}")
-    if batch_size < 1:
-        raise PerceptionError(f"batch_size must be >= 1, got {batch_size}")
+    if not isinstance(cfg, TrainConfig):
+        raise PerceptionError(
+            f"train() takes a perception.config.TrainConfig, got {type(cfg).__name__}; build one with "
+            "TrainConfig(model={...}, epochs=..., ...)"
+        )
+    model_cfg, class_names = _check_data(cfg, train_set, val_set)
+    distributed, rank, world, device = _dist_setup(device)
+    run = _Run(
+        cfg=cfg, model_cfg=model_cfg, class_names=class_names, out_dir=Path(out_dir), device=device,
+        distributed=distributed, rank=rank, world=world, command=command, progress=progress,
+        preprocess=preprocess, training_objects=training_objects,
+        loss_options={"split_negatives": bool(cfg.split_negatives and model_cfg["attention"])},
+    )
+    try:
+        return _train(run, train_set, val_set, resume=resume, init_checkpoint=init_checkpoint)
+    finally:
+        if distributed and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+@dataclass(frozen=True)
+class _Run:
+    """What one training run is given and where it writes; fixed for the whole run."""
+
+    cfg: TrainConfig
+    model_cfg: dict[str, Any]  # resolved (`resolve_config`), n_classes from the data
+    class_names: list[str]
+    out_dir: Path
+    device: torch.device
+    distributed: bool
+    rank: int
+    world: int
+    command: str
+    progress: bool
+    preprocess: dict[str, Any] | None
+    training_objects: Sequence[str] | None
+    loss_options: dict[str, Any]
+
+    @property
+    def last_path(self) -> Path:
+        return self.out_dir / LAST
+
+    @property
+    def best_path(self) -> Path:
+        return self.out_dir / BEST
+
+    @property
+    def use_amp(self) -> bool:
+        return self.device.type == "cuda"
+
+
+@dataclass
+class _Optimisation:
+    """The bare model (evaluated and saved) and what updates it."""
+
+    net: AttentionGraspNet
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LambdaLR
+    scaler: torch.amp.GradScaler
+
+    def state(self, use_amp: bool) -> dict[str, Any]:
+        """What resuming needs besides the weights."""
+        return {
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "scaler": self.scaler.state_dict() if use_amp else None,
+        }
+
+
+@dataclass
+class _Progress:
+    """Where the run stands: the first epoch still to run, the best metric so far, one record per epoch."""
+
+    start_epoch: int = 0
+    best: float = -math.inf
+    history: list[dict[str, Any]] = field(default_factory=list)
+
+
+def _train(run: _Run, train_set: Any, val_set: Any, *, resume: bool, init_checkpoint: str | Path | None) -> dict:
+    _seed_everything(run.cfg.seed + run.rank)
+    opt = _build_optimisation(run)
+    progress = _resume(run, opt) if resume else _Progress()
+    if init_checkpoint is not None and progress.start_epoch == 0:
+        _start_from(run, opt, init_checkpoint)
+    if run.rank == 0:
+        _write_run_info(run, train_set, val_set, progress.start_epoch)
+    model = _distributed(run, opt.net)
+    views, sampler = _training_views(run, train_set)
+    for epoch in range(progress.start_epoch, run.cfg.epochs):
+        loader = _epoch_loader(run, views, sampler, epoch)
+        train_loss = _train_epoch(run, opt, model, loader, epoch)
+        if run.rank == 0:
+            _end_epoch(run, opt, progress, val_set, epoch, train_loss)
+        if run.distributed:
+            dist.barrier()
+    return {
+        "history": progress.history,
+        "best": progress.best,
+        "best_path": run.best_path,
+        "last_path": run.last_path,
+        "epochs_run": run.cfg.epochs - progress.start_epoch,
+    }
+
+
+# --- set-up ---------------------------------------------------------------------------------------
+
+
+def _check_data(cfg: TrainConfig, train_set: Any, val_set: Any) -> tuple[dict[str, Any], list[str]]:
+    """The resolved model config and the class names, after checking that the data fits them."""
     class_names = [str(n) for n in getattr(train_set, "class_names", [])]
     if not class_names:
         raise PerceptionError("train_set needs class_names (index 0 = background)")
@@ -246,258 +335,236 @@ def train(
         )
     if len(train_set) == 0:
         raise PerceptionError("train_set is empty")
-    cfg = dict(model_cfg)
-    cfg.setdefault("n_classes", len(class_names))
-    cfg = resolve_config(cfg)
-    if cfg["n_classes"] != len(class_names):
+    model_cfg = resolve_config({"n_classes": len(class_names), **cfg.model})
+    if model_cfg["n_classes"] != len(class_names):
         raise PerceptionError(
-            f"model_cfg n_classes={cfg['n_classes']} but the dataset has {len(class_names)}: {class_names}"
+            f"model n_classes={model_cfg['n_classes']} but the dataset has {len(class_names)}: {class_names}"
         )
-
-    distributed, rank, world, device = _dist_setup(device)
-    out_dir = Path(out_dir)
-    last_path, best_path = out_dir / LAST, out_dir / BEST
-    try:
-        return _train(
-            cfg,
-            class_names,
-            train_set,
-            val_set,
-            out_dir,
-            last_path,
-            best_path,
-            epochs=epochs,
-            lr=lr,
-            decay=lr_decay_per_epoch,
-            batch_size=batch_size,
-            seed=seed,
-            resume=resume,
-            device=device,
-            command=command,
-            progress=progress,
-            input_size=input_size,
-            augment=augment,
-            num_workers=num_workers,
-            preprocess=preprocess,
-            init_checkpoint=init_checkpoint,
-            training_objects=training_objects,
-            loss_options={"split_negatives": bool(split_negatives and cfg["attention"])},
-            distributed=distributed,
-            rank=rank,
-            world=world,
-        )
-    finally:
-        if distributed and dist.is_initialized():
-            dist.destroy_process_group()
+    return model_cfg, class_names
 
 
-def _train(
-    cfg: dict[str, Any],
-    class_names: Sequence[str],
-    train_set: Any,
-    val_set: Any,
-    out_dir: Path,
-    last_path: Path,
-    best_path: Path,
-    *,
-    epochs: int,
-    lr: float,
-    decay: float,
-    batch_size: int,
-    seed: int,
-    resume: bool,
-    device: torch.device,
-    command: str,
-    progress: bool,
-    input_size: int,
-    augment: bool,
-    num_workers: int,
-    preprocess: dict[str, Any] | None,
-    init_checkpoint: str | Path | None,
-    training_objects: Sequence[str] | None,
-    loss_options: dict[str, Any],
-    distributed: bool,
-    rank: int,
-    world: int,
-) -> dict[str, Any]:
-    _seed_everything(seed + rank)
-    model: torch.nn.Module = build_model(cfg).to(device)
-    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+def _build_optimisation(run: _Run) -> _Optimisation:
+    """A freshly initialised model on the run's device, Adam with the per-epoch lr decay, the AMP scaler."""
+    net = build_model(run.model_cfg).to(run.device)
+    optimizer = torch.optim.Adam(net.parameters(), lr=run.cfg.lr)
+    decay = run.cfg.lr_decay_per_epoch
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda e: lr_factor(e, decay))
-    use_amp = device.type == "cuda"
-    scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
+    scaler = torch.amp.GradScaler("cuda", enabled=run.use_amp)
+    return _Optimisation(net, optimizer, scheduler, scaler)
 
-    start_epoch, best, history = 0, -math.inf, []
-    if resume and last_path.is_file():
-        ckpt = load_checkpoint(
-            last_path, expected_config=cfg, expected_class_names=class_names, map_location=device
-        )
-        load_state(model, ckpt["state_dict"], where=str(last_path))
-        if "optimizer" in ckpt:
-            optimizer.load_state_dict(ckpt["optimizer"])
-        if "scheduler" in ckpt:
-            scheduler.load_state_dict(ckpt["scheduler"])
-        if "scaler" in ckpt and use_amp:
-            scaler.load_state_dict(ckpt["scaler"])
-        start_epoch = int(ckpt["epoch"])
-        best = float(ckpt["metrics"].get("best", -math.inf))
-        history = list(ckpt["metrics"].get("history", []))
-        log.info("resuming from %s at epoch %d", last_path, start_epoch)
-    elif resume:
-        log.info("resume asked but %s does not exist; starting from scratch", last_path)
-    if init_checkpoint is not None and start_epoch == 0:
-        init = load_checkpoint(
-            init_checkpoint, expected_config=cfg, expected_class_names=class_names, map_location=device
-        )
-        load_state(model, init["state_dict"], where=str(init_checkpoint))
-        log.info("starting from the weights of %s (epoch %s)", init_checkpoint, init["epoch"])
 
-    if rank == 0:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        _write_run_info(
-            out_dir,
-            {
-                "command": command,
-                "model_config": cfg,
-                "class_names": list(class_names),
-                "seed": seed,
-                "epochs": epochs,
-                "lr": lr,
-                "lr_decay_per_epoch": decay,
-                "batch_size": batch_size,
-                "input_size": input_size,
-                "augment": augment,
-                "world_size": world,
-                "device": str(device),
-                "train_size": len(train_set),
-                "val_size": None if val_set is None else len(val_set),
-                "resumed_at_epoch": start_epoch,
-            },
-        )
+def _resume(run: _Run, opt: _Optimisation) -> _Progress:
+    """Weights, optimiser state and history from last.pt, or a fresh start when there is none."""
+    if not run.last_path.is_file():
+        log.info("resume asked but %s does not exist; starting from scratch", run.last_path)
+        return _Progress()
+    ckpt = load_checkpoint(
+        run.last_path, expected_config=run.model_cfg, expected_class_names=run.class_names, map_location=run.device
+    )
+    load_state(opt.net, ckpt["state_dict"], where=str(run.last_path))
+    if "optimizer" in ckpt:
+        opt.optimizer.load_state_dict(ckpt["optimizer"])
+    if "scheduler" in ckpt:
+        opt.scheduler.load_state_dict(ckpt["scheduler"])
+    if "scaler" in ckpt and run.use_amp:
+        opt.scaler.load_state_dict(ckpt["scaler"])
+    progress = _Progress(
+        start_epoch=int(ckpt["epoch"]),
+        best=float(ckpt["metrics"].get("best", -math.inf)),
+        history=list(ckpt["metrics"].get("history", [])),
+    )
+    log.info("resuming from %s at epoch %d", run.last_path, progress.start_epoch)
+    return progress
 
-    net: AttentionGraspNet = model  # the bare module, for evaluation and saving
-    if distributed:
-        model = torch.nn.parallel.DistributedDataParallel(
-            model, device_ids=[device.index] if device.type == "cuda" else None
-        )
 
-    ds = GraspTrainingSet(train_set, input_size=input_size, model_config=cfg, augment=augment, seed=seed)
-    sampler = (
-        DistributedSampler(ds, num_replicas=world, rank=rank, shuffle=True, seed=seed)
-        if distributed
-        else None
+def _start_from(run: _Run, opt: _Optimisation, init_checkpoint: str | Path) -> None:
+    """Load another run's weights (same architecture and classes) into the fresh model."""
+    init = load_checkpoint(
+        init_checkpoint, expected_config=run.model_cfg, expected_class_names=run.class_names, map_location=run.device
+    )
+    load_state(opt.net, init["state_dict"], where=str(init_checkpoint))
+    log.info("starting from the weights of %s (epoch %s)", init_checkpoint, init["epoch"])
+
+
+def _write_run_info(run: _Run, train_set: Any, val_set: Any, start_epoch: int) -> None:
+    """run.json: the command, the resolved model config, the training settings, sizes and versions."""
+    info = {
+        "command": run.command,
+        "model_config": run.model_cfg,
+        "class_names": run.class_names,
+        **{k: v for k, v in to_data(run.cfg).items() if k != "model"},
+        "world_size": run.world,
+        "device": str(run.device),
+        "train_size": len(train_set),
+        "val_size": None if val_set is None else len(val_set),
+        "resumed_at_epoch": start_epoch,
+        "versions": versions(),
+    }
+    run.out_dir.mkdir(parents=True, exist_ok=True)
+    tmp = run.out_dir / ".run.json.tmp"
+    tmp.write_text(json.dumps(info, indent=2, default=str))
+    os.replace(tmp, run.out_dir / "run.json")
+
+
+def _distributed(run: _Run, net: AttentionGraspNet) -> torch.nn.Module:
+    """What the training steps run: the model itself, or under torchrun the model in DDP."""
+    if not run.distributed:
+        return net
+    return torch.nn.parallel.DistributedDataParallel(
+        net, device_ids=[run.device.index] if run.device.type == "cuda" else None
     )
 
-    for epoch in range(start_epoch, epochs):
-        ds.set_epoch(epoch)
-        if sampler is not None:
-            sampler.set_epoch(epoch)
-            epoch_sampler = sampler
-        elif len(ds) > 1:
-            epoch_sampler = RandomSampler(ds, generator=torch.Generator().manual_seed(seed * 100003 + epoch))
-        else:
-            epoch_sampler = SequentialSampler(ds)
-        loader = DataLoader(
-            ds,
-            batch_size=batch_size,
-            sampler=epoch_sampler,
-            num_workers=num_workers,
-            pin_memory=device.type == "cuda",
-            drop_last=False,
-        )
-        model.train()
-        sums: dict[str, float] = {}
-        n_steps = 0
-        bar = tqdm(
-            loader,
-            desc=f"epoch {epoch + 1}/{epochs}",
-            disable=not progress or rank != 0,
-            leave=False,
-            dynamic_ncols=True,
-        )
-        for step, batch in enumerate(bar):
-            batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-            with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=use_amp):
-                outputs = model(
-                    batch["image"], batch["target_class"], batch["attention_mask"] if net.attention else None
-                )
-            loss, parts = compute_loss(outputs, batch, **loss_options)
-            check = loss.detach().float().reshape(1).clone()
-            if distributed:
-                dist.all_reduce(check)
-            if not bool(torch.isfinite(check).all()):
-                raise PerceptionError(
-                    f"training loss became {float(check[0])} at epoch {epoch + 1}, step {step + 1} "
-                    f"(parts {parts}); stopped. The last good checkpoint is kept at {last_path} "
-                    f"(if an epoch finished); lower lr={lr} or check the data"
-                )
-            optimizer.zero_grad(set_to_none=True)
-            scaler.scale(loss).backward()
-            scaler.step(optimizer)
-            scaler.update()
-            n_steps += 1
-            for k, v in parts.items():
-                sums[k] = sums.get(k, 0.0) + v
-            bar.set_postfix(loss=f"{parts['total']:.4f}", lr=f"{optimizer.param_groups[0]['lr']:.2e}")
-        bar.close()
-        scheduler.step()
-        train_loss = {k: v / max(n_steps, 1) for k, v in sums.items()}
-        if not _all_finite(net):
-            raise PerceptionError(
-                f"weights became non-finite in epoch {epoch + 1}; stopped without saving. The last good "
-                f"checkpoint is kept at {last_path}"
-            )
 
-        record: dict[str, Any] = {
-            "epoch": epoch + 1,
-            "train_loss": train_loss,
-            "lr": optimizer.param_groups[0]["lr"],
-        }
-        if rank == 0:
-            if val_set is not None and len(val_set) > 0:
-                val = evaluate(
-                    net,
-                    val_set,
-                    class_names=class_names,
-                    device=device,
-                    progress=False,
-                    measure_latency=False,
-                )
-                record["val"] = {k: val[k] for k in ("image_accuracy", "accuracy", "miou")}
-                metric = float(val["image_accuracy"])
-            else:
-                metric = -float(train_loss.get("total", math.inf))
-            improved = metric > best
-            best = max(best, metric)
-            history.append(record)
-            metrics = {"best": best, "current": metric, "history": history}
-            if "val" in record:
-                metrics["val"] = val  # the full table of this epoch (thresholds, per class, mIoU)
-            state = {
-                "optimizer": optimizer.state_dict(),
-                "scheduler": scheduler.state_dict(),
-                "scaler": scaler.state_dict() if use_amp else None,
-            }
-            common = {"model": net, "class_names": class_names, "metrics": metrics, "command": command,
-                      "seed": seed, "epoch": epoch + 1, "preprocess": preprocess,
-                      "training_objects": training_objects}
-            save_checkpoint(last_path, **common, **state)  # last.pt also holds what resuming needs
-            if improved:
-                save_checkpoint(best_path, **common)
-            log.info(
-                "epoch %d/%d: loss %.4f, val metric %.4f (best %.4f)",
-                epoch + 1,
-                epochs,
-                train_loss.get("total", math.nan),
-                metric,
-                best,
+# --- data -----------------------------------------------------------------------------------------
+
+
+def _training_views(run: _Run, train_set: Any) -> tuple[GraspTrainingSet, DistributedSampler | None]:
+    """The augmented training views of `train_set`, and under torchrun the sampler that shards them."""
+    cfg = run.cfg
+    views = GraspTrainingSet(
+        train_set, input_size=cfg.input_size, model_config=run.model_cfg, augment=cfg.augment, seed=cfg.seed
+    )
+    sampler = (
+        DistributedSampler(views, num_replicas=run.world, rank=run.rank, shuffle=True, seed=cfg.seed)
+        if run.distributed
+        else None
+    )
+    return views, sampler
+
+
+def _epoch_loader(
+    run: _Run, views: GraspTrainingSet, sampler: DistributedSampler | None, epoch: int
+) -> DataLoader:
+    """The batches of one epoch: that epoch's augmentation draw, in an order seeded by (seed, epoch)."""
+    views.set_epoch(epoch)
+    if sampler is not None:
+        sampler.set_epoch(epoch)
+        epoch_sampler = sampler
+    elif len(views) > 1:
+        epoch_sampler = RandomSampler(views, generator=torch.Generator().manual_seed(run.cfg.seed * 100003 + epoch))
+    else:
+        epoch_sampler = SequentialSampler(views)
+    return DataLoader(
+        views,
+        batch_size=run.cfg.batch_size,
+        sampler=epoch_sampler,
+        num_workers=run.cfg.num_workers,
+        pin_memory=run.device.type == "cuda",
+        drop_last=False,
+    )
+
+
+# --- one epoch ------------------------------------------------------------------------------------
+
+
+def _train_epoch(
+    run: _Run, opt: _Optimisation, model: torch.nn.Module, loader: DataLoader, epoch: int
+) -> dict[str, float]:
+    """One pass over `loader` with an optimiser step per batch, then the lr decay; the mean loss parts."""
+    model.train()
+    sums: dict[str, float] = {}
+    n_steps = 0
+    bar = tqdm(
+        loader,
+        desc=f"epoch {epoch + 1}/{run.cfg.epochs}",
+        disable=not run.progress or run.rank != 0,
+        leave=False,
+        dynamic_ncols=True,
+    )
+    for step, batch in enumerate(bar):
+        batch = {k: v.to(run.device, non_blocking=True) for k, v in batch.items()}
+        with torch.autocast(device_type=run.device.type, dtype=torch.float16, enabled=run.use_amp):
+            outputs = model(
+                batch["image"], batch["target_class"], batch["attention_mask"] if opt.net.attention else None
             )
-        if distributed:
-            dist.barrier()
-    return {
-        "history": history,
-        "best": best,
-        "best_path": best_path,
-        "last_path": last_path,
-        "epochs_run": epochs - start_epoch,
+        loss, parts = compute_loss(outputs, batch, **run.loss_options)
+        _stop_unless_finite(run, loss, parts, epoch, step)
+        opt.optimizer.zero_grad(set_to_none=True)
+        opt.scaler.scale(loss).backward()
+        opt.scaler.step(opt.optimizer)
+        opt.scaler.update()
+        n_steps += 1
+        for k, v in parts.items():
+            sums[k] = sums.get(k, 0.0) + v
+        bar.set_postfix(loss=f"{parts['total']:.4f}", lr=f"{opt.optimizer.param_groups[0]['lr']:.2e}")
+    bar.close()
+    opt.scheduler.step()
+    if not _all_finite(opt.net):
+        raise PerceptionError(
+            f"weights became non-finite in epoch {epoch + 1}; stopped without saving. The last good "
+            f"checkpoint is kept at {run.last_path}"
+        )
+    return {k: v / max(n_steps, 1) for k, v in sums.items()}
+
+
+def _stop_unless_finite(run: _Run, loss: torch.Tensor, parts: dict, epoch: int, step: int) -> None:
+    """PerceptionError when the loss (on any rank) is not finite: before the step that would spoil the weights."""
+    check = loss.detach().float().reshape(1).clone()
+    if run.distributed:
+        dist.all_reduce(check)
+    if not bool(torch.isfinite(check).all()):
+        raise PerceptionError(
+            f"training loss became {float(check[0])} at epoch {epoch + 1}, step {step + 1} "
+            f"(parts {parts}); stopped. The last good checkpoint is kept at {run.last_path} "
+            f"(if an epoch finished); lower lr={run.cfg.lr} or check the data"
+        )
+
+
+# --- validation and checkpoints (rank 0) ----------------------------------------------------------
+
+
+def _end_epoch(
+    run: _Run, opt: _Optimisation, progress: _Progress, val_set: Any, epoch: int, train_loss: dict[str, float]
+) -> None:
+    """Validate, record the epoch, write last.pt (and best.pt when it improved), log one line."""
+    record: dict[str, Any] = {
+        "epoch": epoch + 1,
+        "train_loss": train_loss,
+        "lr": opt.optimizer.param_groups[0]["lr"],
     }
+    metric, val = _validate(run, opt.net, val_set, train_loss)
+    if val is not None:
+        record["val"] = {k: val[k] for k in ("image_accuracy", "accuracy", "miou")}
+    improved = metric > progress.best
+    progress.best = max(progress.best, metric)
+    progress.history.append(record)
+    metrics = {"best": progress.best, "current": metric, "history": progress.history}
+    if val is not None:
+        metrics["val"] = val  # the full table of this epoch (thresholds, per class, mIoU)
+    _save_checkpoints(run, opt, metrics, epoch + 1, improved)
+    log.info(
+        "epoch %d/%d: loss %.4f, val metric %.4f (best %.4f)",
+        epoch + 1,
+        run.cfg.epochs,
+        train_loss.get("total", math.nan),
+        metric,
+        progress.best,
+    )
+
+
+def _validate(
+    run: _Run, net: AttentionGraspNet, val_set: Any, train_loss: dict[str, float]
+) -> tuple[float, dict[str, Any] | None]:
+    """The epoch's metric (higher is better) and the full validation table: image-wise accuracy on
+    `val_set`, or without validation data the negated training loss (and no table)."""
+    if val_set is None or len(val_set) == 0:
+        return -float(train_loss.get("total", math.inf)), None
+    val = evaluate(net, val_set, class_names=run.class_names, device=run.device, progress=False, measure_latency=False)
+    return float(val["image_accuracy"]), val
+
+
+def _save_checkpoints(run: _Run, opt: _Optimisation, metrics: dict[str, Any], epoch: int, improved: bool) -> None:
+    """last.pt with what resuming needs; best.pt (weights only) when the epoch improved the metric."""
+    common = {
+        "model": opt.net,
+        "class_names": run.class_names,
+        "metrics": metrics,
+        "command": run.command,
+        "seed": run.cfg.seed,
+        "epoch": epoch,
+        "preprocess": run.preprocess,
+        "training_objects": run.training_objects,
+    }
+    save_checkpoint(run.last_path, **common, **opt.state(run.use_amp))
+    if improved:
+        save_checkpoint(run.best_path, **common)

@@ -3,8 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import logging
+import shlex
+from collections.abc import Sequence
 from pathlib import Path
+
+from perception.config import TrainConfig
 
 HELP = "rerun the Table I ablation: train each variant with one config, evaluate all on one test set"
 EXAMPLE = (
@@ -33,32 +39,61 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true", help="continue each variant from its last.pt")
 
 
-def run(args: argparse.Namespace) -> int:
-    from cell.commands import train as train_cmd
-    from cell.commands.eval import open_dataset
-    from perception.detector import GraspDetector
-    from perception.evaluate import evaluate
+def main(args: argparse.Namespace) -> int:
+    from cell.args import command_line
+    from cell.commands.train import load_train_config
 
-    out = Path(args.out)
-    wanted = set(args.variants or [r[0] for r in ROWS])
-    test_set = open_dataset(args.test, "all")
-    device = train_cmd.resolve_device(args.device)
+    cfg = load_train_config(args.config, args.epochs)
+    return run(cfg, args.data, args.test, args.out, variants=args.variants, device=args.device, resume=args.resume,
+               command=command_line(args))
+
+
+def row_config(cfg: TrainConfig, variant: str) -> TrainConfig:
+    """`cfg` with the model switched to one Table I row (the row's attention and fusion settings)."""
+    return dataclasses.replace(cfg, model={**cfg.model, "variant": variant})
+
+
+def run(
+    cfg: TrainConfig,
+    data: Sequence[str],
+    test: str,
+    out: str | Path,
+    *,
+    variants: Sequence[str] | None = None,
+    device: str = "auto",
+    resume: bool = False,
+    command: str = "",
+) -> int:
+    """Train every Table I row (or `variants`) with `cfg` on `data` into `out/<variant>`, evaluate each
+    best.pt on `test`, write out/table.json and print the table beside the paper's figures."""
+    from perception.datasets import open_dataset, open_training_data
+    from perception.detector import GraspDetector
+    from perception.device import resolve_device
+    from perception.evaluate import evaluate
+    from perception.train import train
+
+    logging.getLogger("perception.train").setLevel(logging.INFO)  # a line per epoch while a row trains
+    out = Path(out)
+    wanted = set(variants or [r[0] for r in ROWS])
+    device = resolve_device(device)
+    test_set = open_dataset(test, "all")
+    # Every row trains and validates on the same lists: the data is read once.
+    sets = open_training_data(data, "image", val_max_images=cfg.val_max_images, seed=cfg.seed)
     table = []
     for variant, label, paper in ROWS:
         if variant not in wanted:
             continue
-        targs = argparse.Namespace(
-            config=args.config, data=args.data, out=str(out / variant), resume=args.resume, epochs=args.epochs,
-            variant=variant, device=args.device, split="image", no_progress=False, init=None,
-            argv=[*args.argv, "#", variant],
+        res = train(
+            row_config(cfg, variant), sets.train_set, sets.val_set, out / variant, resume=resume, device=device,
+            command=f"{command} {shlex.join(['#', variant])}", preprocess={"input_width_px": sets.input_width_px},
+            training_objects=sets.training_objects,
         )
-        train_cmd.run(targs)
-        det = GraspDetector.from_checkpoint(out / variant / "best.pt", device=device)
-        res = evaluate(det, test_set, device=device, measure_latency=True)
+        det = GraspDetector.from_checkpoint(res["best_path"], device=device)
+        scores = evaluate(det, test_set, device=device, measure_latency=True)
         table.append({
             "variant": variant, "row": label, "paper_cornell_percent": paper,
-            "image_accuracy_percent": res["image_accuracy"] * 100, "miou_percent": res["miou"] * 100,
-            "latency_ms_median": res.get("latency_ms_median"),
+            "image_accuracy_percent": scores["image_accuracy"] * 100, "miou_percent": scores["miou"] * 100,
+            "latency_ms_median": scores.get("latency_ms_median"),
         })
     out.mkdir(parents=True, exist_ok=True)
     (out / "table.json").write_text(json.dumps(table, indent=1))

@@ -34,7 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--poses", type=int, help="number of poses to visit (default: calibration.poses)")
 
 
-def run(args: argparse.Namespace) -> int:
+def main(args: argparse.Namespace) -> int:
     from cell.args import command_line, config_from_args
 
     cfg = config_from_args(args)

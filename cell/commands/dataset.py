@@ -4,6 +4,13 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+from cell.core.errors import ConfigError
+
+if TYPE_CHECKING:
+    from cell.config import CellConfig
 
 HELP = "render synthetic grasp datasets in the simulated cell, or validate and count a dataset"
 EXAMPLE = (
@@ -36,46 +43,67 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     ins.add_argument("--json", action="store_true", help="print one JSON object")
 
 
-def run(args: argparse.Namespace) -> int:
-    return {"inspect": _inspect, "synth": _synth}[args.dataset_command](args)
-
-
-def _synth(args: argparse.Namespace) -> int:
+def main(args: argparse.Namespace) -> int:
+    if args.dataset_command == "inspect":
+        return inspect(args.root, as_json=args.json)
+    from cell.args import command_line
     from cell.config import load_config, shipped_config_path
-    from cell.core.errors import ConfigError
+
+    cfg = load_config(args.config or shipped_config_path("sim.yaml"))
+    options = SynthOptions(
+        out=args.out, images=args.images, scene=args.scene, seed=args.seed, width_px=args.width,
+        height_px=args.height, variants=_variants(args.variants), splits=not args.no_splits,
+    )
+    return run(cfg, options, command=command_line(args))
+
+
+@dataclass(frozen=True)
+class SynthOptions:
+    """What `cell dataset synth` renders: where, how many images, which scenes and image size."""
+
+    out: str
+    images: int
+    scene: str = "single"
+    seed: int = 0
+    width_px: int = 640
+    height_px: int = 480
+    variants: list[int] | None = None  # colour variants objects may wear (None: all)
+    splits: bool = True  # write the image-/object-wise split lists
+
+
+def _variants(text: str | None) -> list[int] | None:
+    if text is None:
+        return None
+    try:
+        return [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ConfigError(f"--variants expects comma-separated integers such as 0,1,3,4, got {text!r}") from None
+
+
+def run(cfg: CellConfig, options: SynthOptions, command: str = "") -> int:
+    """Render `options.images` scenes in the simulated cell of `cfg` into a Cornell-layout dataset."""
     from cell.wiring import description_of, sim_world_spec
     from drivers.sim import SimWorld
     from perception.datasets import make_splits
     from perception.datasets.synth import write_synthetic
 
-    cfg = load_config(args.config or shipped_config_path("sim.yaml"))
+    o = options
     if not cfg.is_sim:
         raise ConfigError(f"{cfg.source}: has no sim section; `cell dataset synth` renders in the simulated cell")
-    if not (32 <= args.width <= 4096 and 32 <= args.height <= 4096):
-        raise ConfigError(f"--width/--height must be within 32..4096 px, got {args.width}x{args.height}")
-    variants = None
-    if args.variants is not None:
-        try:
-            variants = [int(v) for v in args.variants.split(",") if v.strip()]
-        except ValueError:
-            raise ConfigError(
-                f"--variants expects comma-separated integers such as 0,1,3,4, got {args.variants!r}"
-            ) from None
+    if not (32 <= o.width_px <= 4096 and 32 <= o.height_px <= 4096):
+        raise ConfigError(f"--width/--height must be within 32..4096 px, got {o.width_px}x{o.height_px}")
     world = SimWorld(description_of(cfg), sim_world_spec(cfg))
-    from cell.args import command_line
-
-    command = command_line(args)
     try:
         stats = write_synthetic(
-            world, args.out, n_images=args.images, scene_mode=args.scene, seed=args.seed,
-            width_px=args.width, height_px=args.height, max_opening_m=cfg.robot.gripper.stroke_m,
-            arm_q_rad=cfg.robot.home_rad, command=command, variants=variants,
+            world, o.out, n_images=o.images, scene_mode=o.scene, seed=o.seed,
+            width_px=o.width_px, height_px=o.height_px, max_opening_m=cfg.robot.gripper.stroke_m,
+            arm_q_rad=cfg.robot.home_rad, command=command, variants=o.variants,
         )
     finally:
         world.close()
-    if not args.no_splits:
-        make_splits(args.out, kind="all", seed=args.seed)
-    print(f"wrote {stats.images} images to {args.out}: {stats.positives} grasp rectangles, "
+    if o.splits:
+        make_splits(o.out, kind="all", seed=o.seed)
+    print(f"wrote {stats.images} images to {o.out}: {stats.positives} grasp rectangles, "
           f"{stats.negatives} negatives (colliding), {stats.occluded} occluded and {stats.tilted} tilted frames "
           "left out")
     for name, n in sorted((stats.per_class or {}).items()):
@@ -83,12 +111,13 @@ def _synth(args: argparse.Namespace) -> int:
     return 0
 
 
-def _inspect(args: argparse.Namespace) -> int:
+def inspect(root: str, as_json: bool = False) -> int:
+    """Validate the dataset folder `root` and print its counts (or one JSON object); 1 when it has problems."""
     from perception.datasets import inspect_dataset
 
-    info = inspect_dataset(args.root)
+    info = inspect_dataset(root)
     problems = info.get("missing", [])
-    if args.json:
+    if as_json:
         print(json.dumps(info, default=str))
         return 1 if problems else 0
     print(f"format      {info.get('format', '?')}")

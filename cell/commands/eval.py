@@ -23,36 +23,41 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
-def open_dataset(root: str, split: str):
-    from perception.datasets import CornellDataset, OcidDataset, detect_format
-
-    fmt = detect_format(root)
-    if fmt == "ocid":
-        return OcidDataset(root, split=None if split == "all" else "val")
-    if split == "all":
-        return CornellDataset(root)
-    return CornellDataset(root, split="test", split_kind=split)
+def main(args: argparse.Namespace) -> int:
+    return run(args.checkpoint, args.data, split=args.split, max_images=args.max_images, device=args.device,
+               as_json=args.json)
 
 
-def run(args: argparse.Namespace) -> int:
-    from cell.commands.train import resolve_device
+def run(
+    checkpoint: str | Path | None,
+    data: str,
+    *,
+    split: str = "all",
+    max_images: int | None = None,
+    device: str = "cpu",
+    as_json: bool = False,
+) -> int:
+    """Evaluate `checkpoint` (None: the shipped one) on the dataset folder `data` and print the tables
+    (or one JSON object)."""
     from cell.config import shipped_checkpoint_path
+    from perception.datasets import open_dataset
     from perception.detector import GraspDetector
+    from perception.device import resolve_device
     from perception.evaluate import evaluate
 
-    ckpt = Path(args.checkpoint) if args.checkpoint else shipped_checkpoint_path()
-    device = resolve_device(args.device)
+    ckpt = Path(checkpoint) if checkpoint else shipped_checkpoint_path()
+    device = resolve_device(device)
     det = GraspDetector.from_checkpoint(ckpt, device=device)
-    ds = open_dataset(args.data, args.split)
-    res = evaluate(det, ds, device=device, progress=not args.json, max_images=args.max_images)
+    ds = open_dataset(data, split)
+    res = evaluate(det, ds, device=device, progress=not as_json, max_images=max_images)
     res["checkpoint"] = str(ckpt)
-    res["data"] = str(args.data)
-    res["split"] = args.split
-    if args.json:
+    res["data"] = str(data)
+    res["split"] = split
+    if as_json:
         print(json.dumps(res, default=float))
         return 0
     print(f"checkpoint {ckpt} ({det.describe()})")
-    print(f"data       {args.data} ({args.split}), {res['n_images']} images, {res['n_pairs']} (image, class) pairs")
+    print(f"data       {data} ({split}), {res['n_images']} images, {res['n_pairs']} (image, class) pairs")
     print(f"image-wise accuracy (J 0.25, 30 deg): {res['image_accuracy'] * 100:.2f}%")
     inst = res.get("by_instance")
     if inst:

@@ -1,11 +1,17 @@
-"""Grasp datasets: Cornell and OCID_grasp readers producing `Sample`s, and `inspect_dataset`."""
+"""Grasp datasets: Cornell and OCID_grasp readers producing `Sample`s, `inspect_dataset`, and the data
+sets a training run or an evaluation opens from folders."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 from cell.core.errors import PerceptionError
 from perception.datasets.common import Sample
+from perception.datasets.concat import ConcatSamples
 from perception.datasets.cornell import CornellDataset, inspect_cornell, looks_like_cornell, make_splits
 from perception.datasets.ocid import OcidDataset, inspect_ocid, looks_like_ocid
 
@@ -13,9 +19,12 @@ __all__ = [
     "CornellDataset",
     "OcidDataset",
     "Sample",
+    "TrainingData",
     "detect_format",
     "inspect_dataset",
     "make_splits",
+    "open_dataset",
+    "open_training_data",
 ]
 
 _EXPECTED = (
@@ -51,3 +60,49 @@ def inspect_dataset(root: str | Path) -> dict:
     if fmt == "ocid":
         return inspect_ocid(root)
     return inspect_cornell(root)
+
+
+def open_dataset(root: str | Path, split: str = "all") -> CornellDataset | OcidDataset:
+    """The dataset at `root` for evaluation: every image (`split` "all"), or the test list of its
+    "image" or "object" split (an OCID_grasp folder has one validation list, used for either)."""
+    fmt = detect_format(root)
+    if fmt == "ocid":
+        return OcidDataset(root, split=None if split == "all" else "val")
+    if split == "all":
+        return CornellDataset(root)
+    return CornellDataset(root, split="test", split_kind=split)
+
+
+@dataclass(frozen=True)
+class TrainingData:
+    """What a training run reads from its dataset folders."""
+
+    train_set: ConcatSamples
+    val_set: ConcatSamples
+    # The object instances trained on: `cell eval` reports images of any other instance object-wise.
+    training_objects: list[str]
+    # The training images' width: the detector resizes camera frames of another width to it.
+    input_width_px: int
+
+
+def open_training_data(
+    roots: Sequence[str | Path], split_kind: str = "image", *, val_max_images: int | None = None, seed: int = 0
+) -> TrainingData:
+    """The train and test lists of `split_kind` ("image" or "object") of Cornell-layout folders `roots`,
+    each read as one data set; validation keeps a seeded subset of at most `val_max_images`."""
+    train_parts, val_parts = [], []
+    for d in roots:
+        if not (Path(d) / "splits" / f"{split_kind}_train.txt").is_file():
+            raise PerceptionError(
+                f"{d}: no splits/{split_kind}_train.txt; write the split lists with `cell dataset synth` "
+                "or perception.datasets.make_splits"
+            )
+        train_parts.append(CornellDataset(d, split="train", split_kind=split_kind))
+        val_parts.append(CornellDataset(d, split="test", split_kind=split_kind))
+    train_set = ConcatSamples(train_parts)
+    return TrainingData(
+        train_set=train_set,
+        val_set=ConcatSamples(val_parts, limit=val_max_images, seed=seed),
+        training_objects=sorted(set().union(*(p.object_ids() for p in train_parts))),
+        input_width_px=int(np.asarray(train_set[0].image).shape[1]),
+    )

@@ -29,3 +29,10 @@ def test_no_config_source_is_a_config_error(capsys):
     """`cell check` without --sim or --config says how to pick one."""
     assert main(["check"]) == 2
     assert "--sim" in capsys.readouterr().out
+
+
+def test_check_config_error_is_the_first_line(capsys):
+    """A config file that does not exist is the preflight's one config line, with exit 2."""
+    assert main(["check", "--config", "/nonexistent.yaml"]) == 2
+    out = capsys.readouterr().out.splitlines()
+    assert len(out) == 1 and out[0].startswith("config") and " FAIL " in out[0] and "/nonexistent.yaml" in out[0]

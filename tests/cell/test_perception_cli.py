@@ -95,6 +95,27 @@ def test_train_then_eval(synth_dir, tmp_path, capsys):
     assert "--init" in load_checkpoint(out2 / "last.pt")["command"]
 
 
+def test_ablation_trains_each_row_and_writes_the_table(synth_dir, tmp_path, capsys):
+    """`cell ablation --variants` trains each named Table I row with its switches and tabulates them."""
+    from perception.checkpoint import load_checkpoint
+
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text("model: {backbone: mobilenet_v2, width: 0.25}\nepochs: 2\nlr: 1.0e-3\nbatch_size: 4\n"
+                   "input_size: 64\nval_max_images: 2\n")
+    out = tmp_path / "ablation"
+    assert main(["ablation", "--config", str(cfg), "--data", str(synth_dir), "--test", str(synth_dir),
+                 "--out", str(out), "--epochs", "1", "--variants", "baseline_f3", "both_c4", "--device", "cpu"]) == 0
+    table = json.loads((out / "table.json").read_text())
+    assert [r["variant"] for r in table] == ["baseline_f3", "both_c4"]
+    assert all(0.0 <= r["image_accuracy_percent"] <= 100.0 for r in table)
+    assert "+ attention" not in capsys.readouterr().out  # only the rows asked for are printed
+    for variant, attention, level in (("baseline_f3", False, "F3"), ("both_c4", True, "C4")):
+        ck = load_checkpoint(out / variant / "best.pt")
+        assert ck["epoch"] == 1  # --epochs overrides the config's 2
+        assert (ck["model_config"]["attention"], ck["model_config"]["grasp_level"]) == (attention, level)
+        assert ck["command"].startswith("cell ablation") and ck["command"].endswith(f"'#' {variant}")
+
+
 @pytest.mark.parametrize(
     ("argv", "message"),
     [

@@ -13,6 +13,7 @@ import torch
 import perception.train as train_mod
 from cell.core.errors import PerceptionError
 from perception.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
+from perception.config import TrainConfig
 from perception.datasets.common import Sample
 from perception.datasets.cornell import CornellDataset
 from perception.detector import Detection, GraspDetector
@@ -73,16 +74,10 @@ def overfit(tmp_path_factory) -> dict:
     # A decoder of 16 channels at this width: with 4 a class can lose all its live units and never appear.
     cfg = {"backbone": "vgg16", "width": 0.125, "variant": "both_c3", "fusion_channels": [128, 128, 128, 128]}
     res = train(
-        cfg,
+        TrainConfig(model=cfg, epochs=30, lr=3e-3, batch_size=4, seed=0, input_size=64, augment=False),
         train_set,
         None,
         out_dir,
-        epochs=30,
-        lr=3e-3,
-        batch_size=4,
-        seed=0,
-        input_size=64,
-        augment=False,
         progress=False,
         command="pytest overfit",
     )
@@ -120,6 +115,8 @@ def test_run_directory_records_config_and_command(overfit) -> None:
     info = json.loads((overfit["out_dir"] / "run.json").read_text())
     assert info["command"] == "pytest overfit"
     assert info["model_config"]["backbone"] == "vgg16" and info["model_config"]["attention"] is True
+    assert info["epochs"] == 30 and info["batch_size"] == 4 and info["split_negatives"] is False
+    assert info["versions"]["torch"].startswith(torch.__version__.split("+")[0]) and "cell" in info["versions"]
     assert (overfit["out_dir"] / "best.pt").is_file() and (overfit["out_dir"] / "last.pt").is_file()
 
 
@@ -198,15 +195,10 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path: Path, monkeypat
     monkeypatch.setattr(train_mod, "compute_loss", flaky)
     with pytest.raises(PerceptionError, match=r"loss became nan at epoch 2.*last good checkpoint"):
         train(
-            TINY_CFG,
+            TrainConfig(model=TINY_CFG, epochs=3, lr=1e-3, batch_size=1, input_size=64, augment=False),
             data,
             None,
             tmp_path,
-            epochs=3,
-            lr=1e-3,
-            batch_size=1,
-            input_size=64,
-            augment=False,
             progress=False,
         )
     ckpt = load_checkpoint(tmp_path / "last.pt")
@@ -217,15 +209,16 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path: Path, monkeypat
 def test_resume_continues_from_last_checkpoint(tmp_path: Path) -> None:
     """resume=True continues after the epochs in last.pt; a different architecture refuses to resume."""
     data = ListDataset(_scenes(2), CLASSES)
-    kw = {"lr": 1e-3, "batch_size": 2, "input_size": 64, "augment": True, "progress": False, "seed": 3}
-    train(TINY_CFG, data, data, tmp_path, epochs=1, **kw)
-    res = train(TINY_CFG, data, data, tmp_path, epochs=2, resume=True, **kw)
+    kw = {"lr": 1e-3, "batch_size": 2, "input_size": 64, "augment": True, "seed": 3}
+    train(TrainConfig(model=TINY_CFG, epochs=1, **kw), data, data, tmp_path, progress=False)
+    res = train(TrainConfig(model=TINY_CFG, epochs=2, **kw), data, data, tmp_path, resume=True, progress=False)
     assert res["epochs_run"] == 1
     ckpt = load_checkpoint(tmp_path / "last.pt")
     assert ckpt["epoch"] == 2 and [h["epoch"] for h in ckpt["metrics"]["history"]] == [1, 2]
     assert "optimizer" in ckpt and "val" in ckpt["metrics"]["history"][-1]
     with pytest.raises(PerceptionError, match="another architecture"):
-        train({**TINY_CFG, "variant": "fusion_c3"}, data, data, tmp_path, epochs=3, resume=True, **kw)
+        other = TrainConfig(model={**TINY_CFG, "variant": "fusion_c3"}, epochs=3, **kw)
+        train(other, data, data, tmp_path, resume=True, progress=False)
 
 
 def test_lr_decay_is_time_based_per_epoch() -> None:
@@ -262,14 +255,11 @@ def test_cornell_train_checkpoint_detector_evaluate(tmp_path: Path) -> None:
     root = write_cornell(tmp_path / "cornell", n_images=4, size=(96, 128), seed=1)
     data = CornellDataset(root)
     res = train(
-        {"backbone": "resnet18", "width": 0.125},  # the light model's backbone, tiny
+        # the light model's backbone, tiny
+        TrainConfig(model={"backbone": "resnet18", "width": 0.125}, epochs=2, lr=1e-3, batch_size=2, input_size=64),
         data,
         data,
         tmp_path / "run",
-        epochs=2,
-        lr=1e-3,
-        batch_size=2,
-        input_size=64,
         progress=False,
         command="pytest e2e",
     )

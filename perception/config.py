@@ -1,0 +1,53 @@
+"""The perception room's config section: one training run (a `cell/configs/train-*.yaml` file).
+
+`TrainConfig` validates itself on construction through the one validator (`cell.core.validate`), so a
+config built in code (the ablation's per-row configs, tests) is checked exactly like one read from YAML
+with `from_data(TrainConfig, data, path)`. Importing this module pulls in no torch; building a config
+checks the model section with the model's own rules (`perception.model.resolve_config`, loaded then).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+from cell.core.errors import PerceptionError
+from cell.core.validate import ConfigSection, FieldError
+
+__all__ = ["TrainConfig"]
+
+
+def _light_model() -> dict[str, Any]:
+    return {"backbone": "resnet18", "width": 0.5}
+
+
+@dataclass(frozen=True)
+class TrainConfig(ConfigSection):
+    """A training run's settings: the model section (see `perception.model.resolve_config`; ``n_classes``
+    comes from the data when left out) and the optimiser, augmentation and validation settings."""
+
+    SECTION: ClassVar[str] = ""  # a training config file is a section of its own, keys at the top level
+
+    model: dict[str, Any] = field(default_factory=_light_model)
+    epochs: int = field(default=10, metadata={"min": 1, "max": 10000})
+    lr: float = field(default=1e-4, metadata={"gt": 0.0, "max": 1.0})
+    # Keras-style time-based decay, once per epoch: lr_e = lr / (1 + decay * e) (see perception.train).
+    lr_decay_per_epoch: float = field(default=8e-5, metadata={"min": 0.0, "max": 1.0})
+    batch_size: int = field(default=1, metadata={"min": 1, "max": 4096})
+    seed: int = 0
+    input_size: int = field(default=480, metadata={"min": 32, "max": 4096})
+    augment: bool = True
+    num_workers: int = field(default=0, metadata={"min": 0, "max": 64})
+    val_max_images: int = field(default=500, metadata={"min": 1})
+    # Score loss: average the negatives on the target object apart from those off it (perception.loss).
+    split_negatives: bool = False
+
+    def validate(self) -> None:
+        # The model's rules (known keys, variants, backbones) are the model's own; checking them here
+        # makes a bad model section fail when the config is built, before any data is read.
+        from perception.model import resolve_config
+
+        try:
+            resolve_config({"n_classes": 2, **self.model})
+        except PerceptionError as e:
+            raise FieldError("model", str(e)) from None
