@@ -5,17 +5,18 @@ from __future__ import annotations
 import math
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from cell.core.errors import CellError, ConfigError
+from cell.core.validate import closest
 
 if TYPE_CHECKING:
     from cell.config import CellConfig
 
-__all__ = ["report_config_error", "run_preflight"]
+__all__ = ["check_target", "report_config_error", "run_preflight"]
 
 
 class _Report:
@@ -100,10 +101,15 @@ def run_preflight(cfg: CellConfig, *, connect: bool = True) -> int:
         from perception.detector import GraspDetector
 
         det = GraspDetector.from_checkpoint(cfg.checkpoint_path)
+        state["classes"] = det.object_classes
         return f"{cfg.checkpoint_path.name}: {det.describe()}"
 
+    def target() -> str:
+        return check_target(cfg.task.target, state["classes"], cfg.checkpoint_path.name)
+
     rep.run("calibration", calibration)
-    rep.run("checkpoint", checkpoint)
+    if rep.run("checkpoint", checkpoint):
+        rep.run("target", target)
 
     if rep.failed == 0 or "model" in state:
         from cell.wiring import build_devices
@@ -127,6 +133,17 @@ def run_preflight(cfg: CellConfig, *, connect: bool = True) -> int:
         print(f"{rep.failed} component(s) failed", file=sys.stderr)
         return 1
     return 0
+
+
+def check_target(target: str, classes: Sequence[str], checkpoint: str) -> str:
+    """The preflight line for `task.target`; `ConfigError` listing the valid names when the checkpoint
+    `checkpoint` has no class `target` (its object classes are `classes`)."""
+    if target not in classes:
+        raise ConfigError(
+            f"task.target {target!r} is not a class of {checkpoint}{closest(target, classes)}; "
+            f"valid targets: {', '.join(classes)}; set task.target to one of them"
+        )
+    return f"task.target {target!r} is a class of {checkpoint}"
 
 
 def _check_arm(arm) -> str:

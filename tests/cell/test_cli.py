@@ -31,6 +31,17 @@ def test_no_config_source_is_a_config_error(capsys):
     assert "--sim" in capsys.readouterr().out
 
 
+def test_check_refuses_a_target_the_checkpoint_does_not_know(capsys):
+    """`cell check --sim --set task.target=cupp` fails with one line naming 'cupp' and the valid classes."""
+    code = main(["check", "--sim", "--no-connect", "--set", "task.target=cupp"])
+    captured = capsys.readouterr()
+    assert code != 0 and "Traceback" not in captured.err
+    bad = [line for line in captured.out.splitlines() if " FAIL " in line]
+    assert len(bad) == 1 and bad[0].startswith("target")
+    assert "'cupp'" in bad[0] and "did you mean 'cup'?" in bad[0] and "valid targets:" in bad[0]
+    assert "stapler" in bad[0] and "cup" in bad[0].split("valid targets:")[1]
+
+
 def test_check_config_error_is_the_first_line(capsys):
     """A config file that does not exist is the preflight's one config line, with exit 2."""
     assert main(["check", "--config", "/nonexistent.yaml"]) == 2
