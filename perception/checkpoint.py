@@ -28,6 +28,7 @@ __all__ = [
     "load_checkpoint",
     "load_state",
     "model_from_checkpoint",
+    "network_and_classes",
     "save_checkpoint",
 ]
 
@@ -35,6 +36,22 @@ log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = 1
 _REQUIRED = ("format", "state_dict", "model_config", "class_names", "epoch")
+
+
+def network_and_classes(
+    model: torch.nn.Module, class_names: Sequence[str], user: str
+) -> tuple[AttentionGraspNet, list[str]]:
+    """The bare network of `model` (a DDP wrapper's ``.module``) and `class_names` as strings, after
+    checking there is one name per model class; PerceptionError naming `user` otherwise."""
+    net = getattr(model, "module", model)
+    if not isinstance(net, AttentionGraspNet):
+        raise PerceptionError(f"{user} needs an AttentionGraspNet, got {type(net).__name__}")
+    names = [str(n) for n in class_names]
+    if len(names) != net.n_classes:
+        raise PerceptionError(
+            f"{user}: {len(names)} class names given for a model with n_classes={net.n_classes}: {names}"
+        )
+    return net, names
 
 
 def save_checkpoint(
@@ -60,14 +77,7 @@ def save_checkpoint(
     instances (dataset object ids) the model was trained on, so that an evaluation can tell images of
     unseen instances (object-wise) from the rest. Returns the path.
     """
-    net = getattr(model, "module", model)
-    if not isinstance(net, AttentionGraspNet):
-        raise PerceptionError(f"save_checkpoint needs an AttentionGraspNet, got {type(net).__name__}")
-    names = [str(n) for n in class_names]
-    if len(names) != net.n_classes:
-        raise PerceptionError(
-            f"class_names has {len(names)} entries but the model has n_classes={net.n_classes}"
-        )
+    net, names = network_and_classes(model, class_names, "save_checkpoint")
     ckpt: dict[str, Any] = {
         "format": CHECKPOINT_FORMAT,
         "state_dict": {k: v.detach().cpu() for k, v in net.state_dict().items()},

@@ -20,7 +20,7 @@ from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from cell.core.errors import PerceptionError
-from perception.checkpoint import model_from_checkpoint
+from perception.checkpoint import model_from_checkpoint, network_and_classes
 from perception.grasp import Detection, GraspRect
 from perception.model import AttentionGraspNet
 
@@ -62,14 +62,7 @@ class GraspDetector:
         input_width_px: int | None = None,
         info: dict | None = None,
     ) -> None:
-        net = getattr(model, "module", model)
-        if not isinstance(net, AttentionGraspNet):
-            raise PerceptionError(f"GraspDetector needs an AttentionGraspNet, got {type(net).__name__}")
-        names = [str(n) for n in class_names]
-        if len(names) != net.n_classes:
-            raise PerceptionError(
-                f"{len(names)} class names given for a model with n_classes={net.n_classes}: {names}"
-            )
+        net, names = network_and_classes(model, class_names, "GraspDetector")
         if not 0.0 <= min_object_fraction < 1.0:
             raise PerceptionError(f"min_object_fraction must be in [0, 1), got {min_object_fraction}")
         self.device = torch.device(device)

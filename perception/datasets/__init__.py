@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from cell.core.errors import PerceptionError
-from perception.datasets.common import Sample
+from perception.datasets.common import Sample, require_root
 from perception.datasets.concat import ConcatSamples
 from perception.datasets.cornell import CornellDataset, inspect_cornell, looks_like_cornell, make_splits
 from perception.datasets.ocid import OcidDataset, inspect_ocid, looks_like_ocid
@@ -35,11 +35,7 @@ _EXPECTED = (
 
 def detect_format(root: str | Path) -> str:
     """The format of the dataset at root, "ocid" or "cornell"; PerceptionError when neither is found."""
-    p = Path(root)
-    if not p.is_dir():
-        raise PerceptionError(
-            f"dataset root {str(p)!r} does not exist or is not a directory; expected {_EXPECTED}"
-        )
+    p = require_root(root, _EXPECTED)
     # OCID first: its sequences never hold pcdNNNN files, while a Cornell root has no data_split/.
     if looks_like_ocid(p):
         return "ocid"

@@ -136,6 +136,17 @@ def read_mask(path: Path) -> np.ndarray:
 PLATE_EDGES = ("first", "second")
 
 
+
+def read_mask_for(path: Path, shape: tuple[int, int]) -> tuple[np.ndarray, bool]:
+    """The class-id mask at `path` for an image of (H, W) `shape`, and whether there was one: an image
+    without a mask file gets an all-background mask (and False); a mask of another size is an error."""
+    if not path.is_file():
+        return np.zeros(shape, dtype=np.uint8), False
+    mask = read_mask(path)
+    if mask.shape != tuple(shape):
+        raise PerceptionError(f"mask {str(path)!r} is {mask.shape}, image is {tuple(shape)}")
+    return mask, True
+
 def check_plate_edge(plate_edge: str) -> str:
     """Validate a ``plate_edge`` argument ("first": p0-p1 is a jaw plate; "second": p1-p2 is)."""
     if plate_edge not in PLATE_EDGES:

@@ -42,6 +42,7 @@ from perception.datasets.common import (
     grasp_classes_from_mask,
     read_class_names,
     read_mask,
+    read_mask_for,
     read_rect_file,
     read_rgb,
     require_root,
@@ -378,15 +379,7 @@ class CornellDataset:
         grasps, _, problems = read_rect_file(e.path("cpos.txt"), self.plate_edge)
         for p in problems:
             log.warning("%s", p)
-        mp = e.path("mask.png")
-        if mp.is_file():
-            mask = read_mask(mp)
-            if mask.shape != (h, w):
-                raise PerceptionError(f"mask {str(mp)!r} is {mask.shape}, image is {(h, w)}")
-            has_mask = True
-        else:
-            mask = np.zeros((h, w), dtype=np.uint8)
-            has_mask = False
+        mask, has_mask = read_mask_for(e.path("mask.png"), (h, w))
         depth = self._depth(e, (h, w)) if self.load_depth else None
         return Sample(
             image=image,

@@ -36,6 +36,7 @@ from perception.datasets.common import (
     grasp_classes_from_mask,
     read_class_names,
     read_mask,
+    read_mask_for,
     read_rect_file,
     read_rgb,
     require_root,
@@ -248,14 +249,7 @@ class OcidDataset:
         root = self.root
         image = read_rgb(e.rgb(root))
         h, w = image.shape[:2]
-        mp = e.mask(root)
-        if mp.is_file():
-            mask = read_mask(mp)
-            if mask.shape != (h, w):
-                raise PerceptionError(f"mask {str(mp)!r} is {mask.shape}, image is {(h, w)}")
-            has_mask = True
-        else:
-            mask, has_mask = np.zeros((h, w), dtype=np.uint8), False
+        mask, has_mask = read_mask_for(e.mask(root), (h, w))
         grasps, classes, _, problems = _read_grasps(root, e, mask if has_mask else None, self.plate_edge)
         for p in problems:
             log.warning("%s", p)

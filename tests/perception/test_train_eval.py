@@ -175,7 +175,7 @@ def test_checkpoint_mismatch_and_corruption(tmp_path: Path) -> None:
     torch.save({"weights": torch.zeros(1)}, tmp_path / "foreign.pt")
     with pytest.raises(PerceptionError, match="not written by save_checkpoint"):
         load_checkpoint(tmp_path / "foreign.pt")
-    with pytest.raises(PerceptionError, match="class_names has 2 entries"):
+    with pytest.raises(PerceptionError, match="save_checkpoint: 2 class names given for a model with n_classes=3"):
         save_checkpoint(tmp_path / "x.pt", model=model, class_names=CLASSES[:2])
 
 
