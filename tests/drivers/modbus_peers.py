@@ -102,22 +102,45 @@ class SimFingers:
 
 
 class Ag95Sim(SimFingers):
-    """AG-95 register map: command 0x0100..0x0104, status 0x0200..0x0202."""
+    """AG-95 register map: command 0x0100..0x0104, status 0x0200..0x0202.
+
+    Strict like a device that only serves the reads its maker's driver makes: a read of more than one
+    status register in one request is refused (Modbus exception 2), and every read is counted, so a test
+    can prove that status comes one register per request. `open_position` is where this device's
+    fingers are fully open (1000 as DH's driver reads it, or 0 for a gripper wired the other way);
+    initialisation ends with the fingers open. A `dead` gripper takes every write and never moves.
+    """
 
     slave_id = 1
 
-    def __init__(self) -> None:
+    def __init__(self, open_position: int = 1000) -> None:
         super().__init__(0.095)
         self.force_pct = 100
         self.speed_pct = 50
         self.init_state = 0
         self.dropped = False
+        self.open_position = open_position
+        self.dead = False
+        self.reads: list[tuple[int, int]] = []  # (address, count) of every read request
+        self.refused_reads = 0
 
     def simdata(self) -> list[SimData]:
         return [
             SimData(0x0100, count=5, values=0, datatype=DataType.REGISTERS),
             SimData(0x0200, count=3, values=0, datatype=DataType.REGISTERS),
         ]
+
+    async def action(self, function_code, start_address, address, count, registers, set_values):
+        if set_values is None:
+            self.reads.append((address, count))
+            if count > 1 and address < 0x0203 and address + count > 0x0200:
+                self.refused_reads += 1
+                return ExcCodes.ILLEGAL_ADDRESS
+        return await super().action(function_code, start_address, address, count, registers, set_values)
+
+    def _width_of(self, count: int) -> float:
+        frac = count / 1000 if self.open_position == 1000 else 1 - count / 1000
+        return frac * self.stroke_m
 
     def on_write(self, address: int, values: list[int]) -> None:
         for reg, value in enumerate(values, start=address):
@@ -128,9 +151,9 @@ class Ag95Sim(SimFingers):
                 self.force_pct = value
             elif reg == 0x0104:
                 self.speed_pct = value
-            elif reg == 0x0103 and self.init_state == 1:
+            elif reg == 0x0103 and self.init_state == 1 and not self.dead:
                 self.dropped = False
-                self.start_motion(value / 1000 * self.stroke_m, self.speed_pct / 100)
+                self.start_motion(self._width_of(value), self.speed_pct / 100)
 
     def on_activated(self) -> None:
         self.init_state = 1
@@ -144,7 +167,8 @@ class Ag95Sim(SimFingers):
             grip = 2
         else:
             grip = 1
-        position = round(self.width_m / self.stroke_m * 1000)
+        frac_open = self.width_m / self.stroke_m
+        position = round((frac_open if self.open_position == 1000 else 1 - frac_open) * 1000)
         registers[0x0200 - start : 0x0203 - start] = [self.init_state, grip, position]
 
     def preset_active(self, width_m: float, holding: bool) -> None:
@@ -283,18 +307,19 @@ def tcp_config(config_cls, port: int, **overrides):
     return config_cls(**values)
 
 
-def make_rig(model: str):
+def make_rig(model: str, sim=None, **config):
+    """A gripper of `model` (config overrides in `config`) and its running peer (`sim`, or a fresh one)."""
     sim_cls, gripper_cls, config_cls = MODELS[model]
-    sim = sim_cls()
+    sim = sim if sim is not None else sim_cls()
     server = LoopbackServer(sim).__enter__()
-    gripper = gripper_cls(tcp_config(config_cls, server.port))
+    gripper = gripper_cls(tcp_config(config_cls, server.port, **config))
     return SimpleNamespace(model=model, sim=sim, server=server, gripper=gripper, stroke_m=sim.stroke_m)
 
 
 @contextmanager
-def rig(model: str):
+def rig(model: str, sim=None, **config):
     """A gripper of `model` wired to its running peer; the gripper disconnects and the peer stops after."""
-    r = make_rig(model)
+    r = make_rig(model, sim, **config)
     try:
         yield r
     finally:

@@ -20,6 +20,7 @@ from drivers.gripper_modbus import (
 )
 from tests.drivers.modbus_peers import (
     MODELS,
+    Ag95Sim,
     tcp_config,
 )
 from tests.drivers.modbus_peers import rig as peer_rig
@@ -227,6 +228,78 @@ def test_ag95_dropped_object_is_no_longer_held(ag95):
     assert state.width_m == pytest.approx(0.0, abs=1e-3)
 
 
+def _position_writes(sim) -> list[int]:
+    return [values[0] for address, values in sim.writes if address == 0x0103]
+
+
+def test_ag95_reads_status_one_register_per_request(ag95):
+    """Every status read is function 0x03 with count 1 (the peer refuses block reads, as a strict device
+    might, and this driver never triggers that)."""
+    ag95.gripper.connect()
+    ag95.gripper.close()
+    ag95.gripper.open(0.04)
+    status_reads = [(a, n) for a, n in ag95.sim.reads if 0x0200 <= a <= 0x0202]
+    assert status_reads and all(n == 1 for _, n in status_reads)
+    assert {a for a, _ in status_reads} == {0x0200, 0x0201, 0x0202}
+    assert ag95.sim.refused_reads == 0
+    with pytest.raises(DeviceError, match=r"0x0200.*exception 2 \(illegal data address\)"):
+        ag95.gripper._read(0x0200, 3)  # the peer is strict: the test above could fail
+    assert ag95.sim.refused_reads == 1
+
+
+def test_ag95_self_test_opens_fully_and_reads_back(ag95):
+    """After activation (fingers already open) the self-test closes a fifth and opens fully again; an
+    active gripper that is not holding is simply opened fully."""
+    ag95.gripper.connect()
+    assert _position_writes(ag95.sim) == [800, 1000]
+    assert ag95.gripper.state().width_m == pytest.approx(ag95.stroke_m, abs=1e-3)
+    ag95.gripper.disconnect()
+    del ag95.sim.writes[:]
+    ag95.sim.preset_active(width_m=0.05, holding=False)
+    ag95.gripper.connect()
+    assert _position_writes(ag95.sim) == [1000]
+    assert ag95.sim.activations == 1
+
+
+def test_ag95_self_test_is_skipped_while_holding(ag95):
+    """A gripper found holding an object is not opened on connect."""
+    ag95.sim.preset_active(width_m=0.03, holding=True)
+    ag95.gripper.connect()
+    assert _position_writes(ag95.sim) == []
+    assert ag95.gripper.state().holding
+
+
+def test_ag95_open_at_zero_is_caught_after_initialisation_and_flipped_by_config():
+    """A gripper whose fingers open at position 0 reads 0 after the initialisation (which ends open): the
+    self-test names the register and the key; with open_position 0 it works."""
+    with peer_rig("ag95", Ag95Sim(open_position=0)) as r:
+        with pytest.raises(DeviceError, match=r"0x0202 reads 0.*set devices\.gripper\.open_position: 0"):
+            r.gripper.connect()
+        assert not r.gripper.is_connected
+    with peer_rig("ag95", Ag95Sim(open_position=0), open_position=0) as r:
+        r.gripper.connect()
+        assert _position_writes(r.sim) == [200, 0]
+        assert r.gripper.state().width_m == pytest.approx(r.stroke_m, abs=1e-3)
+        assert r.gripper.close().width_m == pytest.approx(0.0, abs=1e-3)
+        assert r.sim.width_m == pytest.approx(0.0, abs=1e-3)
+        assert r.gripper.open(0.05).width_m == pytest.approx(0.05, abs=1e-3)
+        assert r.sim.width_m == pytest.approx(0.05, abs=1e-3)
+
+
+def test_ag95_fingers_that_do_not_move_fail_the_self_test(ag95):
+    """A gripper that takes the position write and never moves fails connect naming both registers and
+    the key that skips the check; with the self-test off it connects."""
+    ag95.sim.preset_active(width_m=0.05, holding=False)
+    ag95.sim.dead = True
+    pattern = r"no motion: wrote 1000 to 0x0103 but 0x0202 stayed at 526.*self_test_on_connect"
+    with pytest.raises(DeviceError, match=pattern):
+        ag95.gripper.connect()
+    assert not ag95.gripper.is_connected
+    ag95.gripper = Ag95Gripper(tcp_config(Ag95Config, ag95.server.port, self_test_on_connect=False))
+    ag95.gripper.connect()
+    assert ag95.gripper.is_connected
+
+
 # ---------------------------------------------------------------------------------- 2F-85 specifics
 
 
@@ -285,11 +358,17 @@ def test_config_defaults_follow_the_datasheets():
 
 
 def test_config_rejects_out_of_range_values_and_unknown_transport():
-    """Out-of-range numbers and an unknown transport raise ConfigError naming the key."""
-    with pytest.raises(ConfigError, match=r"gripper\.speed_frac = 1\.5"):
+    """Out-of-range numbers, an unknown transport and an open end other than 0 or 1000 raise ConfigError
+    naming the key as written, what was expected and what was found."""
+    range_message = r"^devices\.gripper\.speed_frac: expected a value >= 0\.0 and <= 1\.0, found 1\.5$"
+    with pytest.raises(ConfigError, match=range_message):
         Ag95Config(speed_frac=1.5)
-    with pytest.raises(ConfigError, match=r"gripper\.transport = 'usb' is not one of 'rtu', 'tcp'"):
+    with pytest.raises(ConfigError, match=r"^devices\.gripper\.transport: expected one of 'rtu', 'tcp', found 'usb'$"):
         RobotiqConfig(transport="usb")
+    with pytest.raises(ConfigError, match=r"^devices\.gripper\.open_position: expected one of 0, 1000, found 500$"):
+        Ag95Config(open_position=500)
+    with pytest.raises(ConfigError, match=r"devices\.gripper\.timeout_s: expected a value >= 0\.01 .*found inf"):
+        RobotiqConfig(timeout_s=float("inf"))
 
 
 def test_registry_builds_both_types_without_io():
