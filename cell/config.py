@@ -23,6 +23,7 @@ from calibration.config import CalibrationConfig
 from cell.core.errors import ConfigError
 from cell.core.validate import ConfigSection, closest, from_data, to_data
 from cell.robot.config import PlanningConfig, RobotConfig, SafetyConfig, WorkspaceConfig
+from drivers.registry import KINDS
 from tasks.config import TaskConfig
 
 __all__ = [
@@ -204,11 +205,11 @@ def load_config(path: str | Path, overrides: tuple[str, ...] | list[str] = ()) -
     where = f"{path} (with --set {', '.join(overrides)})" if overrides else str(path)
     raw = from_data(_RawCell, data, where)
     for k in raw.devices:
-        if k not in ("arm", "gripper", "camera"):
-            raise ConfigError(f"{where}: devices.{k}: unknown device{closest(k, ['arm', 'gripper', 'camera'])}; "
-                              "valid devices: arm, gripper, camera")
+        if k not in KINDS:
+            raise ConfigError(f"{where}: devices.{k}: unknown device{closest(k, KINDS)}; "
+                              f"valid devices: {', '.join(KINDS)}")
     devices = {}
-    for kind in ("arm", "gripper", "camera"):
+    for kind in KINDS:
         if kind not in raw.devices:
             raise ConfigError(f"{where}: devices.{kind}: required section is missing (expected a mapping with 'type')")
         devices[kind] = _device(where, kind, raw.devices[kind])

@@ -1,43 +1,41 @@
-"""Build the cell's devices from config: drivers by registered type, the arm behind the safety envelope."""
+"""Build the cell's devices from config: drivers by registered type, the arm behind the safety envelope.
+
+A simulated cell's one `SimWorld` is built here, before any device, and handed to the sim drivers'
+factories in the `DriverContext`.
+"""
 
 from __future__ import annotations
 
 import dataclasses
 import logging
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 from cell.config import CellConfig
+from cell.core.errors import ConfigError
 from cell.robot.description import RobotDescription, aubo_i5
 from cell.robot.model import RobotModel
 from cell.robot.safety import SafetyEnvelope
 from drivers import registry
 from drivers.base import Arm, Camera, Gripper
+from drivers.context import DriverContext
 from drivers.safety import SafeArm
+
+if TYPE_CHECKING:
+    from drivers.sim import FlangeBoard, SimWorld, SimWorldSpec
 
 __all__ = [
     "Devices",
-    "DriverContext",
     "build_devices",
     "build_planner",
     "build_robot_model",
+    "build_sim_world",
     "description_of",
     "flange_board",
     "sim_world_spec",
 ]
 
 log = logging.getLogger(__name__)
-
-
-@dataclass
-class DriverContext:
-    """What factories may use besides their own settings (the simulator shares one world through it)."""
-
-    config: CellConfig
-    description: RobotDescription
-    sim: Any = None
-    shared: dict[str, Any] = field(default_factory=dict)
-    flange_board: Any = None  # drivers.sim.FlangeBoard while calibrating in the simulator
 
 
 @dataclass
@@ -81,7 +79,7 @@ def build_planner(cfg: CellConfig, model: RobotModel | None = None):
     return MotionPlanner(model or build_robot_model(cfg), cfg.robot, cfg.planning, safety=cfg.safety)
 
 
-def sim_world_spec(cfg: CellConfig) -> Any:
+def sim_world_spec(cfg: CellConfig) -> SimWorldSpec:
     """The simulated world of `cfg`: its `sim` section, with the table, fixtures and start pose taken from
     `workspace` and `robot.home_deg` so that the planner and the simulator see the same cell."""
     from drivers.sim import FixtureBox
@@ -98,7 +96,7 @@ def sim_world_spec(cfg: CellConfig) -> Any:
     )
 
 
-def flange_board(cfg: CellConfig) -> Any:
+def flange_board(cfg: CellConfig) -> FlangeBoard:
     """The configured ChArUco board as the simulator's flange-mounted print."""
     from drivers.sim import FlangeBoard
     from tasks.calibration import board_spec, nominal_T_flange_board
@@ -108,13 +106,25 @@ def flange_board(cfg: CellConfig) -> Any:
                        nominal_T_flange_board(cfg.calibration))
 
 
+def build_sim_world(
+    cfg: CellConfig, description: RobotDescription | None = None, attach_board: bool = False
+) -> SimWorld:
+    """The one simulated world of sim config `cfg` (physics and renderer; MuJoCo is imported here), with
+    the calibration board on the flange when `attach_board`."""
+    from drivers.sim import SimWorld
+
+    if not cfg.is_sim:
+        raise ConfigError(f"{cfg.source}: no `sim:` section, so there is no simulated world to build; use --sim")
+    board = flange_board(cfg) if attach_board else None
+    return SimWorld(description or description_of(cfg), sim_world_spec(cfg), board)
+
+
 def build_devices(cfg: CellConfig, model: RobotModel | None = None, attach_board: bool = False) -> Devices:
     """Construct (not connect) the three devices of `cfg`; `attach_board` mounts the calibration board
     on the simulated flange (a real cell has it bolted on by the operator)."""
     model = model or build_robot_model(cfg)
-    sim = sim_world_spec(cfg) if cfg.is_sim else None
-    board = flange_board(cfg) if (attach_board and cfg.is_sim) else None
-    ctx = DriverContext(cfg, model.description, sim, flange_board=board)
+    world = build_sim_world(cfg, model.description, attach_board) if cfg.is_sim else None
+    ctx = DriverContext(robot=cfg.robot, description=model.description, sim_world=world)
     built = {kind: registry.build(kind, d.type, d.settings, ctx) for kind, d in cfg.devices.items()}
     arm = SafeArm(built["arm"], SafetyEnvelope(cfg.robot, cfg.safety, model))
     return Devices(arm, built["gripper"], built["camera"], ctx)

@@ -17,9 +17,8 @@ import numpy as np
 
 from cell.core.errors import ConfigError, DeviceError
 from drivers.base import Camera, Frame, Intrinsics
-from drivers.registry import register
 
-__all__ = ["RealSenseCamera", "RealSenseConfig", "depth_to_metres"]
+__all__ = ["RealSenseCamera", "RealSenseConfig", "build_realsense", "depth_to_metres"]
 
 log = logging.getLogger(__name__)
 
@@ -247,7 +246,6 @@ def _connected_serials(rs: Any) -> list[str]:
         return []
 
 
-@register("camera", "realsense", RealSenseConfig)
 def build_realsense(config: RealSenseConfig, context: Any = None) -> RealSenseCamera:
     """Construct (not connect) a RealSense camera driver."""
     return RealSenseCamera(config)

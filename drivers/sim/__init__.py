@@ -1,14 +1,14 @@
 """The simulated cell (MuJoCo): world, Table V objects, scene sampler, and the sim camera, arm and
-gripper drivers, registered under the type name `sim` when this package is imported.
+gripper drivers (`drivers.sim.camera`, `.arm`, `.gripper`, which the registry loads for type `sim`).
 
-The three factories share one `SimWorld` through the build context (`context.description`,
-`context.sim`, `context.shared["sim_world"]`). A trial sets up its table with
+The three drivers share one `SimWorld`, which the wiring builds first and hands to their factories as
+`DriverContext.sim_world`. Importing this package imports no MuJoCo; building a world does. A trial
+sets up its table with
 `world.reset(sample_scene(world.spec, "multi", target="cup", seed=s))`; scoring and dataset code read the
 ground truth from the world (`object_poses()`, `render_masks()`, `held_object()`), never through the
 device contracts.
 """
 
-from drivers.sim import arm, camera, gripper  # noqa: F401  (importing registers the drivers)
 from drivers.sim.config import (
     FixtureBox,
     SimArmConfig,
@@ -21,7 +21,7 @@ from drivers.sim.config import (
 )
 from drivers.sim.objects import OBJECT_CLASSES, OBJECT_NAMES, OBJECTS, GraspLabel, ObjectModel, object_model
 from drivers.sim.scene import PlacedObject, Scene, sample_scene
-from drivers.sim.world import FlangeBoard, RenderOutput, SceneMasks, SimWorld, world_from_context
+from drivers.sim.world import FlangeBoard, RenderOutput, SceneMasks, SimWorld
 
 __all__ = [
     "OBJECTS",
@@ -45,5 +45,4 @@ __all__ = [
     "object_model",
     "sample_scene",
     "tray_fixtures",
-    "world_from_context",
 ]

@@ -11,21 +11,21 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from cell.core.errors import DeviceError, SafetyError
 from cell.robot.trajectory import JointTrajectory
 from drivers.base import Arm, ExecutionResult, SafetyMode
-from drivers.registry import register
+from drivers.context import sim_world_of
 from drivers.sim.config import SimArmConfig
-from drivers.sim.world import world_from_context
 
 if TYPE_CHECKING:
+    from drivers.context import DriverContext
     from drivers.sim.world import SimWorld
 
-__all__ = ["ArmStoppedError", "SimArm"]
+__all__ = ["ArmStoppedError", "SimArm", "build_sim_arm"]
 
 log = logging.getLogger(__name__)
 
@@ -221,6 +221,6 @@ class SimArm(Arm):
         return self._result(True, len(q), t0)
 
 
-@register("arm", "sim", SimArmConfig)
-def _build_sim_arm(config: SimArmConfig, context: Any) -> SimArm:
-    return SimArm(config, world_from_context(context))
+def build_sim_arm(config: SimArmConfig, context: DriverContext | None) -> SimArm:
+    """Construct (not connect) the arm of the cell's shared simulated world."""
+    return SimArm(config, sim_world_of(context))

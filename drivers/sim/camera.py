@@ -4,20 +4,21 @@
 from __future__ import annotations
 
 import logging
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from cell.core.errors import DeviceError
 from drivers.base import Camera, Frame, Intrinsics
-from drivers.registry import register
+from drivers.context import sim_world_of
 from drivers.sim.config import SimCameraConfig
-from drivers.sim.world import intrinsics_from_fovy, world_from_context
+from drivers.sim.render import intrinsics_from_fovy
 
 if TYPE_CHECKING:
+    from drivers.context import DriverContext
     from drivers.sim.world import SimWorld
 
-__all__ = ["SimCamera", "apply_depth_model", "intrinsics_from_fovy"]
+__all__ = ["SimCamera", "apply_depth_model", "build_sim_camera", "intrinsics_from_fovy"]
 
 log = logging.getLogger(__name__)
 
@@ -109,6 +110,6 @@ class SimCamera(Camera):
         return Frame(out.rgb, depth, self._intrinsics, out.timestamp_s)
 
 
-@register("camera", "sim", SimCameraConfig)
-def _build_sim_camera(config: SimCameraConfig, context: Any) -> SimCamera:
-    return SimCamera(config, world_from_context(context))
+def build_sim_camera(config: SimCameraConfig, context: DriverContext | None) -> SimCamera:
+    """Construct (not connect) the camera of the cell's shared simulated world."""
+    return SimCamera(config, sim_world_of(context))

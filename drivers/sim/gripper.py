@@ -9,18 +9,19 @@ closed flat.
 from __future__ import annotations
 
 import logging
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from cell.core.errors import DeviceError
 from drivers.base import Gripper, GripperState
-from drivers.registry import register
+from drivers.context import sim_world_of
 from drivers.sim.config import SimGripperConfig
-from drivers.sim.world import GRIPPER_CLOSE_OVERTRAVEL_M, world_from_context
+from drivers.sim.world import GRIPPER_CLOSE_OVERTRAVEL_M
 
 if TYPE_CHECKING:
+    from drivers.context import DriverContext
     from drivers.sim.world import SimWorld
 
-__all__ = ["SimGripper"]
+__all__ = ["SimGripper", "build_sim_gripper"]
 
 log = logging.getLogger(__name__)
 
@@ -129,6 +130,6 @@ class SimGripper(Gripper):
             )
 
 
-@register("gripper", "sim", SimGripperConfig)
-def _build_sim_gripper(config: SimGripperConfig, context: Any) -> SimGripper:
-    return SimGripper(config, world_from_context(context))
+def build_sim_gripper(config: SimGripperConfig, context: DriverContext | None) -> SimGripper:
+    """Construct (not connect) the gripper of the cell's shared simulated world."""
+    return SimGripper(config, sim_world_of(context))

@@ -1,538 +1,52 @@
 """The simulated cell: one MuJoCo model of the table, the robot (built from its description), the tripod
 camera and the Table V objects, stepped and rendered under one lock.
 
-One `SimWorld` is shared by the simulated camera, arm and gripper of a cell (see `world_from_context`).
-Every object class has one body in the model; objects a scene does not use are parked far away with
-contacts and gravity off, so a new scene needs no recompilation and the renderer stays valid.
+One `SimWorld` is shared by the simulated camera, arm and gripper of a cell: the roof's wiring builds it
+before any device and hands it to their factories in the `DriverContext`. The MJCF text comes from
+`drivers.sim.mjcf`, images from `drivers.sim.render`; MuJoCo itself is imported when the first world is
+built (`drivers.sim._mujoco`).
 """
 
 from __future__ import annotations
 
-import contextlib
 import logging
-import math
-import os
 import threading
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
-from xml.sax.saxutils import quoteattr
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from cell.core.errors import ConfigError, DeviceError
 from drivers.base import Intrinsics
-from drivers.sim._math import rpy_matrix
-from drivers.sim.config import SimArmConfig, SimCameraConfig, SimWorldSpec, camera_pose
-from drivers.sim.objects import OBJECT_CLASSES, OBJECTS, ObjectModel
-
-# Headless rendering: EGL (Mesa or a GPU driver) unless the caller chose a backend; mujoco reads this at
-# import time for its own renderer, and `_OffscreenRenderer` reads it when it creates a context.
-os.environ.setdefault("MUJOCO_GL", "egl")
-import mujoco
+from drivers.sim._mujoco import load_mujoco
+from drivers.sim.config import SimArmConfig, SimWorldSpec, camera_pose
+from drivers.sim.mjcf import (
+    CAMERA_NAME,
+    GRIPPER_ACTUATOR,
+    GRIPPER_TENDON,
+    OBJECT_PREFIX,
+    PAD_LEFT,
+    PAD_RIGHT,
+    PARK_ORIGIN_M,
+    PARK_SPACING_M,
+    TCP_SITE,
+    FlangeBoard,
+    build_mjcf,
+    quat_from_matrix,
+)
+from drivers.sim.objects import OBJECT_CLASSES, OBJECTS
+from drivers.sim.render import OffscreenRenderer, RenderOutput, SceneMasks, intrinsics_from_fovy
 
 if TYPE_CHECKING:
     from cell.robot.description import RobotDescription
     from drivers.sim.scene import Scene
 
-__all__ = ["RenderOutput", "SceneMasks", "SimWorld", "build_mjcf", "intrinsics_from_fovy", "world_from_context"]
+__all__ = ["GRIPPER_CLOSE_OVERTRAVEL_M", "FlangeBoard", "RenderOutput", "SceneMasks", "SimWorld"]
 
 log = logging.getLogger(__name__)
 
-CAMERA_NAME = "tripod"
-GRIPPER_TENDON = "gripper"
-GRIPPER_ACTUATOR = "gripper"
-PAD_LEFT, PAD_RIGHT = "pad_left", "pad_right"
-TCP_SITE = "tcp"
-_OBJECT_PREFIX = "obj_"
-# Parked objects wait here, outside every camera's view, without contacts and with gravity compensated.
-_PARK_ORIGIN_M = np.array([8.0, 8.0, 2.0])
-_PARK_SPACING_M = 0.5
 # The gripper servo drives the tendon (mean finger travel); its target during close() lies this far
 # beyond fully closed so that the force limit, not the position error, sets the squeeze.
 GRIPPER_CLOSE_OVERTRAVEL_M = 0.03
-_GRIPPER_KP_N_PER_M = 1.0e4
-_GRIPPER_KV_NS_PER_M = 150.0
-_FINGER_ARMATURE_KG = 0.05
-# Depth buffer range: near = znear * extent, far = zfar * extent.
-_EXTENT_M = 2.0
-_HIDDEN_GROUP = 3
-# Collision classes as (contype, conaffinity); two geoms touch when either one's contype shares a bit
-# with the other's conaffinity. Bit 0: the table, bit 1: robot and objects, bit 2: fixtures.
-_CONTACT_TABLE = (1, 0)
-_CONTACT_FIXTURE = (4, 0)
-_CONTACT_SOLID = (2, 7)
-_CONTACT_BITS = {"all": _CONTACT_SOLID, "not_table": (2, 6), "table_only": (0, 1), "none": (0, 0)}
-_ZNEAR_REL, _ZFAR_REL = 0.02, 5.0
-
-
-# ------------------------------------------------------------------------------------------ MJCF text
-
-
-def _f(v: float) -> str:
-    return f"{float(v):.9g}"
-
-
-def _v(vals: Any) -> str:
-    return " ".join(_f(x) for x in vals)
-
-
-def _mat_quat(R: np.ndarray) -> np.ndarray:
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=float).reshape(9))
-    return q
-
-
-def _is_capsule(shape: Any) -> bool:
-    return hasattr(shape, "radius_m")
-
-
-def _link_inertia(link: Any) -> str:
-    """An explicit inertial: the description's mass and centre of mass, a box-shaped inertia of the
-    link's bounding box (the real tensors are not published; only the servo tuning depends on them)."""
-    if link.mass_kg <= 0.0:
-        return ""
-    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
-    for s in link.shapes:
-        if _is_capsule(s):
-            for p in (s.p0_m, s.p1_m):
-                lo = np.minimum(lo, np.subtract(p, s.radius_m))
-                hi = np.maximum(hi, np.add(p, s.radius_m))
-        else:
-            lo = np.minimum(lo, np.subtract(s.center_m, np.divide(s.size_m, 2)))
-            hi = np.maximum(hi, np.add(s.center_m, np.divide(s.size_m, 2)))
-    ext = hi - lo if np.all(np.isfinite(lo)) else np.full(3, 0.05)
-    m = link.mass_kg
-    diag = (
-        m / 12 * (ext[1] ** 2 + ext[2] ** 2),
-        m / 12 * (ext[0] ** 2 + ext[2] ** 2),
-        m / 12 * (ext[0] ** 2 + ext[1] ** 2),
-    )
-    diag = tuple(max(d, 1e-6) for d in diag)
-    return f'<inertial pos="{_v(link.com_m)}" mass="{_f(m)}" diaginertia="{_v(diag)}"/>'
-
-
-def _robot_geoms(link: Any, pad_name: str | None) -> list[str]:
-    out = []
-    rgba = _v(link.rgba)
-    for k, s in enumerate(link.shapes):
-        name = pad_name if pad_name and k == 0 else f"{link.name}/{k}"
-        # Finger pads: rubber. Higher priority makes the pad's friction, condim (torsional friction
-        # against the object swinging about the closing axis) and stiff contact parameters win.
-        extra = (
-            ' priority="1" condim="4" friction="1.2 0.01 0.0001" solref="0.004 1" solimp="0.95 0.99 0.001"'
-            if pad_name and k == 0
-            else ""
-        )
-        extra += " " + _contact_attrs(_CONTACT_SOLID)
-        if _is_capsule(s):
-            out.append(
-                f'<geom name={quoteattr(name)} type="capsule" fromto="{_v(s.p0_m)} {_v(s.p1_m)}" '
-                f'size="{_f(s.radius_m)}" rgba="{rgba}"{extra}/>'
-            )
-        else:
-            out.append(
-                f'<geom name={quoteattr(name)} type="box" pos="{_v(s.center_m)}" '
-                f'size="{_v(np.divide(s.size_m, 2))}" rgba="{rgba}"{extra}/>'
-            )
-    return out
-
-
-@dataclass(frozen=True, eq=False)
-class FlangeBoard:
-    """A printed calibration board carried by the flange (only while calibrating).
-
-    `texture` is the grey print (H, W) uint8 whose pixel (u, v) shows the board point
-    ((u + 0.5) / px_per_m - margin_m, (v + 0.5) / px_per_m - margin_m) of the board frame (x along the
-    columns, y along the rows, z into the board); `T_flange_board` places that frame on the flange.
-    """
-
-    texture: np.ndarray  # (H, W) uint8
-    px_per_m: float
-    margin_m: float
-    T_flange_board: np.ndarray  # (4, 4)
-    plate_thickness_m: float = 0.004
-
-    @property
-    def extent_m(self) -> tuple[float, float, float, float]:
-        """(x0, y0, x1, y1) of the printed area in the board frame."""
-        h, w = self.texture.shape
-        return (-self.margin_m, -self.margin_m, w / self.px_per_m - self.margin_m, h / self.px_per_m - self.margin_m)
-
-
-def _board_lines(board: FlangeBoard) -> list[str]:
-    """Geoms of the board (a textured quad on a thin plate), in the flange body's frame."""
-    x0, y0, x1, y1 = board.extent_m
-    T = np.asarray(board.T_flange_board, float)
-    quat = _v(_mat_quat(T[:3, :3]))
-    t = board.plate_thickness_m
-    # The print faces -z of the board frame (towards the viewer); the plate sits behind it, at +z.
-    return [
-        f'<body name="calibration_board" pos="{_v(T[:3, 3])}" quat="{quat}">',
-        '<inertial pos="0 0 0" mass="0.05" diaginertia="1e-4 1e-4 1e-4"/>',
-        '<geom name="calibration_board/print" type="mesh" mesh="calibration_board" material="calibration_board" '
-        'contype="0" conaffinity="0" mass="0"/>',
-        f'<geom name="calibration_board/plate" type="box" pos="{_f((x0 + x1) / 2)} {_f((y0 + y1) / 2)} '
-        f'{_f(t / 2 + 0.0005)}" size="{_f((x1 - x0) / 2)} {_f((y1 - y0) / 2)} {_f(t / 2)}" rgba="0.3 0.3 0.3 1" '
-        'contype="0" conaffinity="0" mass="0"/>',
-        "</body>",
-    ]
-
-
-def _board_assets(board: FlangeBoard) -> list[str]:
-    x0, y0, x1, y1 = board.extent_m
-    h, w = board.texture.shape
-    return [
-        # Pixels are written into this texture after compilation (see SimWorld.__init__).
-        f'<texture name="calibration_board" type="2d" builtin="flat" width="{w}" height="{h}" rgb1="1 1 1"/>',
-        '<material name="calibration_board" texture="calibration_board" specular="0" shininess="0"/>',
-        f'<mesh name="calibration_board" vertex="{_f(x0)} {_f(y0)} 0 {_f(x1)} {_f(y0)} 0 {_f(x1)} {_f(y1)} 0 '
-        f'{_f(x0)} {_f(y1)} 0" face="0 2 1 0 3 2" texcoord="0 0 1 0 1 1 0 1" inertia="shell"/>',
-    ]
-
-
-def _robot_body(
-    desc: Any, link_name: str, joint: Any | None, arm: SimArmConfig, pads: dict[str, str],
-    board: FlangeBoard | None = None,
-) -> list[str]:
-    link = desc.link(link_name)
-    if joint is None:
-        head = f"<body name={quoteattr(link_name)} gravcomp=\"1\">"
-    else:
-        quat = _mat_quat(rpy_matrix(joint.rpy_rad))
-        head = f'<body name={quoteattr(link_name)} pos="{_v(joint.xyz_m)}" quat="{_v(quat)}" gravcomp="1">'
-    lines = [head]
-    inertial = _link_inertia(link)
-    if inertial:
-        lines.append(inertial)
-    if joint is not None and joint.type in ("revolute", "continuous"):
-        i = list(desc.arm_joints).index(joint.name)
-        rng = f' range="{_f(joint.lower)} {_f(joint.upper)}"' if joint.type == "revolute" else ""
-        lines.append(
-            f'<joint name={quoteattr(joint.name)} type="hinge" axis="{_v(joint.axis)}"{rng} '
-            f'armature="{_f(arm.armature_kgm2[i])}" damping="0.5"/>'
-        )
-    elif joint is not None and joint.type == "prismatic":
-        lines.append(
-            f'<joint name={quoteattr(joint.name)} type="slide" axis="{_v(joint.axis)}" '
-            f'range="{_f(joint.lower)} {_f(joint.upper)}" armature="{_f(_FINGER_ARMATURE_KG)}" damping="2" '
-            # Stiff end stops: the servo squeezes past fully closed at the full force limit.
-            'solreflimit="0.004 1" solimplimit="0.95 0.99 0.001"/>'
-        )
-    lines += _robot_geoms(link, pads.get(link_name))
-    if link_name == desc.tcp_link:
-        lines.append(f'<site name="{TCP_SITE}" size="0.004" rgba="1 0 0 0" group="4"/>')
-    if board is not None and link_name == desc.flange_link:
-        lines += _board_lines(board)
-    for child_joint in desc.joints:
-        if child_joint.parent == link_name:
-            lines += _robot_body(desc, child_joint.child, child_joint, arm, pads, board)
-    lines.append("</body>")
-    return lines
-
-
-def _contact_attrs(bits: tuple[int, int]) -> str:
-    return f'contype="{bits[0]}" conaffinity="{bits[1]}"'
-
-
-def _object_body(obj: ObjectModel, park_m: np.ndarray) -> list[str]:
-    total = sum(p.volume_m3 for p in obj.parts if p.has_mass)
-    lines = [
-        f'<body name="{_OBJECT_PREFIX}{obj.name}" pos="{_v(park_m)}">',
-        f'<freejoint name="{_OBJECT_PREFIX}{obj.name}"/>',
-    ]
-    for k, p in enumerate(obj.parts):
-        look = f'material="{obj.name}/{k}"' if p.texture else f'rgba="{_v(p.rgba)}"'
-        common = (
-            f'name="{obj.name}/{k}" type="{p.shape}" size="{_v(p.size_m)}" pos="{_v(p.pos_m)}" '
-            f'quat="{_v(p.quat)}" {look}'
-        )
-        mass = obj.mass_kg * p.volume_m3 / total if p.has_mass else 0.0
-        contact = _contact_attrs(_CONTACT_BITS[p.contact])
-        hidden = f' group="{_HIDDEN_GROUP}"' if p.contact == "table_only" else ""
-        lines.append(
-            f'<geom {common} mass="{_f(mass)}" {contact}{hidden} condim="{obj.condim}" '
-            f'friction="{_f(obj.friction)} 0.005 0.0002"/>'
-        )
-    lines.append("</body>")
-    return lines
-
-
-def _tripod(spec: SimWorldSpec, R_world_cv: np.ndarray) -> list[str]:
-    """The camera housing and a boom tripod standing beyond the table's far edge (visual only)."""
-    cam = np.asarray(spec.camera_position_m)
-    housing = cam - 0.016 * R_world_cv[:, 2]  # behind the lens, so it never occludes the view
-    q = _mat_quat(R_world_cv)
-    foot_x = max(spec.table_center_xy_m[0] + spec.table_size_m[0] / 2 + 0.1, cam[0] + 0.3)
-    top_z = cam[2] + 0.08
-    # Group 3 is hidden in the tripod camera's renders: out of its view anyway, these would only
-    # throw a boom-shaped shadow across the table. Viewers of the whole cell still show them.
-    grey = f'rgba="0.2 0.2 0.22 1" contype="0" conaffinity="0" mass="0" group="{_HIDDEN_GROUP}"'
-    return [
-        f'<geom name="camera_housing" type="box" pos="{_v(housing)}" quat="{_v(q)}" size="0.045 0.0125 0.0125" '
-        f'{grey}/>',
-        f'<geom name="tripod_pole" type="capsule" fromto="{_f(foot_x)} {_f(cam[1])} -0.75 {_f(foot_x)} {_f(cam[1])} '
-        f'{_f(top_z)}" size="0.012" {grey}/>',
-        f'<geom name="tripod_boom" type="capsule" fromto="{_f(foot_x)} {_f(cam[1])} {_f(top_z)} {_v(housing[:2])} '
-        f'{_f(top_z)}" size="0.01" {grey}/>',
-        f'<geom name="tripod_drop" type="capsule" fromto="{_v(housing[:2])} {_f(top_z)} {_v(housing)}" '
-        f'size="0.008" {grey}/>',
-    ]
-
-
-def build_mjcf(
-    desc: RobotDescription, spec: SimWorldSpec, arm: SimArmConfig | None = None, board: FlangeBoard | None = None
-) -> str:
-    """The MJCF text of the whole cell for robot `desc` in world `spec` (with `board` on the flange)."""
-    arm = arm or SimArmConfig()
-    prismatic = [j for j in desc.joints if j.type == "prismatic"]
-    if len(prismatic) != 2:
-        raise ConfigError(f"the sim gripper needs exactly two prismatic finger joints, found {len(prismatic)}")
-    lead = next((j for j in prismatic if not j.mimic), prismatic[0])
-    follower = next(j for j in prismatic if j is not lead)
-    pads = {lead.child: PAD_LEFT, follower.child: PAD_RIGHT}
-    children = {j.child for j in desc.joints}
-    roots = [lk.name for lk in desc.links if lk.name not in children]
-    if len(roots) != 1:
-        raise ConfigError(f"robot description must have one root link, found {roots}")
-
-    T_wc = camera_pose(spec)
-    R_mj = T_wc[:3, :3] @ np.diag([1.0, -1.0, -1.0])  # MuJoCo cameras look along -z with y up
-    top = spec.table_top_z_m
-    tx, ty = spec.table_center_xy_m
-    sx, sy = spec.table_size_m
-    light_target = np.asarray(spec.camera_look_at_m, float)
-
-    lines = [
-        f'<mujoco model="{desc.name}_cell">',
-        '<compiler angle="radian" autolimits="true"/>',
-        f'<option timestep="{_f(spec.timestep_s)}" integrator="implicitfast" cone="{spec.cone}" '
-        f'impratio="{_f(spec.impratio)}" noslip_iterations="{spec.noslip_iterations}" '
-        f'iterations="{spec.solver_iterations}"/>',
-        f'<statistic extent="{_f(_EXTENT_M)}" center="{_v(light_target)}"/>',
-        "<visual>",
-        '<global offwidth="640" offheight="480"/>',
-        '<quality shadowsize="2048" offsamples="0"/>',
-        f'<map znear="{_f(_ZNEAR_REL)}" zfar="{_f(_ZFAR_REL)}"/>',
-        '<headlight ambient="0.3 0.3 0.3" diffuse="0.1 0.1 0.1" specular="0.02 0.02 0.02"/>',
-        "</visual>",
-        "<asset>",
-        '<texture name="table" type="2d" builtin="flat" rgb1="0.78 0.76 0.72" rgb2="0.7 0.68 0.64" '
-        'mark="random" random="0.08" markrgb="0.62 0.6 0.57" width="512" height="512"/>',
-        '<material name="table" texture="table" texrepeat="4 4" specular="0.1" shininess="0.1"/>',
-        # Fine grain for matte surfaces (leather, paper, plastic), tinted by each part's colour.
-        '<texture name="grain" type="2d" builtin="flat" rgb1="1 1 1" rgb2="1 1 1" mark="random" random="0.2" '
-        'markrgb="0.8 0.8 0.8" width="128" height="128"/>',
-        *(
-            f'<material name="{obj.name}/{k}" texture="{p.texture}" rgba="{_v(p.rgba)}" texrepeat="2 2" '
-            'specular="0.2" shininess="0.2"/>'
-            for obj in OBJECTS.values()
-            for k, p in enumerate(obj.parts)
-            if p.texture
-        ),
-        *(_board_assets(board) if board is not None else ()),
-        "</asset>",
-        "<worldbody>",
-        f'<light name="key" type="directional" pos="{_v(light_target + (0.25, 0.35, 1.6))}" '
-        f'dir="{_v((-0.25, -0.35, -1.6))}" diffuse="0.5 0.5 0.5" specular="0.1 0.1 0.1" castshadow="true"/>',
-        f'<light name="fill" pos="{_v(light_target + (-0.6, -0.5, 1.2))}" dir="{_v((0.6, 0.5, -1.2))}" '
-        'diffuse="0.2 0.2 0.2" specular="0 0 0" castshadow="false"/>',
-        # The table top is a plane (its collision is infinite: nothing goes below the table anywhere);
-        # the slab below is only for looks.
-        f'<geom name="table_top" type="plane" pos="{_f(tx)} {_f(ty)} {_f(top)}" size="{_f(sx / 2)} {_f(sy / 2)} '
-        f'0.05" material="table" friction="{_f(spec.table_friction)} 0.005 0.0001" '
-        f"{_contact_attrs(_CONTACT_TABLE)}/>",
-        # 2 mm below the plane: coplanar faces would z-fight in the image.
-        f'<geom name="table_slab" type="box" pos="{_f(tx)} {_f(ty)} {_f(top - 0.002 - spec.table_thickness_m / 2)}" '
-        f'size="{_f(sx / 2)} {_f(sy / 2)} {_f(spec.table_thickness_m / 2)}" rgba="0.6 0.55 0.5 1" '
-        'contype="0" conaffinity="0"/>',
-    ]
-    for fx in spec.fixtures:
-        lines.append(
-            f'<geom name={quoteattr("fixture/" + fx.name)} type="box" pos="{_v(fx.position_m)}" '
-            f'quat="{_v(_mat_quat(rpy_matrix(np.radians(fx.rpy_deg))))}" '
-            f'size="{_v(np.divide(fx.size_m, 2))}" rgba="{_v(fx.rgba)}" {_contact_attrs(_CONTACT_FIXTURE)}/>'
-        )
-    lines.append(
-        f'<camera name="{CAMERA_NAME}" pos="{_v(spec.camera_position_m)}" quat="{_v(_mat_quat(R_mj))}" '
-        f'fovy="{_f(SimCameraConfig().fovy_deg)}"/>'
-    )
-    lines += _tripod(spec, T_wc[:3, :3])
-    base = [f'<body name="robot_mount" pos="0 0 {_f(top)}">']
-    base += _robot_body(desc, roots[0], None, arm, pads, board)
-    base.append("</body>")
-    lines += base
-    for k, obj in enumerate(OBJECTS.values()):
-        lines += _object_body(obj, _PARK_ORIGIN_M + (k * _PARK_SPACING_M, 0.0, 0.0))
-    lines.append("</worldbody>")
-    lines += [
-        "<tendon>",
-        f'<fixed name="{GRIPPER_TENDON}"><joint joint={quoteattr(lead.name)} coef="0.5"/>'
-        f'<joint joint={quoteattr(follower.name)} coef="0.5"/></fixed>',
-        "</tendon>",
-        "<equality>",
-        # The fingers are coupled like a real parallel gripper's linkage: one moves as the other.
-        f'<joint joint1={quoteattr(follower.name)} joint2={quoteattr(lead.name)} polycoef="0 1 0 0 0" '
-        'solref="0.004 1" solimp="0.95 0.99 0.001"/>',
-        "</equality>",
-        "<actuator>",
-    ]
-    for i, name in enumerate(desc.arm_joints):
-        lines.append(
-            f'<position name={quoteattr("servo/" + name)} joint={quoteattr(name)} kp="{_f(arm.kp_nm_per_rad[i])}" '
-            f'kv="{_f(arm.kv_nms_per_rad[i])}" forcerange="{_f(-arm.max_torque_nm[i])} {_f(arm.max_torque_nm[i])}"/>'
-        )
-    lines.append(
-        f'<position name="{GRIPPER_ACTUATOR}" tendon="{GRIPPER_TENDON}" kp="{_f(_GRIPPER_KP_N_PER_M)}" '
-        f'kv="{_f(_GRIPPER_KV_NS_PER_M)}" forcerange="-100 100"/>'
-    )
-    lines.append("</actuator>")
-    link_names = {lk.name for lk in desc.links}
-    excludes = sorted(tuple(sorted(p)) for p in desc.allowed_contacts if len(p) == 2 and set(p) <= link_names)
-    lines.append("<contact>")
-    for a, b in excludes:
-        lines.append(f"<exclude body1={quoteattr(a)} body2={quoteattr(b)}/>")
-    lines.append("</contact>")
-    lines.append("</mujoco>")
-    return "\n".join(lines) + "\n"
-
-
-# ---------------------------------------------------------------------------------------- rendering
-
-
-@dataclass(frozen=True)
-class SceneMasks:
-    """Ground-truth segmentation of one view (scoring and dataset generation only)."""
-
-    instance_id: np.ndarray  # (H, W) int32: 0 = background, k = 1 + index of the object in the scene
-    class_id: np.ndarray  # (H, W) uint8: index into OBJECT_CLASSES, 0 = background
-    instance_names: tuple[str, ...]  # instance_names[k] names instance k; [0] == "background"
-
-
-@dataclass(frozen=True)
-class RenderOutput:
-    """What one render of the tripod camera gave; depth is clean (the camera adds sensor effects)."""
-
-    rgb: np.ndarray | None  # (H, W, 3) uint8
-    depth_m: np.ndarray | None  # (H, W) float32, planar depth along the optical axis
-    masks: SceneMasks | None
-    timestamp_s: float
-
-
-def intrinsics_from_fovy(width_px: int, height_px: int, fovy_deg: float) -> Intrinsics:
-    """Pinhole intrinsics of a MuJoCo camera: square pixels, principal point at the image centre in the
-    OpenCV convention (pixel centres at integer coordinates)."""
-    fy = (height_px / 2.0) / math.tan(math.radians(fovy_deg) / 2.0)
-    return Intrinsics(width_px, height_px, fy, fy, (width_px - 1) / 2.0, (height_px - 1) / 2.0)
-
-
-def _gl_context(width_px: int, height_px: int) -> Any:
-    """An offscreen OpenGL context: MUJOCO_GL's choice first, then EGL, then OSMesa."""
-    wanted = os.environ.get("MUJOCO_GL", "egl").lower().strip()
-    order = [wanted] + [b for b in ("egl", "osmesa") if b != wanted]
-    errors = []
-    for backend in order:
-        try:
-            if backend == "egl":
-                from mujoco.egl import GLContext
-            elif backend == "osmesa":
-                from mujoco.osmesa import GLContext
-            elif backend == "glfw":
-                from mujoco.glfw import GLContext
-            else:
-                continue
-            ctx = GLContext(width_px, height_px)
-            log.debug("sim renderer uses the %s OpenGL backend", backend)
-            return ctx
-        except Exception as e:  # each backend fails in its own way (ImportError, RuntimeError, OSError)
-            errors.append(f"{backend}: {e}")
-    raise DeviceError(
-        "no OpenGL backend for offscreen rendering (" + "; ".join(errors) + "); install Mesa EGL (libegl1) "
-        "and set MUJOCO_GL=egl, or libosmesa6 and MUJOCO_GL=osmesa"
-    )
-
-
-class _OffscreenRenderer:
-    """RGB and depth from one pass, segmentation from a second; usable from any thread (the caller
-    holds the world's lock, and the GL context is made current only for the duration of a call)."""
-
-    def __init__(self, model: mujoco.MjModel, width_px: int, height_px: int, camera_id: int) -> None:
-        self.width_px, self.height_px = width_px, height_px
-        self._gl = _gl_context(width_px, height_px)
-        with self._current():
-            self._con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
-            mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._con)
-            self._con.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
-        self._scene = mujoco.MjvScene(model, maxgeom=2000)
-        self._opt = mujoco.MjvOption()
-        self._opt.geomgroup[_HIDDEN_GROUP] = 0
-        self._cam = mujoco.MjvCamera()
-        self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
-        self._cam.fixedcamid = camera_id
-        self._rect = mujoco.MjrRect(0, 0, width_px, height_px)
-        near = model.vis.map.znear * model.stat.extent
-        far = model.vis.map.zfar * model.stat.extent
-        # Undo the (reversed-z) perspective projection, in the precision OpenGL used.
-        zf, zn = np.float32(far), np.float32(near)
-        c = -(zf + zn) / (zf - zn)
-        d = -(np.float32(2) * zf * zn) / (zf - zn)
-        self._c = float(np.float32(-0.5) * c - np.float32(0.5))
-        self._d = float(np.float32(-0.5) * d)
-        self._rgb = np.empty((height_px, width_px, 3), np.uint8)
-        self._depth = np.empty((height_px, width_px), np.float32)
-        self._seg = np.empty((height_px, width_px, 3), np.uint8)
-
-    def _current(self) -> Any:
-        if hasattr(self._gl, "as_current"):
-            return self._gl.as_current()
-        self._gl.make_current()
-        return contextlib.nullcontext()
-
-    def render(
-        self, model: mujoco.MjModel, data: mujoco.MjData, rgb: bool, depth: bool, seg: bool
-    ) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
-        """(rgb (H, W, 3) uint8, depth (H, W) float32 metres, geom id per pixel (H, W) int32, -1 = none)."""
-        mujoco.mjv_updateScene(model, data, self._opt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL, self._scene)
-        out_rgb = out_depth = out_geom = None
-        with self._current():
-            if rgb or depth:
-                mujoco.mjr_render(self._rect, self._scene, self._con)
-                mujoco.mjr_readPixels(self._rgb if rgb else None, self._depth if depth else None, self._rect, self._con)
-                if rgb:
-                    out_rgb = np.flipud(self._rgb).copy()
-                if depth:
-                    z = self._depth.astype(np.float64)
-                    out_depth = np.flipud((self._d / (z + self._c)).astype(np.float32)).copy()
-            if seg:
-                flags = self._scene.flags
-                old_seg, old_id = flags[mujoco.mjtRndFlag.mjRND_SEGMENT], flags[mujoco.mjtRndFlag.mjRND_IDCOLOR]
-                flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = 1
-                flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = 1
-                try:
-                    mujoco.mjr_render(self._rect, self._scene, self._con)
-                    mujoco.mjr_readPixels(self._seg, None, self._rect, self._con)
-                finally:
-                    flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = old_seg
-                    flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = old_id
-                s = self._seg.astype(np.int32)
-                segid = np.flipud(s[..., 0] | (s[..., 1] << 8) | (s[..., 2] << 16))
-                n = self._scene.ngeom
-                lut = np.full(n + 1, -1, np.int32)  # segment id 0 = nothing drawn
-                for g in self._scene.geoms[:n]:
-                    if g.segid >= 0 and g.objtype == mujoco.mjtObj.mjOBJ_GEOM:
-                        lut[g.segid + 1] = g.objid
-                out_geom = lut[np.clip(segid, 0, n)]
-        return out_rgb, out_depth, out_geom
-
-    def close(self) -> None:
-        if self._gl is None:
-            return
-        with self._current():
-            self._con.free()
-        self._gl.free()
-        self._gl = None
-
-
-# -------------------------------------------------------------------------------------------- world
 
 
 class SimWorld:
@@ -541,6 +55,7 @@ class SimWorld:
     def __init__(
         self, description: RobotDescription, spec: SimWorldSpec | None = None, board: FlangeBoard | None = None
     ) -> None:
+        mujoco = load_mujoco()
         self.description = description
         self.spec = spec or SimWorldSpec()
         self.board = board
@@ -557,7 +72,7 @@ class SimWorld:
             tex = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TEXTURE, "calibration_board")
             adr, n = m.tex_adr[tex], m.tex_width[tex] * m.tex_height[tex] * m.tex_nchannel[tex]
             m.tex_data[adr : adr + n] = np.repeat(board.texture[..., None], m.tex_nchannel[tex], axis=2).reshape(-1)
-        self._renderers: dict[tuple[int, int], _OffscreenRenderer] = {}
+        self._renderers: dict[tuple[int, int], OffscreenRenderer] = {}
         self._casts_shadow = m.light_castshadow.copy().astype(bool)
         self._camera_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, CAMERA_NAME)
 
@@ -589,7 +104,7 @@ class SimWorld:
         self._obj_geoms: dict[str, np.ndarray] = {}
         self._body_object = np.full(m.nbody, -1, np.int32)  # body id -> index into OBJECT_CLASSES (minus 1)
         for k, name in enumerate(OBJECTS):
-            b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, _OBJECT_PREFIX + name)
+            b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, OBJECT_PREFIX + name)
             j = m.body_jntadr[b]
             self._obj_body[name] = b
             self._obj_qpos[name] = int(m.jnt_qposadr[j])
@@ -621,6 +136,7 @@ class SimWorld:
 
     def configure_arm(self, cfg: SimArmConfig) -> None:
         """Apply the arm's servo gains, torque limits and armature (called by `SimArm`)."""
+        mujoco = load_mujoco()
         m = self.model
         with self.lock:
             self._kp = np.array(cfg.kp_nm_per_rad, float)
@@ -677,7 +193,7 @@ class SimWorld:
         m, d = self.model, self.data
         k = list(OBJECTS).index(name)
         adr, dof = self._obj_qpos[name], self._obj_dof[name]
-        d.qpos[adr : adr + 3] = _PARK_ORIGIN_M + (k * _PARK_SPACING_M, 0.0, 0.0)
+        d.qpos[adr : adr + 3] = PARK_ORIGIN_M + (k * PARK_SPACING_M, 0.0, 0.0)
         d.qpos[adr + 3 : adr + 7] = (1.0, 0.0, 0.0, 0.0)
         d.qvel[dof : dof + 6] = 0.0
         geoms = self._obj_geoms[name]
@@ -692,7 +208,7 @@ class SimWorld:
         m, d = self.model, self.data
         adr, dof = self._obj_qpos[name], self._obj_dof[name]
         d.qpos[adr : adr + 3] = T_world_object[:3, 3]
-        d.qpos[adr + 3 : adr + 7] = _mat_quat(T_world_object[:3, :3])
+        d.qpos[adr + 3 : adr + 7] = quat_from_matrix(T_world_object[:3, :3])
         d.qvel[dof : dof + 6] = 0.0
         geoms = self._obj_geoms[name]
         m.geom_contype[geoms] = self._geom_contype[geoms]
@@ -705,6 +221,7 @@ class SimWorld:
     def reset(self, scene: Scene, arm_q_rad: np.ndarray | None = None, settle_s: float | None = None) -> None:
         """Put `scene`'s objects on the table (all others parked), optionally move the arm to
         `arm_q_rad` at once, then let physics settle for `settle_s` (spec.settle_s when None)."""
+        mujoco = load_mujoco()
         names = [p.name for p in scene.objects]
         if len(set(names)) != len(names):
             raise ConfigError(f"a sim scene holds each object at most once, got {names}")
@@ -730,6 +247,7 @@ class SimWorld:
 
     def step(self, n: int = 1) -> None:
         """Advance physics by `n` timesteps with the current actuator targets."""
+        mujoco = load_mujoco()
         if n <= 0:
             return
         with self.lock:
@@ -774,6 +292,7 @@ class SimWorld:
 
     def set_arm_configuration(self, q_rad: np.ndarray) -> None:
         """Put the arm at `q_rad` at once, at rest, with the servos holding it there (tests, datasets)."""
+        mujoco = load_mujoco()
         with self.lock:
             self._teleport_arm(np.asarray(q_rad, float))
             mujoco.mj_forward(self.model, self.data)
@@ -781,6 +300,7 @@ class SimWorld:
     def _arm_dynamics(self) -> tuple[np.ndarray, np.ndarray]:
         """Joint-space inertia of the arm joints (armature included) (6, 6) and the velocity-product
         forces on them (6,) -- gravity is compensated separately, by the bodies' gravcomp."""
+        mujoco = load_mujoco()
         full = np.zeros((self.model.nv, self.model.nv))
         mujoco.mj_fullM(self.model, self.data, full)
         dof = self._arm_dof
@@ -811,6 +331,7 @@ class SimWorld:
     def track(self, q_rad: np.ndarray, qd_rad_s: np.ndarray, qdd_rad_s2: np.ndarray) -> None:
         """Step once per row of the (n, 6) references, setting the servo set-points before each step
         (feed-forward: inverse dynamics of the references, the inertia taken once per call)."""
+        mujoco = load_mujoco()
         with self.lock:
             M, _ = self._arm_dynamics()
             tau = qdd_rad_s2 @ M.T
@@ -926,14 +447,14 @@ class SimWorld:
         """Intrinsics of the tripod camera rendered at `width_px` x `height_px`."""
         return intrinsics_from_fovy(width_px, height_px, self.camera_fovy_deg())
 
-    def _renderer(self, width_px: int, height_px: int) -> _OffscreenRenderer:
+    def _renderer(self, width_px: int, height_px: int) -> OffscreenRenderer:
         key = (width_px, height_px)
         r = self._renderers.get(key)
         if r is None:
             g = self.model.vis.global_
             g.offwidth = max(g.offwidth, width_px)
             g.offheight = max(g.offheight, height_px)
-            r = _OffscreenRenderer(self.model, width_px, height_px, self._camera_id)
+            r = OffscreenRenderer(self.model, width_px, height_px, self._camera_id)
             self._renderers[key] = r
         return r
 
@@ -966,26 +487,3 @@ class SimWorld:
             for r in self._renderers.values():
                 r.close()
             self._renderers.clear()
-
-
-_CONTEXT_LOCK = threading.Lock()
-
-
-def world_from_context(context: Any) -> SimWorld:
-    """The one `SimWorld` of a cell, built on first use from `context.description` and `context.sim`
-    and kept in `context.shared["sim_world"]` for the camera, arm and gripper to share."""
-    if context is None or getattr(context, "description", None) is None:
-        raise ConfigError(
-            "sim drivers need a build context with the robot description (context.description), the sim "
-            "world spec (context.sim) and a shared dict (context.shared); build them through cell.config"
-        )
-    shared = getattr(context, "shared", None)
-    if shared is None:
-        raise ConfigError("sim drivers need context.shared (a dict) to share one world between devices")
-    with _CONTEXT_LOCK:
-        world = shared.get("sim_world")
-        if world is None:
-            spec = getattr(context, "sim", None) or SimWorldSpec()
-            world = SimWorld(context.description, spec, getattr(context, "flange_board", None))
-            shared["sim_world"] = world
-        return world

@@ -122,7 +122,7 @@ def calibrate_once(poses: int, sigma_px: float, seed: int, workdir: Path) -> dic
         return out
     finally:
         devices.disconnect()
-        world = devices.context.shared.get("sim_world")
+        world = devices.context.sim_world
         if world is not None:
             world.close()
     truth = camera_pose(sim_world_spec(cfg))  # T_base_camera of the tripod mount (base = world)

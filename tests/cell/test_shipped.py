@@ -27,12 +27,12 @@ def test_shipped_checkpoint_is_small_and_says_how_it_was_made():
 def test_shipped_checkpoint_detects_in_a_simulated_frame():
     """The shipped detector finds the target in a rendered single-object scene, at full camera resolution."""
     from cell.wiring import build_devices
-    from drivers.sim import sample_scene, world_from_context
+    from drivers.sim import sample_scene
 
     cfg = load_config(shipped_config_path("sim.yaml"))
     devices = build_devices(cfg)
     with devices.camera:
-        world = world_from_context(devices.context)
+        world = devices.context.sim_world
         world.reset(sample_scene(world.spec, mode="single", target="cup", seed=11), arm_q_rad=cfg.robot.home_rad)
         frame = devices.camera.capture()
         truth = world.render_masks().class_id

@@ -1,4 +1,5 @@
-"""The device contracts of `drivers/base.py`, checked the same way against every implementation.
+"""The device contracts of `drivers/base.py`, checked the same way against every implementation, and the
+registry that builds them (which loads a driver's module only when its type is asked for).
 
 Arm: the simulated arm (bare, and behind the safety envelope as `cell.wiring` hands it to tasks) and the
 AUBO driver against its loopback JSON-RPC fake. Gripper: the simulated one and the AG-95 / 2F-85 drivers
@@ -8,12 +9,18 @@ a recording. The simulated devices share one world, built from the shipped sim c
 
 from __future__ import annotations
 
+import ast
+import dataclasses
+import json
+import os
+import subprocess
 import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack
 from dataclasses import dataclass, field
+from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
@@ -21,7 +28,7 @@ import numpy as np
 import pytest
 
 from cell.config import load_config, shipped_config_path
-from cell.core.errors import DeviceNotConnectedError
+from cell.core.errors import ConfigError, DeviceNotConnectedError
 from cell.robot.trajectory import JointTrajectory
 from cell.wiring import build_devices
 from drivers import registry
@@ -40,6 +47,8 @@ AUBO_PERIOD_S = 0.002
 GOAL_TOLERANCE_RAD = 5e-3  # the sim servos settle to ~1e-4 rad; the fake controller lands exactly
 OPEN_TOLERANCE_M = 2e-3  # the sim stops within 0.5 mm per finger; Modbus positions are counts
 NOT_CONNECTED = "call connect() first"
+
+ROOT = Path(__file__).resolve().parents[2]
 
 ARM_TYPES = ["sim", "sim-safe", "aubo"]
 GRIPPER_TYPES = ["sim", "ag95", "robotiq"]
@@ -76,9 +85,7 @@ def sim_cell() -> Iterator[SimpleNamespace]:
     wired = build_devices(cfg)
     yield SimpleNamespace(cfg=cfg, wired=wired, ctx=wired.context)
     wired.disconnect()
-    world = wired.context.shared.get("sim_world")
-    if world is not None:
-        world.close()
+    wired.context.sim_world.close()
 
 
 def _sim_device(cell: SimpleNamespace, kind: str) -> Any:
@@ -88,7 +95,7 @@ def _sim_device(cell: SimpleNamespace, kind: str) -> Any:
 
 
 def _sim_progress(cell: SimpleNamespace) -> Callable[[], float]:
-    world = cell.ctx.shared["sim_world"]
+    world = cell.ctx.sim_world
     period = cell.cfg.robot.controller_period_s
     return lambda: world.time_s / period
 
@@ -381,3 +388,122 @@ def test_camera_capture_frame(camera: CameraRig) -> None:
     assert intr.fx_px > 0 and intr.fy_px > 0
     assert 0 <= intr.cx_px <= w and 0 <= intr.cy_px <= h
     assert np.isfinite(frame.timestamp_s)
+
+
+# --------------------------------------------------------------------------------------- registry
+
+
+def _fresh_python(code: str) -> dict[str, Any]:
+    """Run `code` in a new interpreter (no MUJOCO_GL set) and return the JSON it prints last."""
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+    done = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120, check=False
+    )
+    assert done.returncode == 0, done.stderr
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+_LOADED = """
+import json, os, sys
+def loaded():
+    return {"drivers": sorted(m for m in sys.modules if m.startswith("drivers.")),
+            "heavy": sorted(m for m in ("mujoco", "torch") if m in sys.modules),
+            "MUJOCO_GL": os.environ.get("MUJOCO_GL")}
+"""
+
+
+def test_registry_lists_types_without_importing_a_driver() -> None:
+    """types_of() names every built-in type from the table alone; get() imports that type's module only."""
+    out = _fresh_python(_LOADED + """
+from drivers import registry
+listed = {k: registry.types_of(k) for k in registry.KINDS}
+before = loaded()
+registry.get("arm", "aubo")
+after = loaded()
+print(json.dumps({"listed": listed, "before": before, "after": after}))
+""")
+    assert out["listed"] == {
+        "arm": ["aubo", "sim"], "gripper": ["ag95", "robotiq", "sim"], "camera": ["realsense", "sim"]
+    }
+    assert out["before"]["drivers"] == ["drivers.registry"]
+    assert set(out["after"]["drivers"]) - {"drivers.base"} == {"drivers.registry", "drivers.aubo"}
+    assert out["after"]["heavy"] == [] and out["after"]["MUJOCO_GL"] is None
+
+
+def test_real_cell_config_and_devices_import_neither_mujoco_nor_torch() -> None:
+    """Loading the shipped real-cell config and building its drivers loads no MuJoCo, no torch and no
+    simulator module, and leaves MUJOCO_GL unset."""
+    out = _fresh_python(_LOADED + """
+from cell.config import load_config, shipped_config_path
+from cell.wiring import build_devices
+devices = build_devices(load_config(shipped_config_path("aubo-real.yaml")))
+print(json.dumps({**loaded(), "types": [type(d).__name__ for _, d in devices.all()]}))
+""")
+    assert out["heavy"] == [], f"a real cell imported {out['heavy']}"
+    assert out["MUJOCO_GL"] is None
+    assert not [m for m in out["drivers"] if m.startswith("drivers.sim")]
+    assert out["types"] == ["SafeArm", "Ag95Gripper", "RealSenseCamera"]
+
+
+def test_sim_config_loads_without_mujoco_until_the_world_is_built() -> None:
+    """A sim config validates without importing MuJoCo or choosing a GL backend; building the world
+    does both (EGL unless the caller chose)."""
+    out = _fresh_python(_LOADED + """
+from cell.config import load_config, shipped_config_path
+from cell.wiring import build_sim_world
+cfg = load_config(shipped_config_path("sim.yaml"))
+before = loaded()
+build_sim_world(cfg)
+print(json.dumps({"before": before, "after": loaded()}))
+""")
+    assert out["before"]["heavy"] == [] and out["before"]["MUJOCO_GL"] is None
+    assert out["after"]["heavy"] == ["mujoco"] and out["after"]["MUJOCO_GL"] == "egl"
+
+
+def test_driver_modules_do_not_import_the_registry() -> None:
+    """No driver module imports drivers.registry (also inside functions), so the registry's lazy imports
+    can never close a loop."""
+    offenders = []
+    for path in sorted((ROOT / "drivers").rglob("*.py")):
+        if path.name == "registry.py":
+            continue
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            if isinstance(node, ast.ImportFrom):
+                names = [node.module or ""] + [f"{node.module}.{a.name}" for a in node.names]
+            if "drivers.registry" in names:
+                offenders.append(f"{path.relative_to(ROOT)}:{node.lineno}")
+    assert not offenders
+
+
+def test_every_builtin_type_resolves_to_a_config_and_a_factory() -> None:
+    """Each table entry names a config dataclass and a callable factory in its module."""
+    for kind in registry.KINDS:
+        for type_name in registry.types_of(kind):
+            spec = registry.get(kind, type_name)
+            assert (spec.kind, spec.type_name) == (kind, type_name)
+            assert dataclasses.is_dataclass(spec.config_cls) and callable(spec.factory)
+            assert registry.get(kind, type_name) is spec  # loaded once
+
+
+def test_register_adds_a_driver_and_unknown_names_are_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+    """register() adds an outside driver under a new name; built-in names, unknown kinds and unknown
+    types are refused with the valid choices."""
+    monkeypatch.setattr(registry, "_REGISTERED", dict(registry._REGISTERED))
+
+    @dataclasses.dataclass(frozen=True)
+    class EchoConfig:
+        width_px: int = 8
+
+    @registry.register("camera", "echo", EchoConfig)
+    def build_echo(config: EchoConfig, context: Any = None) -> tuple[str, int]:
+        return ("echo", config.width_px)
+
+    assert "echo" in registry.types_of("camera")
+    assert registry.build("camera", "echo", EchoConfig(3)) == ("echo", 3)
+    with pytest.raises(ValueError, match="built-in"):
+        registry.register("camera", "sim", EchoConfig)
+    with pytest.raises(ConfigError, match="one of arm, gripper, camera"):
+        registry.types_of("lidar")
+    with pytest.raises(ConfigError, match="registered types: echo, realsense, sim"):
+        registry.get("camera", "kinect")

@@ -14,7 +14,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import math  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
-from types import SimpleNamespace  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pinocchio as pin  # noqa: E402
@@ -27,6 +26,7 @@ from cell.robot.trajectory import JointTrajectory  # noqa: E402
 from cell.robot.urdf import to_urdf  # noqa: E402
 from drivers import registry  # noqa: E402
 from drivers.base import SafetyMode  # noqa: E402
+from drivers.context import DriverContext  # noqa: E402
 from drivers.sim import (  # noqa: E402
     OBJECT_CLASSES,
     OBJECT_NAMES,
@@ -417,7 +417,7 @@ def test_objects_fit_the_gripper() -> None:
 
 def test_camera_fault_injection() -> None:
     """Injected capture timeouts and dropped frames raise DeviceError; other captures succeed."""
-    ctx = SimpleNamespace(description=DESC, sim=SimWorldSpec(), shared={})
+    ctx = DriverContext(description=DESC, sim_world=SimWorld(DESC, SimWorldSpec()))
     cfg = SimCameraConfig(fail_on_capture=(1,), drop_every=3, width_px=64, height_px=48)
     cam = registry.build("camera", "sim", cfg, ctx)
     with pytest.raises(DeviceNotConnectedError, match="connect"):
@@ -429,7 +429,7 @@ def test_camera_fault_injection() -> None:
         with pytest.raises(DeviceError, match="dropped"):
             cam.capture()
         assert cam.capture().depth_m.shape == (48, 64)
-    ctx.shared["sim_world"].close()
+    ctx.sim_world.close()
 
 
 def test_protective_stop_and_connection_loss_raise(world: SimWorld) -> None:
@@ -469,14 +469,16 @@ def test_gripper_fault_and_disconnected_calls(world: SimWorld) -> None:
 
 
 def test_registry_builds_devices_sharing_one_world() -> None:
-    """The three sim factories build their devices on one SimWorld kept in context.shared."""
-    ctx = SimpleNamespace(description=DESC, sim=SimWorldSpec(), shared={})
+    """The three sim factories build their devices on the one SimWorld of the build context, and refuse
+    a context without one."""
+    ctx = DriverContext(description=DESC, sim_world=SimWorld(DESC, SimWorldSpec()))
     cam = registry.build("camera", "sim", SimCameraConfig(), ctx)
     arm = registry.build("arm", "sim", SimArmConfig(), ctx)
     grip = registry.build("gripper", "sim", SimGripperConfig(), ctx)
-    assert cam.world is arm.world is grip.world is ctx.shared["sim_world"]
-    with pytest.raises(ConfigError, match="context"):
-        registry.build("arm", "sim", SimArmConfig(), None)
+    assert cam.world is arm.world is grip.world is ctx.sim_world
+    for context in (None, DriverContext(description=DESC)):
+        with pytest.raises(ConfigError, match=r"DriverContext\.sim_world"):
+            registry.build("arm", "sim", SimArmConfig(), context)
     with pytest.raises(ConfigError, match="out of range"):
         SimCameraConfig(width_px=0)
 
