@@ -1,18 +1,32 @@
 """AUBO i5 arm on an ARCS controller, spoken to over JSON-RPC 2.0 on TCP port 30004.
 
-Method names (`rob1.RobotState.getJointPositions`, `rob1.MotionControl.servoJoint`, ...) and their
-return codes come from the vendor's public SDK description. How messages are framed on the wire and how
-a client logs in are not publicly documented: both live in `_JsonRpcTransport` alone, so confirming the
-real framing changes one small class and nothing else.
+What this follows, and where it comes from (the README's AUBO table lists every method used):
+- Wire form (AUBO's JSON-RPC API guide, the SDK's `rpc.h`): bare JSON-RPC 2.0 objects on TCP 30004,
+  e.g. `{"jsonrpc":"2.0","method":"getRobotNames","params":[],"id":1}`; no delimiter and no length prefix
+  is documented, so replies are read with an incremental JSON decoder until one object is whole (a
+  trailing newline or other whitespace is skipped if a controller sends one).
+- Session: AUBO's own clients set a session up with `getRobotNames`; no login method is documented on the
+  wire, so none is sent unless `devices.arm.login` asks for one (and a "method not found" answer to it is
+  not a refusal).
+- Methods are namespaced by robot (`rob1.RobotState.getJointPositions`, `rob1.MotionControl.servoJoint`);
+  their return codes are the SDK's (0 OK, 1 BAD_STATE, 2 QUEUE_FULL, 3 BUSY, ..., -13 not in servo mode).
+- Streaming (SDK, AUBO's ROS 2 driver): `setServoModeSelect(mode)` (the deprecated `setServoMode(true)`
+  only where the controller does not know the former), `isServoModeEnabled` polled before the first
+  point, `servoJoint` per sample; QUEUE_FULL means "wait ~5 ms and send the same point again".
+- Completion of `moveJoint`: `getExecId` is polled until it is no longer -1, then until it is -1 again;
+  `isSteady` is the settle check.
 
-The password is read from the environment variable named by `AuboConfig.password_env` at connect time,
-handed to the login call and dropped; it is never stored, logged or put into an error message.
+None of this has run against a real controller yet; see the README.
+
+A password (only with `devices.arm.login: true`) is read from the environment variable named by
+`devices.arm.password_env` at connect time, handed to the login call and dropped; it is never stored,
+logged or put into an error message.
 """
 
 from __future__ import annotations
 
+import codecs
 import contextlib
-import dataclasses
 import itertools
 import json
 import logging
@@ -23,80 +37,104 @@ import socket
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
 from cell.core.errors import ConfigError, DeviceError, DeviceNotConnectedError, SafetyError
+from cell.core.validate import ConfigSection
+from cell.robot.config import RobotConfig
 from cell.robot.trajectory import JointTrajectory
 from drivers.base import Arm, ExecutionResult, SafetyMode
 
-__all__ = ["AuboArm", "AuboConfig", "TrajectoryInterruptedError"]
+if TYPE_CHECKING:
+    from drivers.context import DriverContext
+
+__all__ = ["AuboArm", "AuboConfig", "JsonRpcError", "TrajectoryInterruptedError"]
 
 log = logging.getLogger(__name__)
 
 DOF = 6
 
-# SafetyModeType as numbered by the ARCS SDK (0 = Undefined has no SafetyMode: it means "not known yet").
-_SAFETY_MODE_CODES: dict[int, SafetyMode] = {
-    1: SafetyMode.NORMAL,
-    2: SafetyMode.REDUCED,
-    3: SafetyMode.RECOVERY,
-    4: SafetyMode.VIOLATION,
-    5: SafetyMode.PROTECTIVE_STOP,
-    6: SafetyMode.SAFEGUARD_STOP,
-    7: SafetyMode.SYSTEM_EMERGENCY_STOP,
-    8: SafetyMode.ROBOT_EMERGENCY_STOP,
-    9: SafetyMode.FAULT,
+# Return codes of the SDK's AuboErrorCodes; -13 is servoJoint's "not in servo mode".
+OK = 0
+BAD_STATE = 1
+QUEUE_FULL = 2
+NOT_IN_SERVO_MODE = -13
+CODE_NAMES: dict[int, str] = {
+    0: "OK",
+    1: "BAD_STATE",
+    2: "QUEUE_FULL",
+    3: "BUSY",
+    4: "TIMEOUT",
+    5: "INVL_ARGUMENT",
+    6: "NOT_IMPLEMENTED",
+    7: "NO_ACCESS",
+    8: "CONN_REFUSED",
+    9: "CONN_RESET",
+    10: "INPROGRESS",
+    -13: "not in servo mode",
 }
 
-_OK = 0
-_NOT_IN_SERVO_MODE = -13  # servoJoint's answer when servo mode is off
-_NO_MOTION = -1  # getExecId's answer when nothing is executing
-_SERVO_IGNORED = 0.0  # servoJoint's a and v: ARCS uses only q and t in servo mode
+NO_MOTION = -1  # getExecId's answer when nothing is executing
+SERVO_MODE_OFF = 0  # setServoModeSelect's argument that leaves servo mode
+SERVO_IGNORED = 0.0  # servoJoint's a and v: ARCS uses only q and t in servo mode
+METHOD_NOT_FOUND = -32601  # JSON-RPC 2.0
+LOGIN_METHOD = "login"  # not documented on the wire; sent only when devices.arm.login is true
+
+
+def describe_code(code: Any) -> str:
+    """`2 (QUEUE_FULL)`: a return code with its SDK name."""
+    return f"{code} ({CODE_NAMES.get(code, 'unknown code') if isinstance(code, int) else 'not a code'})"
 
 
 @dataclass(frozen=True)
-class AuboConfig:
-    """Connection, streaming and safety settings of an AUBO arm (the `arm:` section, type `aubo`)."""
+class AuboConfig(ConfigSection):
+    """Connection, streaming and timing settings of an AUBO arm (`devices.arm`, type `aubo`).
+
+    Joint position, velocity and acceleration limits are not here: the driver takes them from the robot
+    config (`robot.joint_lower_deg`, `robot.max_velocity_rad_s`, ...), the same numbers the planner and
+    the safety envelope use.
+    """
+
+    SECTION: ClassVar[str] = "devices.arm"
 
     host: str = ""  # controller address; deliberately no default: every cell has its own
     port: int = field(default=30004, metadata={"min": 1, "max": 65535})
-    user: str = "aubo"
+    robot_name: str = field(default="rob1", metadata={"nonempty": True})  # one of getRobotNames' answer
+    login: bool = False  # send `login [user, password]` after connecting (not documented on the wire)
+    user: str = "aubo"  # used only with login: true
     password_env: str = "CELL_AUBO_PASSWORD"  # name of the environment variable holding the password
-    robot_name: str = "rob1"  # namespace of the controller's methods
-    call_timeout_s: float = field(default=2.0, metadata={"min": 1e-3})
+    call_timeout_s: float = field(default=2.0, metadata={"gt": 0.0, "max": 60.0})
+    servo_mode: int = field(default=1, metadata={"min": 1, "max": 6})  # setServoModeSelect's mode
+    servo_enable_timeout_s: float = field(default=1.0, metadata={"gt": 0.0, "max": 30.0})
     servo_period_s: float = field(default=0.005, metadata={"min": 1e-4, "max": 1.0})  # shortest accepted
     servo_lookahead_s: float = field(default=0.1, metadata={"min": 0.0, "max": 1.0})
-    servo_gain: float = field(default=200.0, metadata={"min": 0.0})
+    servo_gain: float = field(default=200.0, metadata={"min": 0.0, "max": 10000.0})
+    queue_full_wait_s: float = field(default=0.005, metadata={"gt": 0.0, "max": 0.1})
+    queue_full_retries: int = field(default=200, metadata={"min": 0, "max": 100000})  # per sample
     reconnect_attempts: int = field(default=3, metadata={"min": 0, "max": 100})
     reconnect_backoff_s: float = field(default=0.2, metadata={"min": 0.0, "max": 60.0})  # doubles per try
-    safety_poll_every: int = field(default=10, metadata={"min": 1})  # streamed samples between polls
+    safety_poll_every: int = field(default=10, metadata={"min": 1, "max": 100000})  # samples between polls
     start_tolerance_rad: float = field(default=0.01, metadata={"min": 0.0, "max": 0.5})
     goal_tolerance_rad: float = field(default=0.01, metadata={"min": 0.0, "max": 0.5})
-    move_start_timeout_s: float = field(default=0.5, metadata={"min": 1e-3})
-    move_timeout_s: float = field(default=60.0, metadata={"min": 1e-3})
-    settle_timeout_s: float = field(default=2.0, metadata={"min": 1e-3})
+    move_start_timeout_s: float = field(default=0.5, metadata={"gt": 0.0, "max": 60.0})
+    move_timeout_s: float = field(default=60.0, metadata={"gt": 0.0, "max": 3600.0})
+    settle_timeout_s: float = field(default=2.0, metadata={"gt": 0.0, "max": 60.0})
     poll_period_s: float = field(default=0.01, metadata={"min": 1e-4, "max": 1.0})
-    stop_acc_rad_s2: float = field(default=10.0, metadata={"min": 0.1})
-    joint_limit_rad: float = field(default=math.radians(175.0), metadata={"min": 0.0, "max": math.pi})
-    max_joint_speed_rad_s: float = field(default=2.6, metadata={"min": 1e-3, "max": 3.1})
-    max_joint_acc_rad_s2: float = field(default=25.0, metadata={"min": 1e-3, "max": 30.0})
+    stop_acc_rad_s2: float = field(default=10.0, metadata={"min": 0.1, "max": 100.0})
 
-    def __post_init__(self) -> None:
-        # The config loader checks the same metadata; checking here too keeps direct construction safe.
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            lo, hi = f.metadata.get("min"), f.metadata.get("max")
-            if lo is None and hi is None:
-                continue
-            if isinstance(value, float) and not math.isfinite(value):
-                raise ConfigError(f"devices.arm.{f.name} = {value!r} must be a finite number")
-            if (lo is not None and value < lo) or (hi is not None and value > hi):
-                raise ConfigError(
-                    f"devices.arm.{f.name} = {value!r} is out of range [{lo}, {hi if hi is not None else 'inf'}]; "
-                    f"default {f.default!r}"
-                )
+    def validate(self) -> None:
+        if self.login and not self.password_env.strip():
+            raise ConfigError(
+                "devices.arm.password_env: expected the name of an environment variable when "
+                "devices.arm.login is true, found ''"
+            )
+        if self.move_start_timeout_s > self.move_timeout_s:
+            raise ConfigError(
+                f"devices.arm.move_start_timeout_s: expected a value <= devices.arm.move_timeout_s "
+                f"({self.move_timeout_s}), found {self.move_start_timeout_s}"
+            )
 
 
 class TrajectoryInterruptedError(DeviceError):
@@ -107,29 +145,67 @@ class TrajectoryInterruptedError(DeviceError):
         self.result = result
 
 
+class JsonRpcError(DeviceError):
+    """The controller answered a call with a JSON-RPC error object (`.code`, `.remote_message`)."""
+
+    def __init__(self, method: str, code: Any, remote_message: str) -> None:
+        self.method = method
+        self.code = code
+        self.remote_message = remote_message
+        super().__init__(f"{method} failed on the controller: {remote_message} (JSON-RPC error {code})")
+
+
 class _ConnectionLostError(DeviceError):
     """The TCP connection closed or broke under a call (the arm decides whether to reconnect)."""
 
 
-class _JsonRpcTransport:
-    """JSON-RPC 2.0 over one TCP connection: the only place that knows framing and login.
+def _end_of_first_value(text: str, start: int) -> int | None:
+    """Index just past the bracket closing the object or array opened at `text[start]`; None while open.
 
-    Framing (assumed, not publicly documented): one JSON object per message, UTF-8, terminated by a
-    newline. Login (assumed): a `login` call with params `[user, password]` whose result is not `false`.
-    Replies are matched by id, so a late reply to a call that timed out is discarded, not mistaken for
-    the answer to the next call. Not thread-safe: the arm serialises calls.
+    Only used to tell "not whole yet" from "malformed" when the JSON decoder fails on a partial buffer.
+    """
+    depth = 0
+    in_string = False
+    escaped = False
+    for i in range(start, len(text)):
+        c = text[i]
+        if in_string:
+            if escaped:
+                escaped = False
+            elif c == "\\":
+                escaped = True
+            elif c == '"':
+                in_string = False
+        elif c == '"':
+            in_string = True
+        elif c in "{[":
+            depth += 1
+        elif c in "}]":
+            depth -= 1
+            if depth == 0:
+                return i + 1
+    return None
+
+
+class _JsonRpcTransport:
+    """JSON-RPC 2.0 over one TCP connection: the only place that knows the framing.
+
+    Requests go out as bare compact JSON objects. Replies are decoded incrementally from a buffer: one
+    `recv` may hold several objects, or a part of one; whitespace between objects is skipped. Replies
+    are matched by id, so a late reply to a call that timed out is discarded, not mistaken for the
+    answer to the next call. Not thread-safe: the arm serialises calls.
     """
 
-    DELIMITER = b"\n"
-    LOGIN_METHOD = "login"
-    MAX_MESSAGE_BYTES = 1 << 20
+    MAX_MESSAGE_CHARS = 1 << 20
 
     def __init__(self, host: str, port: int, timeout_s: float) -> None:
         self._host = host
         self._port = port
         self._timeout_s = timeout_s
         self._sock: socket.socket | None = None
-        self._buffer = bytearray()
+        self._text = ""
+        self._utf8 = codecs.getincrementaldecoder("utf-8")()
+        self._json = json.JSONDecoder()
         self._ids = itertools.count(1)
 
     @property
@@ -152,16 +228,20 @@ class _JsonRpcTransport:
         # servoJoint is a small request per period: Nagle's delay would wreck the stream's timing.
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self._sock = sock
-        self._buffer.clear()
+        self._reset_buffer()
 
     def close(self) -> None:
         sock, self._sock = self._sock, None
-        self._buffer.clear()
+        self._reset_buffer()
         if sock is None:
             return
         with contextlib.suppress(OSError):  # already reset by the peer: closing is all that is left
             sock.shutdown(socket.SHUT_RDWR)
         sock.close()
+
+    def _reset_buffer(self) -> None:
+        self._text = ""
+        self._utf8.reset()
 
     def is_alive(self) -> bool:
         """False when the peer has closed the connection (checked without blocking or consuming)."""
@@ -176,25 +256,11 @@ class _JsonRpcTransport:
         except (OSError, ValueError):
             return False
 
-    def login(self, user: str, password: str) -> None:
-        try:
-            result = self.call(self.LOGIN_METHOD, [user, password])
-        except _ConnectionLostError:
-            raise
-        except DeviceError as exc:
-            message = str(exc).replace(password, "***") if password else str(exc)
-            raise DeviceError(
-                f"login to the AUBO controller at {self.address} as user {user!r} was refused ({message}); "
-                f"check devices.arm.user and the password in the environment variable named by devices.arm.password_env"
-            ) from None
-        if result is False:
-            raise DeviceError(
-                f"login to the AUBO controller at {self.address} as user {user!r} was refused; check "
-                f"devices.arm.user and the password in the environment variable named by devices.arm.password_env"
-            )
-
     def call(self, method: str, params: list[Any], timeout_s: float | None = None) -> Any:
-        """Send one request and wait for its reply; errors and timeouts raise `DeviceError`."""
+        """Send one request and wait for its reply; errors and timeouts raise `DeviceError`.
+
+        A JSON-RPC error answer raises `JsonRpcError`; a broken connection `_ConnectionLostError`.
+        """
         sock = self._sock
         if sock is None:
             raise _ConnectionLostError(f"{method}: no connection to the AUBO controller at {self.address}")
@@ -202,7 +268,7 @@ class _JsonRpcTransport:
         request_id = next(self._ids)
         try:
             payload = json.dumps(
-                {"jsonrpc": "2.0", "id": request_id, "method": method, "params": params},
+                {"jsonrpc": "2.0", "method": method, "params": params, "id": request_id},
                 separators=(",", ":"),
                 allow_nan=False,
             ).encode()
@@ -211,115 +277,156 @@ class _JsonRpcTransport:
         deadline = time.monotonic() + timeout_s
         try:
             sock.settimeout(timeout_s)
-            sock.sendall(payload + self.DELIMITER)
+            sock.sendall(payload)
         except OSError as exc:
             # Includes a send timeout: a partly written message leaves the stream unusable.
             self.close()
             raise _ConnectionLostError(f"{method}: sending to {self.address} failed ({exc})") from exc
         while True:
             reply = self._read_message(sock, method, deadline, timeout_s)
-            if reply.get("id") != request_id:
-                if reply.get("id") is None and "error" in reply:
-                    log.warning(
-                        "controller reported an error for an unidentified request: %s", reply["error"]
-                    )
-                else:
-                    log.debug(
-                        "discarding a reply to request %s while waiting for %s", reply.get("id"), method
-                    )
+            reply_id = reply.get("id")
+            if reply_id is None and "error" in reply:
+                # Only a request the controller could not read gets an error with id null, and this
+                # client has exactly one request outstanding: this one.
+                raise self._error(method, reply["error"])
+            if reply_id != request_id:
+                log.debug("discarding a message with id %r while waiting for %s", reply_id, method)
                 continue
             if "error" in reply:
-                err = reply["error"] if isinstance(reply["error"], dict) else {"message": reply["error"]}
-                raise DeviceError(
-                    f"{method} failed on the controller: {err.get('message', 'no message')} "
-                    f"(JSON-RPC error {err.get('code', '?')})"
-                )
+                raise self._error(method, reply["error"])
             if "result" not in reply:
                 raise DeviceError(f"{method}: the controller's reply has neither result nor error: {reply}")
             return reply["result"]
 
-    def _read_message(self, sock: socket.socket, method: str, deadline: float, timeout_s: float) -> dict:
-        while True:
-            end = self._buffer.find(self.DELIMITER)
-            if end >= 0:
-                line = bytes(self._buffer[:end])
-                del self._buffer[: end + len(self.DELIMITER)]
-                if not line.strip():
-                    continue
-                try:
-                    message = json.loads(line)
-                except ValueError:
+    @staticmethod
+    def _error(method: str, error: Any) -> JsonRpcError:
+        err = error if isinstance(error, dict) else {"message": error}
+        return JsonRpcError(method, err.get("code", "?"), str(err.get("message", "no message")))
+
+    def _next_buffered(self, method: str) -> dict | None:
+        """The next whole message in the buffer, removed from it; None until one has fully arrived."""
+        text = self._text.lstrip()
+        self._text = text
+        if not text:
+            return None
+        if text[0] not in "{[":
+            self.close()
+            raise DeviceError(
+                f"{method}: the controller sent {text[:80]!r}, which is not a JSON-RPC object; is "
+                f"{self.address} the ARCS JSON-RPC port (devices.arm.port, 30004)?"
+            )
+        try:
+            message, end = self._json.raw_decode(text)
+        except json.JSONDecodeError as exc:
+            if _end_of_first_value(text, 0) is None:
+                if len(text) > self.MAX_MESSAGE_CHARS:
+                    self.close()
                     raise DeviceError(
-                        f"{method}: the controller sent a message that is not JSON ({line[:80]!r}); the "
-                        f"framing assumed by drivers.aubo may not match this controller"
+                        f"{method}: no complete JSON object within {self.MAX_MESSAGE_CHARS} characters from "
+                        f"the controller"
                     ) from None
-                if not isinstance(message, dict):
-                    raise DeviceError(f"{method}: the controller sent a non-object message {line[:80]!r}")
+                return None  # not whole yet: wait for more
+            self.close()
+            raise DeviceError(
+                f"{method}: the controller sent malformed JSON ({exc.msg} at character {exc.pos}): "
+                f"{text[:80]!r}"
+            ) from None
+        self._text = text[end:]
+        if not isinstance(message, dict):
+            raise DeviceError(f"{method}: the controller sent {str(message)[:80]!r}, not a JSON-RPC object")
+        return message
+
+    def _read_message(self, sock: socket.socket, method: str, deadline: float, timeout_s: float) -> dict:
+        timeout_text = f"{method} timed out after {timeout_s} s (devices.arm.call_timeout_s)"
+        while True:
+            message = self._next_buffered(method)
+            if message is not None:
                 return message
-            if len(self._buffer) > self.MAX_MESSAGE_BYTES:
-                self.close()
-                raise DeviceError(
-                    f"{method}: no message delimiter within {self.MAX_MESSAGE_BYTES} bytes from the "
-                    f"controller; the framing assumed by drivers.aubo may not match this controller"
-                )
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                raise DeviceError(f"{method} timed out after {timeout_s} s (devices.arm.call_timeout_s)")
+                raise DeviceError(timeout_text)
             try:
                 sock.settimeout(remaining)
                 chunk = sock.recv(65536)
             except TimeoutError:
-                raise DeviceError(f"{method} timed out after {timeout_s} s (devices.arm.call_timeout_s)") from None
+                raise DeviceError(timeout_text) from None
             except OSError as exc:
                 self.close()
-                raise _ConnectionLostError(
-                    f"{method}: the connection to {self.address} broke ({exc})"
-                ) from exc
+                raise _ConnectionLostError(f"{method}: the connection to {self.address} broke ({exc})") from exc
             if not chunk:
                 self.close()
-                raise _ConnectionLostError(
-                    f"{method}: the controller at {self.address} closed the connection"
-                )
-            self._buffer += chunk
+                raise _ConnectionLostError(f"{method}: the controller at {self.address} closed the connection")
+            try:
+                # The incremental decoder keeps a multi-byte character split across recvs for the next one.
+                self._text += self._utf8.decode(chunk)
+            except UnicodeDecodeError as exc:
+                self.close()
+                raise DeviceError(f"{method}: the controller sent bytes that are not UTF-8 ({exc})") from None
 
 
 def _parse_safety_mode(raw: Any) -> SafetyMode:
-    if isinstance(raw, bool):
-        raise DeviceError(f"getSafetyModeType returned {raw!r}, expected a SafetyModeType")
-    if isinstance(raw, int):
-        if raw in _SAFETY_MODE_CODES:
-            return _SAFETY_MODE_CODES[raw]
-        raise DeviceError(
-            f"controller reports safety mode code {raw} ({'Undefined' if raw == 0 else 'unknown'}); "
-            f"known codes: {sorted(_SAFETY_MODE_CODES)}"
-        )
+    """`RobotState.getSafetyModeType` answers the mode's name as a string, e.g. "Normal"."""
     if isinstance(raw, str):
-        name = raw.rsplit(".", 1)[-1]  # the SDK prints enums as "SafetyModeType.Normal"
         try:
-            return SafetyMode(name)
+            return SafetyMode(raw)
         except ValueError:
-            raise DeviceError(
-                f"controller reports safety mode {raw!r}; known: {', '.join(m.value for m in SafetyMode)}"
-            ) from None
-    raise DeviceError(f"getSafetyModeType returned {raw!r}, expected a SafetyModeType")
+            pass
+    raise DeviceError(
+        f"getSafetyModeType returned {raw!r}; expected one of the SafetyModeType names "
+        f"{', '.join(m.value for m in SafetyMode)}"
+    )
+
+
+def _expect_bool(method: str, raw: Any) -> bool:
+    if not isinstance(raw, bool):
+        raise DeviceError(f"{method} returned {raw!r}, expected true or false")
+    return raw
+
+
+def _expect_code(method: str, raw: Any) -> int:
+    if isinstance(raw, bool) or not isinstance(raw, int):
+        raise DeviceError(f"{method} returned {raw!r}, expected an integer return code")
+    return raw
+
+
+@dataclass(frozen=True)
+class _Limits:
+    """Joint limits from the robot config, with the keys that set them (for messages)."""
+
+    lower_rad: np.ndarray  # (6,)
+    upper_rad: np.ndarray  # (6,)
+    velocity_rad_s: np.ndarray  # (6,)
+    acceleration_rad_s2: np.ndarray  # (6,)
+
+    @classmethod
+    def of(cls, robot: RobotConfig) -> _Limits:
+        return cls(
+            np.asarray(robot.lower_rad, dtype=float),
+            np.asarray(robot.upper_rad, dtype=float),
+            np.asarray(robot.max_velocity_rad_s, dtype=float),
+            np.asarray(robot.max_acceleration_rad_s2, dtype=float),
+        )
 
 
 class AuboArm(Arm):
     """An AUBO i5 driven through the ARCS JSON-RPC interface.
 
     Point-to-point moves go through `moveJoint`; trajectories are streamed point by point with
-    `servoJoint` at the trajectory's period. Every limit in `AuboConfig` is checked before a command
-    leaves this process.
+    `servoJoint` at the trajectory's period. Joint, velocity and acceleration limits come from `robot`
+    (the robot config; its defaults when None) and are checked before a command leaves this process.
     """
 
     name = "aubo arm"
 
-    def __init__(self, config: AuboConfig) -> None:
+    def __init__(self, config: AuboConfig, robot: RobotConfig | None = None) -> None:
         self._config = config
+        self._limits = _Limits.of(robot if robot is not None else RobotConfig())
         self._transport: _JsonRpcTransport | None = None
         self._io_lock = threading.RLock()
         self._abort = threading.Event()
         self._session = 0  # counts (re)connections: a servo stream must not span two of them
+        self._legacy_servo_api = False  # this controller knows setServoMode but not setServoModeSelect
+        self.queue_full_resends = 0  # servoJoint points sent again after QUEUE_FULL, since construction
 
     @property
     def config(self) -> AuboConfig:
@@ -338,10 +445,10 @@ class AuboArm(Arm):
                     f"(JSON-RPC port devices.arm.port, default {AuboConfig.port})"
                 )
             transport = _JsonRpcTransport(cfg.host, cfg.port, cfg.call_timeout_s)
-            self._open_and_login(transport)
+            self._open_session(transport)
             self._transport = transport
             self._session += 1
-            log.info("connected to the AUBO controller at %s as %r", transport.address, cfg.user)
+            log.info("connected to the AUBO controller at %s (robot %r)", transport.address, cfg.robot_name)
 
     def disconnect(self) -> None:
         self._abort.set()
@@ -361,18 +468,53 @@ class AuboArm(Arm):
         if password is None:
             raise DeviceError(
                 f"environment variable {self._config.password_env} is not set: export it with the "
-                f"controller password of user {self._config.user!r} (devices.arm.password_env names the variable)"
+                f"controller password of user {self._config.user!r} (devices.arm.password_env names the "
+                f"variable), or set devices.arm.login: false"
             )
         return password
 
-    def _open_and_login(self, transport: _JsonRpcTransport) -> None:
-        password = self._password()
+    def _open_session(self, transport: _JsonRpcTransport) -> None:
+        """Connect, log in if configured, and check that the configured robot exists."""
+        cfg = self._config
+        password = self._password() if cfg.login else ""
         transport.open()
         try:
-            transport.login(self._config.user, password)
+            if cfg.login:
+                self._login(transport, password)
+            names = transport.call("getRobotNames", [])
+            if not (isinstance(names, list) and all(isinstance(n, str) for n in names)):
+                raise DeviceError(f"getRobotNames returned {names!r}, expected a list of robot names")
+            if cfg.robot_name not in names:
+                raise DeviceError(
+                    f"the controller at {transport.address} has no robot {cfg.robot_name!r} (getRobotNames: "
+                    f"{names}); set devices.arm.robot_name to one of them"
+                )
         except DeviceError:
             transport.close()
             raise
+
+    def _login(self, transport: _JsonRpcTransport, password: str) -> None:
+        cfg = self._config
+        refused = (
+            f"login to the AUBO controller at {transport.address} as user {cfg.user!r} was refused"
+        )
+        fix = (
+            "check devices.arm.user and the password in the environment variable named by "
+            "devices.arm.password_env, or set devices.arm.login: false"
+        )
+        try:
+            result = transport.call(LOGIN_METHOD, [cfg.user, password])
+        except JsonRpcError as exc:
+            if exc.code == METHOD_NOT_FOUND:
+                log.info(
+                    "the controller at %s has no %r method (JSON-RPC %d); going on without a login, as "
+                    "AUBO's own clients do", transport.address, LOGIN_METHOD, METHOD_NOT_FOUND,
+                )
+                return
+            message = exc.remote_message.replace(password, "***") if password else exc.remote_message
+            raise DeviceError(f"{refused} ({message}, JSON-RPC error {exc.code}); {fix}") from None
+        if result is False or (isinstance(result, int) and not isinstance(result, bool) and result != OK):
+            raise DeviceError(f"{refused} (answer {result!r}); {fix}")
 
     def _reconnect(self, method: str, cause: Exception | str) -> None:
         cfg = self._config
@@ -385,7 +527,7 @@ class AuboArm(Arm):
         for attempt in range(cfg.reconnect_attempts):
             time.sleep(cfg.reconnect_backoff_s * 2**attempt)
             try:
-                self._open_and_login(transport)
+                self._open_session(transport)
             except DeviceError as exc:
                 last = exc
                 log.warning("reconnect attempt %d/%d failed: %s", attempt + 1, cfg.reconnect_attempts, exc)
@@ -438,8 +580,8 @@ class AuboArm(Arm):
     def _query(self, method: str, *params: Any) -> Any:
         return self._call(method, list(params), repeatable=True)
 
-    def _command(self, method: str, *params: Any) -> Any:
-        return self._call(method, list(params), repeatable=False)
+    def _command(self, method: str, *params: Any) -> int:
+        return _expect_code(method, self._call(method, list(params), repeatable=False))
 
     def _best_effort(self, what: str, method: str, *params: Any) -> Exception | None:
         """A clean-up command whose failure must not hide the error that made it necessary."""
@@ -448,9 +590,9 @@ class AuboArm(Arm):
         except DeviceError as exc:
             log.warning("%s failed: %s", what, exc)
             return exc
-        if code != _OK:
-            log.warning("%s: %s returned %s", what, method, code)
-            return DeviceError(f"{what}: {method} returned {code}")
+        if code != OK:
+            log.warning("%s: %s returned %s", what, method, describe_code(code))
+            return DeviceError(f"{what}: {method} returned {describe_code(code)}")
         return None
 
     # ---------------------------------------------------------------------------------------- reads
@@ -471,7 +613,7 @@ class AuboArm(Arm):
 
     def is_steady(self) -> bool:
         """True when the controller reports the arm at standstill."""
-        return bool(self._query("RobotState.isSteady"))
+        return _expect_bool("isSteady", self._query("RobotState.isSteady"))
 
     def _safety_note(self) -> str:
         try:
@@ -497,41 +639,49 @@ class AuboArm(Arm):
         """Decelerate to standstill now at `devices.arm.stop_acc_rad_s2`; also ends a running `execute`."""
         self._abort.set()
         code = self._command("MotionControl.stopJoint", self._config.stop_acc_rad_s2)
-        if code != _OK:
-            raise DeviceError(f"stopJoint returned {code} ({self._safety_note()})")
+        if code != OK:
+            raise DeviceError(f"stopJoint returned {describe_code(code)} ({self._safety_note()})")
 
     def unlock_protective_stop(self) -> SafetyMode:
         """Clear a protective stop; returns the safety mode afterwards."""
         code = self._command("RobotManage.setUnlockProtectiveStop")
-        if code != _OK:
-            raise DeviceError(f"setUnlockProtectiveStop returned {code} ({self._safety_note()})")
+        if code != OK:
+            raise DeviceError(f"setUnlockProtectiveStop returned {describe_code(code)} ({self._safety_note()})")
         return self.safety_mode()
 
     def move_joint(self, q_rad: np.ndarray, acc_rad_s2: float, vel_rad_s: float) -> ExecutionResult:
-        """Point-to-point joint move to `q_rad` # (6,), blocking until it ends.
+        """Point-to-point joint move to `q_rad` # (6,), blocking until it has ended and settled.
 
-        Returns `samples_sent=1` (the one moveJoint command) and the measured final position; ends
-        early with `completed=False, reason="aborted"` after `abort()`/`stop()`. Raises `DeviceError`
-        when the move is refused, times out or ends away from the goal (the message names the mode).
+        `acc_rad_s2` and `vel_rad_s` bound the leading joint, so they must not exceed the smallest joint
+        limit in the robot config. Returns `samples_sent=1` (the one moveJoint command) and the measured
+        final position; ends early with `completed=False, reason="aborted"` after `abort()`/`stop()`.
+        Raises `DeviceError` when the move is refused, times out or ends away from the goal.
         """
         self._require_connected()
         cfg = self._config
+        lim = self._limits
         q = self._check_positions(np.asarray(q_rad, dtype=float).reshape(1, -1), "move_joint target")[0]
-        for label, value, limit, cfg_name in (
-            ("acc_rad_s2", acc_rad_s2, cfg.max_joint_acc_rad_s2, "max_joint_acc_rad_s2"),
-            ("vel_rad_s", vel_rad_s, cfg.max_joint_speed_rad_s, "max_joint_speed_rad_s"),
+        for label, value, limits, key in (
+            ("acc_rad_s2", acc_rad_s2, lim.acceleration_rad_s2, "robot.max_acceleration_rad_s2"),
+            ("vel_rad_s", vel_rad_s, lim.velocity_rad_s, "robot.max_velocity_rad_s"),
         ):
+            limit = float(limits.min())
             if not (math.isfinite(value) and 0.0 < value <= limit):
-                raise SafetyError(f"move_joint {label} = {value!r} must be in (0, {limit}] (devices.arm.{cfg_name})")
+                raise SafetyError(
+                    f"move_joint {label} = {value!r} must be in (0, {limit}] (the smallest of {key}, since "
+                    f"it bounds whichever joint leads)"
+                )
         self._abort.clear()
         self._require_can_move("move_joint")
         t0 = time.monotonic()
         code = self._command(
             "MotionControl.moveJoint", q.tolist(), float(acc_rad_s2), float(vel_rad_s), 0.0, 0.0
         )
-        if code != _OK:
-            raise DeviceError(f"moveJoint refused with code {code} ({self._safety_note()})")
+        if code != OK:
+            raise DeviceError(f"moveJoint refused with code {describe_code(code)} ({self._safety_note()})")
         aborted = self._wait_motion(q, t0)
+        if not aborted:
+            self._wait_steady("the end of moveJoint")
         final = self.joint_positions()
         duration = time.monotonic() - t0
         if aborted:
@@ -544,36 +694,42 @@ class AuboArm(Arm):
             )
         return ExecutionResult(True, 1, duration, final)
 
+    def _exec_id(self) -> int:
+        return _expect_code("getExecId", self._query("MotionControl.getExecId"))
+
+    def _stop_for(self, what: str) -> None:
+        self._best_effort(what, "MotionControl.stopJoint", self._config.stop_acc_rad_s2)
+
     def _wait_motion(self, goal: np.ndarray, t0: float) -> bool:
-        """Poll getExecId until the move has run and ended; True when aborted."""
+        """Poll getExecId until it is no longer -1 (the move started), then until it is -1 again (it
+        ended); True when aborted meanwhile."""
         cfg = self._config
-        started = False
-        while True:
+        while self._exec_id() == NO_MOTION:
             if self._abort.is_set():
-                self._best_effort("stopping an aborted move", "MotionControl.stopJoint", cfg.stop_acc_rad_s2)
+                self._stop_for("stopping an aborted move")
                 return True
-            exec_id = self._query("MotionControl.getExecId")
-            now = time.monotonic()
-            if exec_id != _NO_MOTION:
-                started = True
-            elif started:
-                return False
-            elif np.abs(self.joint_positions() - goal).max() <= cfg.goal_tolerance_rad:
-                return False  # so short that it ended between two polls
-            elif now - t0 > cfg.move_start_timeout_s:
+            if time.monotonic() - t0 > cfg.move_start_timeout_s:
+                # A move short enough to start and end between two polls leaves the arm at the goal.
+                if np.abs(self.joint_positions() - goal).max() <= cfg.goal_tolerance_rad and self.is_steady():
+                    return False
                 raise DeviceError(
-                    f"moveJoint was accepted but did not start within {cfg.move_start_timeout_s} s "
-                    f"(devices.arm.move_start_timeout_s); {self._safety_note()}"
+                    f"moveJoint was accepted but getExecId stayed -1 for {cfg.move_start_timeout_s} s "
+                    f"(devices.arm.move_start_timeout_s): the move never started; {self._safety_note()}"
                 )
-            if now - t0 > cfg.move_timeout_s:
-                self._best_effort(
-                    "stopping a move that timed out", "MotionControl.stopJoint", cfg.stop_acc_rad_s2
-                )
+            time.sleep(cfg.poll_period_s)
+        while self._exec_id() != NO_MOTION:
+            if self._abort.is_set():
+                self._stop_for("stopping an aborted move")
+                return True
+            if time.monotonic() - t0 > cfg.move_timeout_s:
+                self._stop_for("stopping a move that timed out")
                 raise DeviceError(
                     f"moveJoint did not finish within {cfg.move_timeout_s} s (devices.arm.move_timeout_s); "
                     f"sent stopJoint"
                 )
             time.sleep(cfg.poll_period_s)
+        # stop() from another thread sends stopJoint itself, which ends the move early: still an abort.
+        return self._abort.is_set()
 
     # ---------------------------------------------------------------------------------- trajectories
 
@@ -583,13 +739,17 @@ class AuboArm(Arm):
         if not np.all(np.isfinite(q)):
             row = int(np.argwhere(~np.isfinite(q))[0, 0])
             raise DeviceError(f"{what} holds a non-finite joint value at sample {row}")
-        limit = self._config.joint_limit_rad
-        if np.abs(q).max() > limit:
-            row, col = np.unravel_index(int(np.abs(q).argmax()), q.shape)
-            raise SafetyError(
-                f"{what}: joint {col + 1} at sample {row} is {q[row, col]:.4f} rad, beyond the limit "
-                f"+-{limit:.4f} rad (devices.arm.joint_limit_rad)"
-            )
+        lim = self._limits
+        for bound, outside, key in (
+            (lim.lower_rad, q < lim.lower_rad, "robot.joint_lower_deg"),
+            (lim.upper_rad, q > lim.upper_rad, "robot.joint_upper_deg"),
+        ):
+            if outside.any():
+                row, col = (int(i) for i in np.argwhere(outside)[0])
+                raise SafetyError(
+                    f"{what}: joint {col + 1} at sample {row} is {q[row, col]:.4f} rad, beyond its limit "
+                    f"{bound[col]:.4f} rad ({key}[{col}] = {math.degrees(bound[col]):.1f} deg)"
+                )
         return q
 
     def _check_trajectory(self, trajectory: JointTrajectory) -> np.ndarray:
@@ -607,22 +767,25 @@ class AuboArm(Arm):
         if len(t) > 1 and not np.allclose(np.diff(t), period, rtol=1e-3, atol=1e-9):
             raise DeviceError(f"{what}: t_s is not sampled uniformly at its period {period} s")
         if len(q) > 1:
-            speed = np.abs(np.diff(q, axis=0)) / period  # (N-1, 6)
-            if speed.max() > cfg.max_joint_speed_rad_s * (1 + 1e-9):
-                row, col = np.unravel_index(int(speed.argmax()), speed.shape)
+            vmax = self._limits.velocity_rad_s  # (6,)
+            excess = np.abs(np.diff(q, axis=0)) / period / vmax  # (N-1, 6), 1.0 = at the limit
+            if excess.max() > 1 + 1e-9:
+                row, col = np.unravel_index(int(excess.argmax()), excess.shape)
                 raise SafetyError(
-                    f"{what}: joint {col + 1} moves at {speed[row, col]:.3f} rad/s between samples {row} "
-                    f"and {row + 1}, above devices.arm.max_joint_speed_rad_s = {cfg.max_joint_speed_rad_s}"
+                    f"{what}: joint {col + 1} moves at {excess[row, col] * vmax[col]:.3f} rad/s between samples "
+                    f"{row} and {row + 1}, above robot.max_velocity_rad_s[{col}] = {vmax[col]}"
                 )
         return q
 
     def execute(self, trajectory: JointTrajectory) -> ExecutionResult:
         """Stream `trajectory` with servoJoint at its period, blocking until done.
 
-        The result counts the samples the controller accepted (servoJoint returned 0). `abort()`
-        ends it with `completed=False, reason="aborted"`; a safety stop, a rejected sample, a timeout
-        or a lost connection raises `TrajectoryInterruptedError` (a `DeviceError`) naming the cause,
-        with `.result` filled in. Servo mode is always left before returning.
+        The result counts the samples the controller accepted (servoJoint returned 0; a point answered
+        with QUEUE_FULL is sent again after `devices.arm.queue_full_wait_s`, up to
+        `devices.arm.queue_full_retries` times). `abort()` ends it with `completed=False,
+        reason="aborted"`; a safety stop, a rejected sample, a timeout or a lost connection raises
+        `TrajectoryInterruptedError` (a `DeviceError`) naming the cause, with `.result` filled in. Servo
+        mode is always left before returning.
         """
         self._require_connected()
         cfg = self._config
@@ -639,17 +802,18 @@ class AuboArm(Arm):
                 f"{int(offset.argmax()) + 1} (devices.arm.start_tolerance_rad = {cfg.start_tolerance_rad}); plan "
                 f"it from joint_positions()"
             )
-        code = self._command("MotionControl.setServoMode", True)
-        if code != _OK:
-            raise DeviceError(f"setServoMode(true) returned {code} ({self._safety_note()})")
         session = self._session
-        log.info("streaming trajectory %r: %d samples every %.4f s", label, n, period)
         sent = 0
+        resends_before = self.queue_full_resends
         reason = ""
         failure: DeviceError | None = None
         finished = False
+        leave_error: Exception | None = None
         t0 = time.monotonic()
         try:
+            self._enter_servo_mode()
+            log.info("streaming trajectory %r: %d samples every %.4f s", label, n, period)
+            t0 = time.monotonic()
             for i in range(n):
                 if self._abort.is_set():
                     reason = "aborted"
@@ -663,36 +827,22 @@ class AuboArm(Arm):
                     time.sleep(delay)
                 if self._session != session:
                     raise DeviceError("the connection dropped and was re-established mid-stream")
-                # No reconnect inside the stream: the controller may have left servo mode meanwhile.
-                code = self._call(
-                    "MotionControl.servoJoint",
-                    [
-                        q_traj[i].tolist(),
-                        _SERVO_IGNORED,
-                        _SERVO_IGNORED,
-                        period,
-                        cfg.servo_lookahead_s,
-                        cfg.servo_gain,
-                    ],
-                    repeatable=False,
-                    reconnect=False,
-                )
-                if code != _OK:
-                    raise DeviceError(self._servo_rejection(code, i))
+                if not self._servo_point(q_traj[i], period, i):
+                    reason = "aborted"
+                    break
                 sent += 1
             else:
-                self._wait_steady()
+                self._wait_steady("the last sample")
                 finished = True
         except DeviceError as exc:
             failure = exc
         finally:
             if not finished:
-                self._best_effort(
-                    "stopping an interrupted trajectory", "MotionControl.stopJoint", cfg.stop_acc_rad_s2
-                )
-            leave_error = self._best_effort("leaving servo mode", "MotionControl.setServoMode", False)
+                self._stop_for("stopping an interrupted trajectory")
+            leave_error = self._leave_servo_mode()
         final_q = self._final_positions()
         duration = time.monotonic() - t0
+        resends = self.queue_full_resends - resends_before
         if failure is not None:
             reason = str(failure)
             result = ExecutionResult(False, sent, duration, final_q, reason)
@@ -706,9 +856,69 @@ class AuboArm(Arm):
                 f"{leave_error}"
             )
         log.info(
-            "trajectory %r: %d of %d samples in %.3f s %s", label, sent, n, duration, reason or "completed"
+            "trajectory %r: %d of %d samples in %.3f s (%d resent after QUEUE_FULL) %s",
+            label, sent, n, duration, resends, reason or "completed",
         )
         return ExecutionResult(finished, sent, duration, final_q, reason)
+
+    def _enter_servo_mode(self) -> None:
+        """setServoModeSelect(mode) (setServoMode(true) on a controller without it), then wait until
+        isServoModeEnabled says so: a point sent before that is answered -13."""
+        cfg = self._config
+        method = "MotionControl.setServoModeSelect"
+        if self._legacy_servo_api:
+            method, code = "MotionControl.setServoMode", self._command("MotionControl.setServoMode", True)
+        else:
+            try:
+                code = self._command(method, cfg.servo_mode)
+            except JsonRpcError as exc:
+                if exc.code != METHOD_NOT_FOUND:
+                    raise
+                log.warning(
+                    "the controller does not know setServoModeSelect; using the deprecated setServoMode(true)"
+                )
+                self._legacy_servo_api = True
+                method, code = "MotionControl.setServoMode", self._command("MotionControl.setServoMode", True)
+        if code != OK:
+            raise DeviceError(f"{method.split('.')[-1]} returned {describe_code(code)} ({self._safety_note()})")
+        deadline = time.monotonic() + cfg.servo_enable_timeout_s
+        while not _expect_bool("isServoModeEnabled", self._query("MotionControl.isServoModeEnabled")):
+            if time.monotonic() > deadline:
+                raise DeviceError(
+                    f"{method.split('.')[-1]} was accepted but isServoModeEnabled stayed false for "
+                    f"{cfg.servo_enable_timeout_s} s (devices.arm.servo_enable_timeout_s); {self._safety_note()}"
+                )
+            time.sleep(cfg.poll_period_s)
+
+    def _leave_servo_mode(self) -> Exception | None:
+        if self._legacy_servo_api:
+            return self._best_effort("leaving servo mode", "MotionControl.setServoMode", False)
+        return self._best_effort("leaving servo mode", "MotionControl.setServoModeSelect", SERVO_MODE_OFF)
+
+    def _servo_point(self, q: np.ndarray, period_s: float, index: int) -> bool:
+        """Send one sample, again after each QUEUE_FULL; False when aborted while waiting for the queue."""
+        cfg = self._config
+        params = [q.tolist(), SERVO_IGNORED, SERVO_IGNORED, period_s, cfg.servo_lookahead_s, cfg.servo_gain]
+        for attempt in range(cfg.queue_full_retries + 1):
+            if attempt:
+                if self._abort.is_set():
+                    return False
+                time.sleep(cfg.queue_full_wait_s)
+                self.queue_full_resends += 1
+            # No reconnect inside the stream: the controller may have left servo mode meanwhile.
+            code = _expect_code(
+                "servoJoint",
+                self._call("MotionControl.servoJoint", params, repeatable=False, reconnect=False),
+            )
+            if code == OK:
+                return True
+            if code != QUEUE_FULL:
+                raise DeviceError(self._servo_rejection(code, index))
+        raise DeviceError(
+            f"servoJoint answered {describe_code(QUEUE_FULL)} for sample {index} {cfg.queue_full_retries + 1} "
+            f"times in a row, {cfg.queue_full_wait_s} s apart (devices.arm.queue_full_retries, "
+            f"devices.arm.queue_full_wait_s): the controller's queue never drained"
+        )
 
     def _servo_rejection(self, code: int, sample: int) -> str:
         try:
@@ -718,20 +928,18 @@ class AuboArm(Arm):
         if mode is not None and not mode.can_move:
             return (
                 f"the controller entered safety mode {mode.value} "
-                f"(servoJoint returned {code} at sample {sample})"
+                f"(servoJoint returned {describe_code(code)} at sample {sample})"
             )
-        if code == _NOT_IN_SERVO_MODE:
-            return f"servoJoint returned {code} at sample {sample}: the controller is not in servo mode"
         note = f"safety mode {mode.value}" if mode is not None else "safety mode unknown"
-        return f"servoJoint rejected sample {sample} with code {code} ({note})"
+        return f"servoJoint rejected sample {sample} with code {describe_code(code)} ({note})"
 
-    def _wait_steady(self) -> None:
+    def _wait_steady(self, after: str) -> None:
         cfg = self._config
         deadline = time.monotonic() + cfg.settle_timeout_s
         while not self.is_steady():
             if time.monotonic() > deadline:
                 raise DeviceError(
-                    f"the arm was not steady {cfg.settle_timeout_s} s after the last sample "
+                    f"the arm was not steady {cfg.settle_timeout_s} s after {after} "
                     f"(devices.arm.settle_timeout_s); {self._safety_note()}"
                 )
             time.sleep(cfg.poll_period_s)
@@ -744,5 +952,7 @@ class AuboArm(Arm):
             return np.full(DOF, np.nan)  # unknown, and said so, rather than a guess
 
 
-def build_aubo(config: AuboConfig, context: Any = None) -> AuboArm:
-    return AuboArm(config)
+def build_aubo(config: AuboConfig, context: DriverContext | None = None) -> AuboArm:
+    """Construct (not connect) an AUBO arm that checks commands against the cell's robot limits
+    (`context.robot`, the numbers the planner and the safety envelope use; the defaults without one)."""
+    return AuboArm(config, context.robot if context is not None else None)

@@ -12,7 +12,6 @@ Positions travel as device counts: the AG-95 takes per mille of its stroke (1000
 from __future__ import annotations
 
 import abc
-import dataclasses
 import logging
 import math
 import time
@@ -20,7 +19,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
-from cell.core.errors import ConfigError, DeviceError
+from cell.core.errors import DeviceError
+from cell.core.validate import ConfigSection
 from drivers.base import Gripper, GripperState
 
 __all__ = [
@@ -57,23 +57,12 @@ _MODBUS_EXCEPTIONS = {
 # ---------------------------------------------------------------------------------------------- config
 
 
-def _check_fields(cfg: Any) -> None:
-    """Enforce the `min`/`max`/`choices` metadata of a config dataclass (the config loader reads the same)."""
-    for f in dataclasses.fields(cfg):
-        value = getattr(cfg, f.name)
-        lo, hi, choices = f.metadata.get("min"), f.metadata.get("max"), f.metadata.get("choices")
-        if choices is not None and value not in choices:
-            raise ConfigError(f"devices.gripper.{f.name} = {value!r} is not one of {', '.join(map(repr, choices))}")
-        if isinstance(value, float) and not math.isfinite(value):
-            raise ConfigError(f"devices.gripper.{f.name} = {value!r} must be a finite number; default {f.default!r}")
-        if (lo is not None and value < lo) or (hi is not None and value > hi):
-            raise ConfigError(
-                f"devices.gripper.{f.name} = {value!r} is out of range [{lo}, {hi}]; default {f.default!r}"
-            )
-
-
 @dataclass(frozen=True)
-class _ModbusGripperConfig:
+class _ModbusGripperConfig(ConfigSection):
+    """Settings shared by the Modbus grippers (the `devices.gripper` section)."""
+
+    SECTION: ClassVar[str] = "devices.gripper"
+
     transport: str = field(default="rtu", metadata={"choices": TRANSPORTS})
     serial_port: str = ""  # RS-485 adapter device, e.g. /dev/ttyUSB0; needed for transport "rtu"
     baudrate: int = field(default=115200, metadata={"min": 1200, "max": 1_000_000})  # 8N1
@@ -89,9 +78,6 @@ class _ModbusGripperConfig:
     speed_frac: float = field(default=0.5, metadata={"min": 0.0, "max": 1.0})  # of the gripper's range
     force_frac: float = field(default=0.5, metadata={"min": 0.01, "max": 1.0})  # used by open()
 
-    def __post_init__(self) -> None:
-        _check_fields(self)
-
 
 @dataclass(frozen=True)
 class Ag95Config(_ModbusGripperConfig):
@@ -99,6 +85,11 @@ class Ag95Config(_ModbusGripperConfig):
 
     slave_id: int = field(default=1, metadata={"min": 1, "max": 247})
     stroke_m: float = field(default=0.095, metadata={"min": 0.001, "max": 0.5})
+    # Position count (0x0103 / 0x0202) of the fully open fingers: 1000 as DH's own driver reads it, to be
+    # confirmed on the first real gripper; 0 flips the mapping if this one opens at 0.
+    open_position: int = field(default=1000, metadata={"choices": (0, 1000)})
+    # After connecting, open fully and read back position and grip state (skipped while holding).
+    self_test_on_connect: bool = True
 
 
 @dataclass(frozen=True)
@@ -141,8 +132,8 @@ class ModbusGripper(Gripper):
     """Modbus plumbing shared by the parallel grippers; subclasses supply the register map."""
 
     model: ClassVar[str] = "modbus"
-    open_count: ClassVar[int]  # position register value at full opening
-    closed_count: ClassVar[int]  # position register value when fully closed
+    open_count: int  # position register value at full opening (per class, or per instance from config)
+    closed_count: int  # position register value when fully closed
     min_force_frac: ClassVar[float] = 0.0  # weakest force the device accepts, fraction of its maximum
     min_speed_frac: ClassVar[float] = 0.0
     has_target_echo: ClassVar[bool] = False  # the status reports which position request it executes
@@ -443,34 +434,132 @@ class ModbusGripper(Gripper):
 AG95_INIT = 0x0100  # write AG95_INIT_FULL to home and calibrate the full stroke
 AG95_INIT_FULL = 0xA5
 AG95_FORCE = 0x0101  # % of maximum force, 20..100
-AG95_POSITION = 0x0103  # target, per mille of stroke, 0 closed .. 1000 open; writing it starts the move
+AG95_POSITION = 0x0103  # target, per mille of stroke (see Ag95Config.open_position); writing it starts the move
 AG95_SPEED = 0x0104  # % of maximum speed, 1..100
-AG95_STATUS = 0x0200  # init state, grip state, position (3 registers)
-AG95_INIT_DONE = 1  # init state: 0 not initialised, 1 initialised, 2 initialising
-AG95_MOVING, AG95_REACHED, AG95_CAUGHT, AG95_DROPPED = 0, 1, 2, 3  # grip state
+AG95_INIT_STATE = 0x0200  # 0 not initialised, 1 initialised, 2 initialising
+AG95_GRIP_STATE = 0x0201  # 0 moving, 1 reached, 2 object caught, 3 object dropped
+AG95_POSITION_NOW = 0x0202  # current position, per mille of stroke
+AG95_INIT_DONE = 1
+AG95_MOVING, AG95_REACHED, AG95_CAUGHT, AG95_DROPPED = 0, 1, 2, 3
+AG95_GRIP_STATES = {0: "moving", 1: "reached", 2: "object caught", 3: "object dropped"}
+_SELF_TEST_STEP = 0.2  # fraction of the stroke closed first when the fingers already read open
 
 
 class Ag95Gripper(ModbusGripper):
-    """DH-Robotics AG-95 (register map from DH's Modbus-RTU manual)."""
+    """DH-Robotics AG-95 (register map from DH's Modbus-RTU manual).
+
+    Status registers are read one per request (function 0x03, count 1), as DH's own driver does: no
+    public source says that a block read of 0x0200..0x0202 works on the device.
+    """
 
     model = "ag95"
-    open_count = 1000
-    closed_count = 0
     min_force_frac = 0.20
     min_speed_frac = 0.01
     position_tolerance = 5
 
     def __init__(self, config: Ag95Config) -> None:
         super().__init__(config)
+        self.config: Ag95Config = config
+        self.open_count = config.open_position
+        self.closed_count = 1000 - config.open_position
         self._last_grip_state: int | None = None
+        self._initialised_now = False  # set by an activation, read by the self-test
+
+    def connect(self) -> None:
+        """Open the link, activate if needed, then run the self-test unless `self_test_on_connect` is off."""
+        if self.is_connected:
+            return
+        super().connect()
+        if not self.config.self_test_on_connect:
+            return
+        try:
+            self.self_test()
+        except BaseException:
+            self.disconnect()
+            raise
+
+    def self_test(self) -> GripperState:
+        """Open fully and read back position (0x0202) and grip state (0x0201).
+
+        Makes a wrong direction visible at once: the operator sees the fingers open (or close), and
+        right after DH's initialisation, which ends with the fingers open, a position reading at the
+        closed end of `devices.gripper.open_position` raises. Fingers that do not move, move away from
+        the target or stop short raise `DeviceError` naming the registers. Skipped (and logged) while
+        an object is held: opening would drop it.
+        """
+        self._require_connected()
+        status = self._read_status()
+        initialised_now, self._initialised_now = self._initialised_now, False
+        if self._last_grip_state == AG95_CAUGHT:
+            log.warning("%s: self-test skipped: the fingers hold an object and opening would drop it", self.name)
+            return self._to_state(status)
+        refusal = self._refusal(status)
+        if refusal:
+            raise DeviceError(f"{self._who()}: self-test cannot run: {refusal}")
+        stroke_counts = abs(self.open_count - self.closed_count)
+        if initialised_now and abs(status.position - self.closed_count) <= 0.1 * stroke_counts:
+            raise DeviceError(
+                f"{self._who()}: self-test: DH's initialisation ends with the fingers open, but the position "
+                f"register 0x{AG95_POSITION_NOW:04X} reads {status.position}, the closed end for "
+                f"devices.gripper.open_position = {self.open_count}; if the fingers are open now, set "
+                f"devices.gripper.open_position: {self.closed_count}"
+            )
+        if abs(status.position - self.open_count) <= self.position_tolerance:
+            # Already open: close a little first so that opening is a motion the readback must follow.
+            partly = round(self.open_count + _SELF_TEST_STEP * (self.closed_count - self.open_count))
+            status = self._self_test_step(partly, status.position)
+        final = self._self_test_step(self.open_count, status.position)
+        log.info(
+            "%s self-test: wrote %d (fully open) to 0x%04X, read back %d at 0x%04X and grip state %s; if the "
+            "fingers closed instead, set devices.gripper.open_position: %d",
+            self.name, self.open_count, AG95_POSITION, final.position, AG95_POSITION_NOW,
+            AG95_GRIP_STATES.get(self._last_grip_state, self._last_grip_state), self.closed_count,
+        )
+        return self._to_state(final)
+
+    def _self_test_step(self, target: int, start: int) -> _Status:
+        speed = _clamp(self.config.speed_frac, self.min_speed_frac, 1.0)
+        force = _clamp(self.config.force_frac, self.min_force_frac, 1.0)
+        self._closing = self._toward_closed(start, target)
+        self._send_move(target, speed, force)
+        final = self._wait_for_stop(target, None)
+        grip = self._last_grip_state
+        tol = self.position_tolerance
+        if abs(final.position - target) <= tol and grip == AG95_REACHED:
+            return final
+        wrote = f"wrote {target} to 0x{AG95_POSITION:04X}"
+        if abs(final.position - start) <= tol:
+            problem = (
+                f"no motion: {wrote} but 0x{AG95_POSITION_NOW:04X} stayed at {final.position}; check the power "
+                f"supply, that this is the AG-95 (devices.gripper.slave_id) and its initialisation "
+                f"(0x{AG95_INIT_STATE:04X})"
+            )
+        elif abs(final.position - target) > abs(start - target):
+            problem = (
+                f"wrong direction: {wrote} but 0x{AG95_POSITION_NOW:04X} went from {start} to {final.position}, "
+                f"away from it: the position reading runs against the command; check the gripper model and "
+                f"firmware (devices.gripper.open_position sets the open end for both)"
+            )
+        else:
+            problem = (
+                f"{wrote} but the fingers stopped at {final.position} (0x{AG95_POSITION_NOW:04X}) with grip state "
+                f"{grip} ({AG95_GRIP_STATES.get(grip, 'unknown')}) at 0x{AG95_GRIP_STATE:04X}; clear the jaws, or "
+                f"if they closed instead of opening set devices.gripper.open_position: {self.closed_count}"
+            )
+        raise DeviceError(
+            f"{self._who()}: self-test: {problem} (devices.gripper.self_test_on_connect: false skips this check)"
+        )
 
     def _read_status(self) -> _Status:
-        init_state, grip_state, position = self._read(AG95_STATUS, 3)
+        # One register per request, in this order, like DH's driver; a block read may be refused.
+        (init_state,) = self._read(AG95_INIT_STATE, 1)
+        (grip_state,) = self._read(AG95_GRIP_STATE, 1)
+        (position,) = self._read(AG95_POSITION_NOW, 1)
         if grip_state == AG95_DROPPED and self._last_grip_state == AG95_CAUGHT:
             log.warning("%s: object dropped", self.name)
         self._last_grip_state = grip_state
         activated = init_state == AG95_INIT_DONE
-        fault = "" if grip_state <= AG95_DROPPED else f"unknown grip state {grip_state} at 0x0201"
+        fault = "" if grip_state in AG95_GRIP_STATES else f"unknown grip state {grip_state} at 0x{AG95_GRIP_STATE:04X}"
         return _Status(
             activated=activated,
             position=position,
@@ -482,6 +571,7 @@ class Ag95Gripper(ModbusGripper):
     def _start_activation(self) -> None:
         self._write(AG95_INIT, [AG95_INIT_FULL])
         self._closing = False
+        self._initialised_now = True
 
     def _send_move(self, position: int, speed_frac: float, force_frac: float) -> tuple[float, float]:
         force_pct = int(_clamp(round(force_frac * 100), 20, 100))
