@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -43,8 +44,15 @@ class RerunTrialRecorder:
 
         self.rr = rr
         self.path = Path(path)
-        self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=f"{run_id}/trial-{trial:03d}")
-        self.rec.save(str(self.path))
+        # The trial file is the run's result, not a debugging stream: RERUN=off (which mutes rerun's
+        # logging everywhere) must not silently drop it.
+        muted = os.environ.pop("RERUN", None)
+        try:
+            self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=f"{run_id}/trial-{trial:03d}")
+            self.rec.save(str(self.path))
+        finally:
+            if muted is not None:
+                os.environ["RERUN"] = muted
         self.class_names = list(class_names)
         self._motion_t = 0.0
         self._urdf_joints: list[Any] = []
