@@ -74,6 +74,9 @@ class TaskConfig(ConfigSection):
     on_failure: Literal["continue", "stop"] = "continue"
     # Open the gripper over the table during a safe stop even when it holds an object (it may fall).
     open_when_holding: bool = False
+    # Simulator only: the colour variants (indices into the synthetic data's tints) that objects wear in
+    # each trial's scene, drawn by seed; empty = their own colours. The shipped checkpoint never saw 2.
+    sim_colour_variants: tuple[int, ...] = field(default=(), metadata={"min": 0, "max": 4})
     # Torch threads for perception; on a busy 2-core machine 1 is several times faster than 2.
     perception_threads: int = field(default=1, metadata={"min": 1, "max": 256})
     # After the lift, the target still stands in place when at least this share of its old mask's pixels

@@ -121,6 +121,32 @@ def run(cfg: CellConfig, *, argv: list[str] | None = None, resume: Path | None =
         prompt: bool = True, label: bool = False, as_json: bool = False, command: str = "") -> int:
     """Run `cfg.task.trials` grasp trials of `cfg.task.target`; print one line per trial and the run's
     row of the paper's Table V. 0 when the run completed (whatever the outcomes), 130 on Ctrl-C."""
+    out = sys.stdout
+
+    def emit(kind: str, value: Any) -> None:
+        if as_json:
+            return
+        if kind == "start":
+            print(value, file=out, flush=True)
+        elif kind == "trial":
+            print(_trial_line(value), file=out, flush=True)
+
+    run_dir, outcomes, code = execute(cfg, argv=argv, resume=resume, yes=yes, prompt=prompt, label=label,
+                                      command=command, emit=emit)
+    if code:
+        return code
+    summary = summarise(outcomes, cfg.task.target, cfg.task.scene, run_dir)
+    if as_json:
+        print(json.dumps(summary, indent=2), file=out)
+    else:
+        print(_summary_text(summary), file=out)
+    return 0
+
+
+def execute(cfg: CellConfig, *, argv: list[str] | None = None, resume: Path | None = None, yes: bool = False,
+            prompt: bool = True, label: bool = False, command: str = "", emit=None) -> tuple[Path, list, int]:
+    """The trials of `cfg.task`: (run folder, outcomes, exit code: 0, 1 when the operator declined, 130 on
+    Ctrl-C). `emit(kind, value)` hears of the start ("start", line) and of each trial ("trial", outcome)."""
     import torch
 
     from cell.wiring import build_devices, build_planner, build_robot_model
@@ -157,10 +183,10 @@ def run(cfg: CellConfig, *, argv: list[str] | None = None, resume: Path | None =
         region_min, region_max = (x0 - 0.1, y0 - 0.1), (x1 + 0.1, y1 + 0.1)
     tray = _tray_pose(cfg)
     truth = None
-    outcomes = []
+    outcomes: list = []
     urdf = model.urdf
     sha = _sha256(ckpt)
-    out = sys.stdout
+    emit = emit or (lambda kind, value: None)
     try:
         for d in (devices.arm, devices.gripper, devices.camera):
             d.connect()
@@ -173,12 +199,11 @@ def run(cfg: CellConfig, *, argv: list[str] | None = None, resume: Path | None =
             "y", "yes"
         ):
             print("cell: not started (answer y, or pass --yes)", file=sys.stderr)
-            return 1
+            return run_dir, outcomes, 1
         tdev = TrialDevices(devices.arm, devices.gripper, devices.camera, detector, planner,
                             np.asarray(calib.T_base_camera, float), ws.table_top_z_m, region_min, region_max, tray)
-        if not as_json:
-            print(f"run {run_dir}: {task.trials} trials of {task.target} ({task.scene}, "
-                  f"{'simulated' if cfg.is_sim else 'real cell'})", file=out, flush=True)
+        emit("start", f"run {run_dir}: {task.trials} trials of {task.target} ({task.scene}, "
+                      f"{'simulated' if cfg.is_sim else 'real cell'})")
         for n in range(first, first + task.trials):
             _reset_cell(cfg, devices, planner, world, truth, n, prompt)
             rec = RerunTrialRecorder(
@@ -198,24 +223,18 @@ def run(cfg: CellConfig, *, argv: list[str] | None = None, resume: Path | None =
                 outcome = trial.outcome
             rec.finish(trial.elapsed_s(), outcome)
             outcomes.append(outcome)
-            if not as_json:
-                print(_trial_line(outcome), file=out, flush=True)
+            emit("trial", outcome)
             if interrupted:
                 print(f"cell: interrupted; trials so far are in {run_dir}", file=sys.stderr)
-                return 130
+                return run_dir, outcomes, 130
             if outcome.final_state != "done" and task.on_failure == "stop":
                 break
     except KeyboardInterrupt:
         print(f"cell: interrupted; trials so far are in {run_dir}", file=sys.stderr)
-        return 130
+        return run_dir, outcomes, 130
     finally:
         devices.disconnect()
-    summary = summarise(outcomes, task.target, task.scene, run_dir)
-    if as_json:
-        print(json.dumps(summary, indent=2), file=out)
-    else:
-        print(_summary_text(summary), file=out)
-    return 0
+    return run_dir, outcomes, 0
 
 
 def _open_run_dir(cfg, resume, argv, command, ckpt, classes, cal_path, calib, layout_version) -> tuple[Path, int]:
@@ -270,6 +289,9 @@ def _reset_cell(cfg, devices, planner, world, truth, n: int, prompt: bool) -> No
     """Bring the cell to a known state before trial `n`: gripper open, protective stop cleared where
     allowed, arm home; in the simulator a new scene by seed."""
     arm, gripper = devices.arm, devices.gripper
+    for dev in (arm, gripper, devices.camera):
+        if not dev.is_connected:  # a lost connection: connect again before the next trial
+            dev.connect()
     if not arm.safety_mode().can_move:
         if world is not None:
             arm.disconnect()  # the simulated controller's power cycle clears a latched protective stop
@@ -287,7 +309,15 @@ def _reset_cell(cfg, devices, planner, world, truth, n: int, prompt: bool) -> No
         from drivers.sim import sample_scene
 
         task = cfg.task
-        scene = sample_scene(world.spec, mode=task.scene, target=task.target, seed=task.seed * 100003 + n)
+        from perception.datasets.synth import COLOUR_VARIANTS
+
+        seed = task.seed * 100003 + n
+        scene = sample_scene(world.spec, mode=task.scene, target=task.target, seed=seed)
+        rng = np.random.default_rng(seed)
+        for p in scene.objects:
+            v = task.sim_colour_variants[int(rng.integers(len(task.sim_colour_variants)))] \
+                if task.sim_colour_variants else 0
+            world.set_object_tint(p.name, COLOUR_VARIANTS[v])
         world.reset(scene, arm_q_rad=home)
         truth.new_scene()
         return
