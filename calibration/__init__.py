@@ -1,7 +1,9 @@
 """calibration room: camera intrinsics, ChArUco detection, eye-to-hand solve, storing T_base_camera.
 
 Poses are 4x4 float64 numpy arrays named by frames: `T_base_camera` maps camera coordinates to base
-coordinates. This room imports only numpy, cv2 and `cell.core.errors`.
+coordinates. This room imports numpy, cv2, the ground (`cell.core`) and, for view planning, `cell.robot`.
+The submodules `views` (view planning), `samples` (a run's samples, re-solving them) and `check`
+(comparing a calibration with fresh views) are imported on their own.
 """
 
 from calibration.board import (
@@ -23,11 +25,15 @@ from calibration.handeye import (
 from calibration.intrinsics import IntrinsicsResult, calibrate_intrinsics, calibrate_intrinsics_from_corners
 from calibration.store import (
     REQUIRED_METADATA,
+    CalibrationInUse,
     CalibrationRecord,
     backup_path,
     is_better,
     load_calibration,
+    resolve_calibration,
     save_calibration,
+    store_if_better,
+    user_calibration_path,
 )
 
 __all__ = [
@@ -35,6 +41,7 @@ __all__ = [
     "REQUIRED_METADATA",
     "BoardMiss",
     "BoardObservation",
+    "CalibrationInUse",
     "CalibrationRecord",
     "CharucoBoardSpec",
     "CharucoCorners",
@@ -50,6 +57,9 @@ __all__ = [
     "is_better",
     "load_calibration",
     "loop_residuals",
+    "resolve_calibration",
     "save_calibration",
     "solve_eye_to_hand",
+    "store_if_better",
+    "user_calibration_path",
 ]

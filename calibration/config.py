@@ -1,14 +1,19 @@
-"""The calibration room's config section: the ChArUco board, its mount on the flange, the views."""
+"""The calibration room's config section: the ChArUco board, its mount on the flange, the views, the
+procedure's per-state timeouts; and what the section describes (the board spec, its nominal mount)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from typing import ClassVar
 
+import numpy as np
+
+from calibration.board import CharucoBoardSpec
 from cell.core.errors import ConfigError
+from cell.core.geometry import pose_matrix, rpy_matrix
 from cell.core.validate import ConfigSection
 
-__all__ = ["BoardConfig", "CalibrationConfig"]
+__all__ = ["BoardConfig", "CalibrationConfig", "board_spec", "nominal_T_flange_board"]
 
 
 @dataclass(frozen=True)
@@ -53,6 +58,26 @@ class CalibrationConfig(ConfigSection):
     check_tolerance_mm: float = field(default=5.0, metadata={"gt": 0.0})
     check_tolerance_deg: float = field(default=1.0, metadata={"gt": 0.0})
     seed: int = 0
+    # Per-state deadlines of the procedure, its check and the intrinsics views (tasks.calibration). A
+    # visit is one view (move, settle, capture, detect), so its deadline does not grow with `poses`.
+    plan_timeout_s: float = field(default=120.0, metadata={"gt": 0.0})
+    visit_timeout_s: float = field(default=60.0, metadata={"gt": 0.0})
+    home_timeout_s: float = field(default=60.0, metadata={"gt": 0.0})
+    solve_timeout_s: float = field(default=120.0, metadata={"gt": 0.0})
+    store_timeout_s: float = field(default=30.0, metadata={"gt": 0.0})
+
+    def timeouts_s(self) -> dict[str, float]:
+        """Deadline of each state of the calibration tasks, seconds: the work states' names as keys.
+        The check's comparison and the intrinsics estimate are solves too."""
+        return {
+            "plan": self.plan_timeout_s,
+            "visit": self.visit_timeout_s,
+            "home": self.home_timeout_s,
+            "solve": self.solve_timeout_s,
+            "compare": self.solve_timeout_s,
+            "estimate": self.solve_timeout_s,
+            "store": self.store_timeout_s,
+        }
 
     def validate(self) -> None:
         lo, hi = self.view_distance_m
@@ -60,3 +85,18 @@ class CalibrationConfig(ConfigSection):
             raise ConfigError(f"calibration.view_distance_m must be (near, far) with near < far, found {lo}, {hi}")
         if self.min_views > self.poses:
             raise ConfigError(f"calibration.min_views ({self.min_views}) exceeds calibration.poses ({self.poses})")
+
+
+def board_spec(cfg: CalibrationConfig) -> CharucoBoardSpec:
+    """The configured board as the detector's spec."""
+    b = cfg.board
+    return CharucoBoardSpec(b.squares_x, b.squares_y, b.square_m, b.marker_m, b.dictionary)
+
+
+def nominal_T_flange_board(cfg: CalibrationConfig) -> np.ndarray:
+    """Board frame (a corner, as OpenCV defines it) in the flange frame, from the configured centre
+    pose. # (4, 4)"""
+    spec = board_spec(cfg)
+    T_center = pose_matrix(rpy_matrix(np.radians(cfg.board_center_on_flange_rpy_deg)),
+                           cfg.board_center_on_flange_xyz_m)
+    return T_center @ pose_matrix(None, (-spec.width_m / 2, -spec.height_m / 2, 0.0))

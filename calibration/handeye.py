@@ -181,6 +181,11 @@ def check_motion_diversity(T_base_flange: Sequence[np.ndarray] | np.ndarray) -> 
     return spread_deg
 
 
+def _rt_lists(T: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """(N, 4, 4) poses as OpenCV's hand-eye solvers take them: N rotations (3, 3) and N translations (3, 1)."""
+    return list(T[:, :3, :3]), list(T[:, :3, 3:])
+
+
 def _solve_robot_world(method: int, T_base_flange: np.ndarray, T_camera_board: np.ndarray):
     # OpenCV solves A X = Z B with A = world->cam, B = base->gripper. Eye-to-hand mapping: its "world" is
     # our camera and its "cam" our board, so A = T_board_camera, B = T_flange_base,
@@ -188,11 +193,7 @@ def _solve_robot_world(method: int, T_base_flange: np.ndarray, T_camera_board: n
     T_board_camera = invert(T_camera_board)
     T_flange_base = invert(T_base_flange)
     R_cb, t_cb, R_bf, t_bf = cv2.calibrateRobotWorldHandEye(
-        list(T_board_camera[:, :3, :3]),
-        list(T_board_camera[:, :3, 3:]),
-        list(T_flange_base[:, :3, :3]),
-        list(T_flange_base[:, :3, 3:]),
-        method=method,
+        *_rt_lists(T_board_camera), *_rt_lists(T_flange_base), method=method
     )
     T_camera_base = make_pose(project_to_so3(np.asarray(R_cb)), np.asarray(t_cb).ravel())
     T_board_flange = make_pose(project_to_so3(np.asarray(R_bf)), np.asarray(t_bf).ravel())
@@ -203,13 +204,7 @@ def _solve_hand_eye(method: int, T_base_flange: np.ndarray, T_camera_board: np.n
     # Eye-in-hand solvers with the robot poses inverted: the loop T_flange_base_i X T_camera_board_i = const
     # has the eye-in-hand form with X = T_base_camera (OpenCV's "cam2gripper").
     T_flange_base = invert(T_base_flange)
-    R_x, t_x = cv2.calibrateHandEye(
-        list(T_flange_base[:, :3, :3]),
-        list(T_flange_base[:, :3, 3:]),
-        list(T_camera_board[:, :3, :3]),
-        list(T_camera_board[:, :3, 3:]),
-        method=method,
-    )
+    R_x, t_x = cv2.calibrateHandEye(*_rt_lists(T_flange_base), *_rt_lists(T_camera_board), method=method)
     T_base_camera = make_pose(project_to_so3(np.asarray(R_x)), np.asarray(t_x).ravel())
     T_flange_board = mean_pose(T_flange_base @ T_base_camera @ T_camera_board)
     return T_base_camera, T_flange_board

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -12,7 +13,13 @@ import numpy as np
 from calibration.board import DEFAULT_MIN_CORNERS, CharucoBoardSpec, CharucoCorners, detect_charuco_corners
 from cell.core.errors import CalibrationError
 
-__all__ = ["MIN_VIEWS", "IntrinsicsResult", "calibrate_intrinsics", "calibrate_intrinsics_from_corners"]
+__all__ = [
+    "MIN_VIEWS",
+    "IntrinsicsResult",
+    "calibrate_intrinsics",
+    "calibrate_intrinsics_from_corners",
+    "save_intrinsics",
+]
 
 log = logging.getLogger(__name__)
 
@@ -125,3 +132,17 @@ def calibrate_intrinsics(
         )
     result = calibrate_intrinsics_from_corners(corners, flags=flags, min_views=min_views)
     return replace(result, skipped=tuple(skipped))
+
+
+def save_intrinsics(path: str | Path, result: IntrinsicsResult) -> Path:
+    """Write `result` as YAML, named like the fields of `drivers.base.Intrinsics` (width_px ...
+    distortion) plus the fit's RMS and view count; returns the path."""
+    K = result.K
+    dist = ", ".join(f"{d:.8f}" for d in np.ravel(result.dist))
+    path = Path(path)
+    path.write_text(
+        f"width_px: {result.image_size_px[0]}\nheight_px: {result.image_size_px[1]}\n"
+        f"fx_px: {K[0, 0]:.6f}\nfy_px: {K[1, 1]:.6f}\ncx_px: {K[0, 2]:.6f}\ncy_px: {K[1, 2]:.6f}\n"
+        f"distortion: [{dist}]\nrms_px: {result.rms_px:.5f}\nviews_used: {result.views_used}\n"
+    )
+    return path

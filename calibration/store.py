@@ -14,8 +14,13 @@ nothing beyond numpy and cv2):
       method: "LI+refine"
       ...
 
-Writes are atomic: a temporary file in the same folder is fsynced and `os.replace`d over the target,
-and the previous file is kept beside it as `<name>.bak`.
+Writes are atomic: a temporary file in the same folder is fsynced and `os.replace`d over the target
+(keeping the target's permissions), and the previous file is kept beside it as `<name>.bak`.
+
+Where calibrations live: a calibration run writes into its run folder and into the user's calibration
+of the config, `$XDG_CONFIG_HOME/cell/calibration/<config name>.yaml` (`~/.config/...` when the variable
+is unset), or a file the operator names. The file a config names (`paths.calibration_file`, e.g. the
+package's `sim-calibration.yaml`) is a read-only default: `resolve_calibration` says which one is in use.
 """
 
 from __future__ import annotations
@@ -26,10 +31,13 @@ import math
 import os
 import re
 import shutil
+import stat
 import tempfile
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
+from importlib import resources
 from pathlib import Path
+from typing import Literal, NamedTuple
 
 import cv2
 import numpy as np
@@ -40,11 +48,16 @@ from cell.core.errors import CalibrationError
 
 __all__ = [
     "REQUIRED_METADATA",
+    "CalibrationInUse",
     "CalibrationRecord",
     "backup_path",
     "is_better",
     "load_calibration",
+    "resolve_calibration",
     "save_calibration",
+    "store_if_better",
+    "user_calibration_dir",
+    "user_calibration_path",
 ]
 
 log = logging.getLogger(__name__)
@@ -205,8 +218,20 @@ def _fsync_dir(directory: Path) -> None:
         os.close(fd)
 
 
-def save_calibration(path: str | os.PathLike, record: CalibrationRecord) -> Path:
-    """Write `record` to `path` atomically, keeping the previous file as `<name>.bak`; returns the path.
+def _new_file_mode(path: Path) -> int:
+    """The permissions `path` keeps: its own when it exists, else what the umask gives a new file (a
+    temporary file is created 0600, which would otherwise end up on the calibration)."""
+    try:
+        return stat.S_IMODE(path.stat().st_mode)
+    except FileNotFoundError:
+        umask = os.umask(0o022)
+        os.umask(umask)
+        return 0o666 & ~umask
+
+
+def save_calibration(path: str | os.PathLike, record: CalibrationRecord, *, backup: bool = True) -> Path:
+    """Write `record` to `path` atomically, keeping the previous file as `<name>.bak` (unless `backup`
+    is False) and the file's permissions; returns the path.
 
     At every moment `path` holds either the old complete file or the new one, never a partial write.
     """
@@ -221,10 +246,11 @@ def save_calibration(path: str | os.PathLike, record: CalibrationRecord) -> Path
             "w", encoding="utf-8", dir=directory, prefix=f".{path.name}.", suffix=".tmp", delete=False
         ) as tmp:
             tmp_name = tmp.name
+            os.fchmod(tmp.fileno(), _new_file_mode(path))
             tmp.write(text)
             tmp.flush()
             os.fsync(tmp.fileno())
-        if path.exists():
+        if backup and path.exists():
             # Copy rather than move the old file, so `path` never disappears even for an instant.
             shutil.copy2(path, backup_tmp)
             os.replace(backup_tmp, backup_path(path))
@@ -369,3 +395,74 @@ def is_better(new: CalibrationRecord, old: CalibrationRecord | None, *, margin_m
         "replace" if better else "keep the stored one",
     )
     return better
+
+
+def store_if_better(record: CalibrationRecord, path: str | os.PathLike) -> CalibrationRecord:
+    """Write `record` to `path` unless the calibration stored there is better; return what is stored."""
+    path = Path(path)
+    try:
+        old = load_calibration(path)
+    except CalibrationError:
+        old = None  # missing or unreadable: anything valid replaces it
+    if is_better(record, old):
+        save_calibration(path, record)
+        return record
+    assert old is not None
+    log.warning(
+        "the new calibration (%.3f mm rms) is worse than the stored one (%.3f mm rms): kept %s",
+        record.residual_position_mm_rms, old.residual_position_mm_rms, path,
+    )
+    return old
+
+
+# ------------------------------------------------------------------------------------- which file
+
+
+class CalibrationInUse(NamedTuple):
+    """Which calibration file a config uses, and where it comes from: "user" (the user's calibration of
+    this config, written by `cell calibrate`), "config" (the file the config names) or "shipped" (the
+    file the config names, installed with the package)."""
+
+    path: Path
+    source: Literal["user", "config", "shipped"]
+
+
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
+
+
+def user_calibration_dir() -> Path:
+    """`$XDG_CONFIG_HOME/cell/calibration`, or `~/.config/cell/calibration` when the variable is unset,
+    empty or relative (as the XDG base-directory specification says)."""
+    base = os.environ.get("XDG_CONFIG_HOME", "")
+    root = Path(base) if base and os.path.isabs(base) else Path.home() / ".config"
+    return root / "cell" / "calibration"
+
+
+def user_calibration_path(config_name: str) -> Path:
+    """Where `cell calibrate` writes the calibration of the config named `config_name` (its `name:`)."""
+    if not _NAME.fullmatch(config_name or ""):
+        raise CalibrationError(
+            f"the config name {config_name!r} cannot name a calibration file: use letters, digits, '.', '_' "
+            "and '-' in the config's `name:` (or pass --out FILE)"
+        )
+    return user_calibration_dir() / f"{config_name}.yaml"
+
+
+def _is_shipped(path: Path) -> bool:
+    # Files inside the installed `cell` package (editable or wheel) are package data, never the user's.
+    package = Path(str(resources.files("cell"))).resolve()
+    return path.resolve().is_relative_to(package)
+
+
+def resolve_calibration(config_calibration_path: str | os.PathLike, config_name: str) -> CalibrationInUse:
+    """The calibration file in use for a config: the user's calibration of `config_name` when it exists,
+    else `config_calibration_path` (the config's `paths.calibration_file`, resolved).
+
+    Nothing is read: `load_calibration(path)` then says what is wrong with the file, or, when neither
+    exists, to run `cell calibrate`.
+    """
+    user = user_calibration_path(config_name)
+    if user.is_file():
+        return CalibrationInUse(user, "user")
+    path = Path(config_calibration_path)
+    return CalibrationInUse(path, "shipped" if _is_shipped(path) else "config")

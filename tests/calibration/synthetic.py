@@ -12,6 +12,7 @@ import numpy as np
 
 from calibration.board import CharucoBoardSpec
 from calibration.transforms import invert, make_pose, so3_exp
+from cell.core.geometry import look_at
 
 IMAGE_SIZE_PX = (640, 480)  # (width, height)
 TEXTURE_PX_PER_M = 4000.0
@@ -21,17 +22,6 @@ TEXTURE_MARGIN_M = 0.01
 def camera_matrix(fx: float = 610.0, fy: float = 608.0, cx: float = 322.5, cy: float = 241.0) -> np.ndarray:
     """A pinhole camera matrix, pixels."""
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-
-
-def look_at(eye_m: np.ndarray, target_m: np.ndarray, up: tuple[float, float, float] = (0.0, 0.0, 1.0)) -> np.ndarray:
-    """T_world_camera of a camera at `eye_m` looking at `target_m` (OpenCV axes: z forward, y down)."""
-    eye_m = np.asarray(eye_m, dtype=np.float64)
-    z = np.asarray(target_m, dtype=np.float64) - eye_m
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    return make_pose(np.stack([x, y, z], axis=1), eye_m)
 
 
 def random_rotation(rng: np.random.Generator, max_deg: float, min_deg: float = 0.0) -> np.ndarray:

@@ -1,6 +1,8 @@
-"""Tests of storing T_base_camera: YAML round trip, atomic replace with backup, helpful load errors."""
+"""Tests of storing T_base_camera: YAML round trip, atomic replace with backup and the file's mode, helpful
+load errors, the store policy, and which calibration file is in use."""
 
 import os
+import stat
 
 import numpy as np
 import pytest
@@ -9,11 +11,16 @@ from calibration import store
 from calibration.handeye import solve_eye_to_hand
 from calibration.store import (
     REQUIRED_METADATA,
+    CalibrationInUse,
     CalibrationRecord,
     backup_path,
     is_better,
     load_calibration,
+    resolve_calibration,
     save_calibration,
+    store_if_better,
+    user_calibration_dir,
+    user_calibration_path,
 )
 from calibration.transforms import make_pose, so3_exp
 from cell.core.errors import CalibrationError
@@ -172,3 +179,66 @@ def test_is_better_never_lets_a_worse_run_replace_a_good_one():
     assert is_better(worse, good, margin_mm=1.0)
     assert not is_better(_record(residual_mm=float("nan")), good)
     assert is_better(good, _record(residual_mm=float("nan")))
+
+
+def test_save_keeps_the_file_mode_and_a_new_file_follows_the_umask(tmp_path):
+    """An existing calibration keeps its permissions through an atomic save (0644 stays 0644, 0600 stays
+    0600); a new one gets what the umask gives any new file, not the temporary file's 0600."""
+    path = tmp_path / "calibration.yaml"
+    save_calibration(path, _record())
+    mask = os.umask(0o022)
+    os.umask(mask)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~mask
+    for mode in (0o644, 0o600, 0o664):
+        path.chmod(mode)
+        save_calibration(path, _record(x_m=0.9))
+        assert stat.S_IMODE(path.stat().st_mode) == mode
+        assert stat.S_IMODE(backup_path(path).stat().st_mode) == mode
+
+
+def test_save_without_backup_leaves_no_bak(tmp_path):
+    """`backup=False` (a run folder's own copy) replaces the file without a .bak beside it."""
+    path = tmp_path / "calibration.yaml"
+    save_calibration(path, _record(x_m=0.90), backup=False)
+    save_calibration(path, _record(x_m=0.91), backup=False)
+    assert not backup_path(path).exists() and load_calibration(path).T_base_camera[0, 3] == 0.91
+
+
+def test_store_if_better_writes_only_an_improvement(tmp_path):
+    """A better record replaces the stored one; a worse one leaves it and is not written."""
+    path = tmp_path / "calibration.yaml"
+    assert store_if_better(_record(residual_mm=1.0, x_m=0.90), path).T_base_camera[0, 3] == 0.90
+    kept = store_if_better(_record(residual_mm=2.0, x_m=0.91), path)
+    assert kept.T_base_camera[0, 3] == 0.90 and load_calibration(path).T_base_camera[0, 3] == 0.90
+    assert store_if_better(_record(residual_mm=0.5, x_m=0.92), path).T_base_camera[0, 3] == 0.92
+
+
+def test_user_calibration_lives_under_xdg_config_home(tmp_path, monkeypatch):
+    """The user's calibration of a config is $XDG_CONFIG_HOME/cell/calibration/<name>.yaml, falling back to
+    ~/.config when the variable is unset or relative; a name that is no file name is refused."""
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "xdg"))
+    assert user_calibration_path("sim-cell") == tmp_path / "xdg" / "cell" / "calibration" / "sim-cell.yaml"
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    for value in ("", "relative/dir"):
+        monkeypatch.setenv("XDG_CONFIG_HOME", value)
+        assert user_calibration_dir() == tmp_path / "home" / ".config" / "cell" / "calibration"
+    monkeypatch.delenv("XDG_CONFIG_HOME")
+    assert user_calibration_dir() == tmp_path / "home" / ".config" / "cell" / "calibration"
+    with pytest.raises(CalibrationError, match=r"'../x' cannot name a calibration file"):
+        user_calibration_path("../x")
+
+
+def test_resolve_prefers_the_user_calibration(tmp_path, monkeypatch):
+    """Which file is in use: the user's calibration of the config when it exists, else the config's file,
+    reported as shipped when it is the package's own."""
+    from cell.config import load_config, shipped_config_path
+
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "xdg"))
+    sim = load_config(shipped_config_path("sim.yaml"))
+    assert resolve_calibration(sim.calibration_path, sim.name) == CalibrationInUse(sim.calibration_path, "shipped")
+    own = tmp_path / "cell" / "calibration.yaml"
+    assert resolve_calibration(own, "my-cell") == (own, "config")  # reported even when missing: loading says so
+    user = save_calibration(user_calibration_path(sim.name), _record())
+    path, source = resolve_calibration(sim.calibration_path, sim.name)
+    assert (path, source) == (user, "user")
+    assert resolve_calibration(own, "my-cell").source == "config"  # another config's user file is not this one's
