@@ -1,21 +1,33 @@
-"""`cell calibrate`: camera-to-base (eye-to-hand) calibration with a ChArUco board on the flange."""
+"""`cell calibrate`: camera-to-base (eye-to-hand) calibration with a ChArUco board on the flange.
+
+A calibration is written into the run folder and into the user's calibration of the config
+(`$XDG_CONFIG_HOME/cell/calibration/<config name>.yaml`, `~/.config/...` by default) or `--out FILE`;
+the file the config names (e.g. the package's `sim-calibration.yaml`) is never rewritten.
+"""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import math
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from cell.config import CellConfig
 
 HELP = "hand-eye calibration: find T_base_camera with a ChArUco board on the flange"
 EXAMPLE = (
     "cell calibrate --sim\n"
     "cell calibrate --config my-cell.yaml --check\n"
-    "cell calibrate --sim --from logs/calibrate-20261213-101500"
+    "cell calibrate --sim --from logs/calibrate-20261213-101500 --out cal.yaml"
 )
+
+Mode = Literal["calibrate", "check", "intrinsics"]
 
 log = logging.getLogger(__name__)
 
@@ -32,38 +44,62 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     mode.add_argument("--intrinsics", action="store_true",
                       help="estimate camera intrinsics from board views (for a camera without factory intrinsics)")
     p.add_argument("--poses", type=int, help="number of poses to visit (default: calibration.poses)")
+    p.add_argument("--out", metavar="FILE",
+                   help="the calibration file to write (or, with --check, to check); default: the user's "
+                        "calibration of this config, $XDG_CONFIG_HOME/cell/calibration/<config name>.yaml")
 
 
 def main(args: argparse.Namespace) -> int:
     from cell.args import command_line, config_from_args
 
     cfg = config_from_args(args)
-    if args.poses is not None:
-        from cell.config import load_config
-
-        cfg = load_config(cfg.source, [*cfg.overrides, f"calibration.poses={args.poses}",
-                                       f"calibration.min_views={min(args.poses, cfg.calibration.min_views)}"])
-    if args.from_dir:
-        return _from_dir(cfg, Path(args.from_dir), command_line(args))
-    if args.check:
-        return _check(cfg)
-    if args.intrinsics:
-        return _intrinsics(cfg, args.argv)
-    return _calibrate(cfg, command_line(args), args.argv)
+    mode: Mode = "check" if args.check else "intrinsics" if args.intrinsics else "calibrate"
+    return run(cfg, mode=mode, poses=args.poses, from_dir=Path(args.from_dir) if args.from_dir else None,
+               out=Path(args.out) if args.out else None, command=command_line(args), argv=args.argv)
 
 
-def _ids(cfg) -> tuple[str, str]:
+def run(
+    cfg: CellConfig,
+    *,
+    mode: Mode = "calibrate",
+    poses: int | None = None,
+    from_dir: Path | None = None,
+    out: Path | None = None,
+    command: str = "cell calibrate",
+    argv: list[str] | None = None,
+) -> int:
+    """Calibrate the cell `cfg` with `poses` views (default: calibration.poses), or re-solve the samples
+    of the run folder `from_dir` without moving the arm; or check the calibration in use, or estimate
+    the camera's intrinsics. `out` is the calibration file to write or check (default: the user's
+    calibration of the config). Returns the exit status."""
+    from calibration import user_calibration_path
+
+    if poses is not None:
+        cal = dataclasses.replace(cfg.calibration, poses=poses, min_views=min(poses, cfg.calibration.min_views))
+        cfg = dataclasses.replace(cfg, calibration=cal)
+    argv = list(argv or [])
+    if mode == "check":
+        return _check(cfg, out)
+    if mode == "intrinsics":
+        return _intrinsics(cfg, argv)
+    target = out or user_calibration_path(cfg.name)
+    if from_dir is not None:
+        return _from_dir(cfg, from_dir, target, command)
+    return _calibrate(cfg, target, command, argv)
+
+
+def _ids(cfg: CellConfig) -> tuple[str, str]:
     arm, cam = cfg.devices["arm"], cfg.devices["camera"]
     robot_id = f"{cfg.robot.model}/{arm.type}" + (f"@{arm.settings.host}" if getattr(arm.settings, "host", "") else "")
     camera_id = f"{cam.type}" + (f"#{cam.settings.serial}" if getattr(cam.settings, "serial", "") else "")
     return robot_id, camera_id
 
 
-def _print_result(cfg, record, result=None) -> None:
+def _print_result(cfg: CellConfig, path: Path, record, result=None) -> None:
     from calibration.transforms import rotation_angle_deg
 
     md = record.metadata
-    print(f"calibration   {cfg.calibration_path}")
+    print(f"calibration   {path}")
     print(f"method        {md.get('method')}, {md.get('samples')} samples")
     print(f"residuals     board position {md.get('residual_position_mm_rms'):.3f} mm rms "
           f"(max {md.get('residual_position_mm_max'):.3f}), "
@@ -82,13 +118,21 @@ def _print_result(cfg, record, result=None) -> None:
         print(f"vs simulator ground truth: {err_mm:.3f} mm, {err_deg:.4f} deg")
 
 
-def _devices(cfg, attach_board: bool):
+def _connected(cfg: CellConfig):
+    """The cell's devices with the board on the (simulated) flange, arm and camera connected."""
     from cell.wiring import build_devices
 
-    return build_devices(cfg, attach_board=attach_board)
+    devices = build_devices(cfg, attach_board=True)
+    try:
+        devices.arm.connect()
+        devices.camera.connect()
+    except BaseException:
+        devices.disconnect()
+        raise
+    return devices
 
 
-def _calibrate(cfg, command: str, argv: list[str]) -> int:
+def _calibrate(cfg: CellConfig, target: Path, command: str, argv: list[str]) -> int:
     from cell.rundir import new_run_dir
     from cell.wiring import build_planner
     from tasks.calibration import CalibrationProcedure
@@ -96,58 +140,52 @@ def _calibrate(cfg, command: str, argv: list[str]) -> int:
     planner = build_planner(cfg)
     run_dir = new_run_dir(cfg, "calibrate", argv)
     robot_id, camera_id = _ids(cfg)
-    devices = _devices(cfg, attach_board=True)
+    devices = _connected(cfg)
     try:
-        devices.arm.connect()
-        devices.camera.connect()
-        proc = CalibrationProcedure(cfg.calibration, devices.arm, devices.camera, planner, run_dir,
+        proc = CalibrationProcedure(cfg.calibration, devices.arm, devices.camera, planner, run_dir, target,
                                     robot_id=robot_id, camera_id=camera_id, command=command)
-        record = proc.run(cfg.calibration_path)
+        proc.run_or_raise()
     finally:
         devices.disconnect()
-    found = sum(s.T_camera_board is not None for s in proc.samples)
+    found = sum(s.found for s in proc.samples)
     print(f"run folder    {run_dir}")
     print(f"views         board found in {found} of {len(proc.samples)}")
     for s in proc.samples:
         if s.reason:
             print(f"  pose {s.index}: skipped: {s.reason}")
-    if record.metadata.get("run_dir") != str(run_dir):
-        print("the stored calibration is better than this run's: kept it (this run's is in the run folder)")
-    _print_result(cfg, record, proc.result)
+    if proc.record is not proc.run_record:
+        print(f"the calibration in {target} is better than this run's: kept it (this run's is in the run folder)")
+    _print_result(cfg, target, proc.record, proc.result)
     return 0
 
 
-def _from_dir(cfg, run_dir: Path, command: str) -> int:
-    from calibration import CalibrationRecord, save_calibration
-    from tasks.calibration import resolve_from_dir, store_if_better
+def _from_dir(cfg: CellConfig, run_dir: Path, target: Path, command: str) -> int:
+    from calibration import save_calibration, store_if_better
+    from calibration.samples import record_of, resolve_run_dir
 
-    result, samples, data = resolve_from_dir(run_dir, cfg.calibration.min_views)
-    good = [s for s in samples if s.T_camera_board is not None]
-    record = CalibrationRecord.from_result(
-        result, robot_id=data.get("robot_id", "robot"), camera_id=data.get("camera_id", "camera"),
-        command=command, reprojection_rms_px=float(np.mean([s.reprojection_rms_px for s in good])),
-        run_dir=str(run_dir),
-    )
-    save_calibration(run_dir / "calibration-resolved.yaml", record)
-    stored = store_if_better(record, cfg.calibration_path)
-    print(f"re-solved {len(good)} of {len(samples)} views from {run_dir}")
+    result, samples, run = resolve_run_dir(run_dir, cfg.calibration.min_views)
+    record = record_of(result, samples, robot_id=run.robot_id, camera_id=run.camera_id, command=command,
+                       run_dir=run_dir)
+    save_calibration(run_dir / "calibration-resolved.yaml", record, backup=False)
+    stored = store_if_better(record, target)
+    print(f"re-solved {sum(s.found for s in samples)} of {len(samples)} views from {run_dir}")
     if stored is not record:
-        print("the stored calibration is better: kept it")
-    _print_result(cfg, stored, result)
+        print(f"the calibration in {target} is better: kept it")
+    _print_result(cfg, target, stored, result)
     return 0
 
 
-def _check(cfg) -> int:
-    from calibration import load_calibration
+def _check(cfg: CellConfig, out: Path | None) -> int:
+    from calibration import load_calibration, resolve_calibration
     from cell.wiring import build_planner
     from tasks.calibration import check_calibration
 
-    record = load_calibration(cfg.calibration_path)
+    path, source = (out, "--out") if out else resolve_calibration(cfg.calibration_path, cfg.name)
+    record = load_calibration(path)
+    print(f"checking {path} ({source})")
     planner = build_planner(cfg)
-    devices = _devices(cfg, attach_board=True)
+    devices = _connected(cfg)
     try:
-        devices.arm.connect()
-        devices.camera.connect()
         res = check_calibration(cfg.calibration, record, devices.arm, devices.camera, planner)
     finally:
         devices.disconnect()
@@ -165,41 +203,24 @@ def _check(cfg) -> int:
     return 0 if ok else 1
 
 
-def _intrinsics(cfg, argv: list[str]) -> int:
-    import cv2
-
-    from calibration import calibrate_intrinsics
+def _intrinsics(cfg: CellConfig, argv: list[str]) -> int:
     from cell.rundir import new_run_dir
     from cell.wiring import build_planner
-    from tasks.calibration import board_spec, go_home, plan_views, visit
+    from tasks.calibration import IntrinsicsViews
 
     planner = build_planner(cfg)
     run_dir = new_run_dir(cfg, "intrinsics", argv)
-    devices = _devices(cfg, attach_board=True)
-    images = []
+    devices = _connected(cfg)
     try:
-        devices.arm.connect()
-        devices.camera.connect()
-        views = plan_views(cfg.calibration, planner, devices.camera.intrinsics, devices.arm.joint_positions(),
-                           cfg.calibration.poses, cfg.calibration.seed + 2000)
-        for i, v in enumerate(views):
-            _, frame = visit(devices.arm, devices.camera, planner, v.q_rad, cfg.calibration.settle_s, f"view {i}")
-            cv2.imwrite(str(run_dir / f"view-{i:02d}.png"), cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
-            images.append(frame.rgb)
-        go_home(devices.arm, planner, "the intrinsics views")
+        task = IntrinsicsViews(cfg.calibration, devices.arm, devices.camera, planner, run_dir)
+        task.run_or_raise()
         true = devices.camera.intrinsics
     finally:
         devices.disconnect()
-    res = calibrate_intrinsics(images, board_spec(cfg.calibration))
-    out = run_dir / "intrinsics.yaml"
+    res = task.intrinsics
+    assert res is not None
     K = res.K
-    out.write_text(
-        f"width_px: {res.image_size_px[0]}\nheight_px: {res.image_size_px[1]}\n"
-        f"fx_px: {K[0, 0]:.6f}\nfy_px: {K[1, 1]:.6f}\ncx_px: {K[0, 2]:.6f}\ncy_px: {K[1, 2]:.6f}\n"
-        f"distortion: [{', '.join(f'{d:.8f}' for d in np.ravel(res.dist))}]\nrms_px: {res.rms_px:.5f}\n"
-        f"views_used: {res.views_used}\n"
-    )
-    print(f"intrinsics from {res.views_used} views, RMS {res.rms_px:.3f} px -> {out}")
+    print(f"intrinsics from {res.views_used} views, RMS {res.rms_px:.3f} px -> {run_dir / 'intrinsics.yaml'}")
     print(f"fx {K[0, 0]:.2f} fy {K[1, 1]:.2f} cx {K[0, 2]:.2f} cy {K[1, 2]:.2f} px; "
           f"distortion {np.round(np.ravel(res.dist), 5).tolist()}")
     if cfg.is_sim:

@@ -2,7 +2,7 @@
 
     python tests/bench/bench_calibration.py [--json] [--quick] [--seeds N] [--grid]
 
-Runs `tasks.calibration.CalibrationProcedure` exactly as `cell calibrate` does (devices from the shipped
+Runs the `tasks.calibration.CalibrationProcedure` task exactly as `cell calibrate` does (devices from the shipped
 sim config with the board on the flange, the configured planner), each run in a fresh simulated cell
 with a temporary run folder and calibration file, and compares T_base_camera with the simulator's
 camera mount. Two sweeps, each point the median over N seeds (view plans and noise):
@@ -114,9 +114,10 @@ def calibrate_once(poses: int, sigma_px: float, seed: int, workdir: Path) -> dic
     try:
         devices.arm.connect()
         camera.connect()
-        proc = CalibrationProcedure(cfg.calibration, devices.arm, camera, planner, run_dir,
+        proc = CalibrationProcedure(cfg.calibration, devices.arm, camera, planner, run_dir, calibration_file,
                                     robot_id="aubo_i5/sim", camera_id="sim", command="bench_calibration")
-        record = proc.run(calibration_file)
+        proc.run_or_raise()
+        record = proc.record
     except CellError as e:
         out.update(error=str(e), wall_s=time.perf_counter() - t0)
         return out
@@ -131,7 +132,7 @@ def calibrate_once(poses: int, sigma_px: float, seed: int, workdir: Path) -> dic
     out.update(
         translation_error_mm=float(np.linalg.norm(T[:3, 3] - truth[:3, 3])) * 1e3,
         rotation_error_deg=float(rotation_angle_deg(truth[:3, :3].T @ T[:3, :3])),
-        views_used=sum(s.T_camera_board is not None for s in proc.samples),
+        views_used=sum(s.found for s in proc.samples),
         method=md.get("method"),
         residual_position_mm_rms=md.get("residual_position_mm_rms"),
         reprojection_rms_px=md.get("reprojection_rms_px"),
