@@ -45,9 +45,11 @@ def write_trial(
     application_id: str = APPLICATION_ID,
     layout_version: int = 1,
     image_hw: tuple[int, int] = (48, 64),
+    rgb_fill: tuple[int, int, int] | None = None,
     outcome: bool = True,
 ) -> Path:
-    """Write `run_dir/trial-NNN.rrd` for trial `t` and close it (footer written); return its path."""
+    """Write `run_dir/trial-NNN.rrd` for trial `t` and close it (footer written); return its path.
+    `rgb_fill` paints the camera image one colour (random noise otherwise), for a viewer test to find."""
     run_dir.mkdir(parents=True, exist_ok=True)
     run_id = run_id or run_dir.name
     path = run_dir / f"trial-{t.trial:03d}.rrd"
@@ -67,7 +69,8 @@ def write_trial(
     rec.log("world/camera", rr.Transform3D(translation=[0.6, 0.0, 0.6], mat3x3=np.diag([1.0, -1.0, -1.0])))
     rec.log("world/camera/image", rr.Pinhole(focal_length=[60.0, 60.0], principal_point=[w / 2, h / 2],
                                              resolution=[w, h]))
-    rgb = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+    rgb = rng.integers(0, 255, (h, w, 3), dtype=np.uint8) if rgb_fill is None else np.full((h, w, 3), rgb_fill,
+                                                                                              np.uint8)
     rec.log("world/camera/image/rgb", rr.Image(rgb))
     depth = np.full((h, w), 0.6, np.float32)
     depth[0, 0] = np.nan
