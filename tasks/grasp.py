@@ -373,10 +373,12 @@ class GraspTrial(StepTask):
         old = self.target_det.mask.astype(bool)
         before = self.points_m[..., 2]
         after = self._timed_compute(points_in_base, frame.depth_m, frame.intrinsics, self.dev.T_base_camera)[..., 2]
-        valid = old & np.isfinite(before) & np.isfinite(after)
+        # A pixel with no reading now (the gripper too close above it, say) does not show the target either.
+        valid = old & np.isfinite(before)
         if valid.sum() < 5:
             raise TaskFailedError("lift_failed", "no depth on the target's old place to check the lift against")
-        still = float(np.mean(np.abs(after[valid] - before[valid]) < self.cfg.still_there_m))
+        same = np.isfinite(after[valid]) & (np.abs(after[valid] - before[valid]) < self.cfg.still_there_m)
+        still = float(np.mean(same))
         if still >= self.cfg.still_there_fraction:
             raise TaskFailedError(
                 "lift_failed",
