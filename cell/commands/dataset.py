@@ -5,9 +5,10 @@ from __future__ import annotations
 import argparse
 import json
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 from cell.core.errors import ConfigError
+from cell.core.validate import ConfigSection
 
 if TYPE_CHECKING:
     from cell.config import CellConfig
@@ -58,24 +59,28 @@ def main(args: argparse.Namespace) -> int:
 
 
 @dataclass(frozen=True)
-class SynthOptions:
+class SynthOptions(ConfigSection):
     """What `cell dataset synth` renders: where, how many images, which scenes and image size."""
 
     out: str
-    images: int
-    scene: str = "single"
+    images: int  # write_synthetic refuses fewer than 1, naming the count
+    scene: Literal["single", "multi"] = "single"
     seed: int = 0
     width_px: int = 640
     height_px: int = 480
-    variants: list[int] | None = None  # colour variants objects may wear (None: all)
+    variants: tuple[int, ...] | None = None  # colour variants objects may wear (None: all)
     splits: bool = True  # write the image-/object-wise split lists
 
+    def validate(self) -> None:
+        if not (32 <= self.width_px <= 4096 and 32 <= self.height_px <= 4096):
+            raise ConfigError(f"--width/--height must be within 32..4096 px, got {self.width_px}x{self.height_px}")
 
-def _variants(text: str | None) -> list[int] | None:
+
+def _variants(text: str | None) -> tuple[int, ...] | None:
     if text is None:
         return None
     try:
-        return [int(v) for v in text.split(",") if v.strip()]
+        return tuple(int(v) for v in text.split(",") if v.strip())
     except ValueError:
         raise ConfigError(f"--variants expects comma-separated integers such as 0,1,3,4, got {text!r}") from None
 
@@ -90,8 +95,6 @@ def run(cfg: CellConfig, options: SynthOptions, command: str = "") -> int:
     o = options
     if not cfg.is_sim:
         raise ConfigError(f"{cfg.source}: has no sim section; `cell dataset synth` renders in the simulated cell")
-    if not (32 <= o.width_px <= 4096 and 32 <= o.height_px <= 4096):
-        raise ConfigError(f"--width/--height must be within 32..4096 px, got {o.width_px}x{o.height_px}")
     world = SimWorld(description_of(cfg), sim_world_spec(cfg))
     try:
         stats = write_synthetic(

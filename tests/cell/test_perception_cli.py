@@ -123,6 +123,7 @@ def test_ablation_trains_each_row_and_writes_the_table(synth_dir, tmp_path, caps
         (["eval", "--checkpoint", "/nonexistent.pt", "--data", "."], "no checkpoint"),
         (["dataset", "inspect", "/nonexistent"], "does not exist"),
         (["dataset", "synth", "--out", "/tmp/x", "--images", "0"], "at least 1"),
+        (["dataset", "synth", "--out", "/tmp/x", "--images", "1", "--width", "10"], "within 32..4096 px, got 10x480"),
     ],
 )
 def test_bad_inputs_are_one_line(argv, message, capsys):
