@@ -46,6 +46,10 @@ log = logging.getLogger(__name__)
 
 # Closer than this (rad, every joint) to home counts as home: no motion is planned to get there.
 AT_HOME_RAD = 1e-3
+# The check and the intrinsics views draw their own views (offsets to calibration.seed), so that a check
+# never revisits the poses the calibration was solved from.
+CHECK_SEED_OFFSET = 1000
+INTRINSICS_SEED_OFFSET = 2000
 
 
 def _hold(q: np.ndarray, duration_s: float, period_s: float) -> JointTrajectory:
@@ -62,7 +66,7 @@ class _BoardViewsTask(StepTask, abc.ABC):
 
     EXTRA_EDGES = (("visit", "visit"),)
     # Reason code per state for a `CellError` that is not a device's: the task's own failure list.
-    FAILURE_CODES: ClassVar[dict[str, str]] = {"plan": "no_usable_views", "visit": "planning_failed",
+    FAILURE_CODES: ClassVar[dict[str, str]] = {"plan": "no_usable_views", "visit": "visit_failed",
                                                "home": "planning_failed"}
     label = "calibration"
 
@@ -170,6 +174,10 @@ class _BoardViewsTask(StepTask, abc.ABC):
     # ---------------------------------------------------------------------------------- helpers
 
     def _execute(self, trajectory: JointTrajectory) -> None:
+        # The watchdog's abort only stops a motion already running: once the state is past its deadline
+        # its work starts no new one (the safe stop, which runs with the reason set, still may).
+        if self.timed_out and self.reason is None:
+            raise TaskFailedError("timeout", f"{trajectory.label}: not started, the state is past its deadline")
         result = self.arm.execute(trajectory)
         if not result.completed:
             raise TaskFailedError("motion_stopped", f"{trajectory.label}: {result.reason or 'stopped early'}")
@@ -258,7 +266,8 @@ class CalibrationCheck(_BoardViewsTask):
         *, clock: Callable[[], float] = time.monotonic,
     ) -> None:
         require_board_mount(record)  # refused before anything moves
-        super().__init__(cfg, arm, camera, planner, n_views=cfg.check_poses, seed=cfg.seed + 1000, clock=clock)
+        super().__init__(cfg, arm, camera, planner, n_views=cfg.check_poses, seed=cfg.seed + CHECK_SEED_OFFSET,
+                         clock=clock)
         self.record = record
         self.position_errors_mm: list[float] = []
         self.rotation_errors_deg: list[float] = []
@@ -297,7 +306,8 @@ class IntrinsicsViews(_BoardViewsTask):
         self, cfg: CalibrationConfig, arm: Arm, camera: Camera, planner: MotionPlanner, run_dir: Path,
         *, clock: Callable[[], float] = time.monotonic,
     ) -> None:
-        super().__init__(cfg, arm, camera, planner, n_views=cfg.poses, seed=cfg.seed + 2000, clock=clock)
+        super().__init__(cfg, arm, camera, planner, n_views=cfg.poses, seed=cfg.seed + INTRINSICS_SEED_OFFSET,
+                         clock=clock)
         self.run_dir = Path(run_dir)
         self.images: list[np.ndarray] = []
         self.skipped: list[str] = []
