@@ -46,10 +46,13 @@ def write_trial(
     layout_version: int = 1,
     image_hw: tuple[int, int] = (48, 64),
     rgb_fill: tuple[int, int, int] | None = None,
+    captures: int = 1,
+    motion_segments: int = 1,
     outcome: bool = True,
 ) -> Path:
     """Write `run_dir/trial-NNN.rrd` for trial `t` and close it (footer written); return its path.
-    `rgb_fill` paints the camera image one colour (random noise otherwise), for a viewer test to find."""
+    `rgb_fill` paints the camera image one colour (random noise otherwise), for a viewer test to find;
+    `captures` and `motion_segments` make a file as large and as many-chunked as a real trial's."""
     run_dir.mkdir(parents=True, exist_ok=True)
     run_id = run_id or run_dir.name
     path = run_dir / f"trial-{t.trial:03d}.rrd"
@@ -69,15 +72,17 @@ def write_trial(
     rec.log("world/camera", rr.Transform3D(translation=[0.6, 0.0, 0.6], mat3x3=np.diag([1.0, -1.0, -1.0])))
     rec.log("world/camera/image", rr.Pinhole(focal_length=[60.0, 60.0], principal_point=[w / 2, h / 2],
                                              resolution=[w, h]))
-    rgb = rng.integers(0, 255, (h, w, 3), dtype=np.uint8) if rgb_fill is None else np.full((h, w, 3), rgb_fill,
-                                                                                              np.uint8)
-    rec.log("world/camera/image/rgb", rr.Image(rgb))
-    depth = np.full((h, w), 0.6, np.float32)
-    depth[0, 0] = np.nan
-    rec.log("world/camera/image/depth", rr.DepthImage(depth, meter=1.0))
     seg = np.zeros((h, w), np.uint8)
     seg[h // 4: h // 2, w // 4: w // 2] = target_id
-    rec.log("world/camera/image/truth", rr.SegmentationImage(seg))
+    for k in range(captures):
+        rec.set_time("trial_time", duration=0.01 * k)
+        rgb = rng.integers(0, 255, (h, w, 3), dtype=np.uint8) if rgb_fill is None else np.full((h, w, 3), rgb_fill,
+                                                                                                  np.uint8)
+        rec.log("world/camera/image/rgb", rr.Image(rgb))
+        depth = rng.uniform(0.5, 0.7, (h, w)).astype(np.float32)
+        depth[0, 0] = np.nan
+        rec.log("world/camera/image/depth", rr.DepthImage(depth, meter=1.0))
+        rec.log("world/camera/image/truth", rr.SegmentationImage(seg))
     states = ("capture", *STATES[1:], "done" if t.lifted else "failed")
     now = 0.0
     for a, b in itertools.pairwise(states):
@@ -96,14 +101,13 @@ def write_trial(
             rec.log("world/grasp", rr.Transform3D(translation=[0.5, 0.1, 0.05]))
             rec.log("world/grasp", rr.Arrows3D(vectors=np.eye(3) * 0.05, colors=[[255, 0, 0], [0, 255, 0],
                                                                                  [0, 0, 255]]))
-            rec.reset_time()  # the joint series live on motion_time alone
-            for k in range(4):
-                rec.set_time("motion_time", duration=0.5 * k)
-                for j in range(6):
-                    rec.log(f"joints/planned/j{j + 1}", rr.Scalars(0.1 * j * k))
-                    rec.log(f"joints/executed/j{j + 1}", rr.Scalars(0.1 * j * k + 0.001))
-            rec.reset_time()
-            rec.set_time("trial_time", duration=now)
+            # the joint series live on motion_time alone, one column batch per motion segment
+            for seg_k in range(motion_segments):
+                t_s = 2.0 * seg_k + np.linspace(0.0, 2.0, 200 if motion_segments > 1 else 4)
+                for base, offset in (("joints/planned", 0.0), ("joints/executed", 0.001)):
+                    for j in range(6):
+                        rec.send_columns(f"{base}/j{j + 1}", indexes=[rr.TimeColumn("motion_time", duration=t_s)],
+                                         columns=rr.Scalars.columns(scalars=0.1 * j * np.sin(t_s) + offset))
         if a == "grasp":
             rec.log("gripper/width_m", rr.Scalars(0.03))
             rec.log("gripper/state", rr.TextLog("closed holding" if t.lifted else "closed empty"))
