@@ -178,6 +178,8 @@ class RerunTrialRecorder:
             return
         rec, self.rec = self.rec, None
         rec.flush()
+        with rec:  # leaving its context finalizes the file now (footer written), not at garbage collection
+            pass
         rec.disconnect()
 
 

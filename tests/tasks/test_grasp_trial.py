@@ -173,3 +173,39 @@ def test_bad_input_gets_one_line_and_exit_2(tmp_path, monkeypatch, capsys, argv,
     assert len(err.strip().splitlines()) == 1
     assert not (tmp_path / "logs").exists() or not list((tmp_path / "logs").glob("run-*/trial-*.rrd"))
 
+
+
+def test_ctrl_c_during_motion_records_an_aborted_trial_and_exits_130(tmp_path, monkeypatch, capsys):
+    """SIGINT while the arm moves: the trial is recorded as aborted (operator_abort) in a closed
+    recording, the arm is stopped, and the run exits 130."""
+    import os
+    import signal
+    import threading
+
+    from drivers.sim.arm import SimArm
+
+    original = SimArm.execute
+    calls = {"execute": 0, "stop": 0}
+    original_stop = SimArm.stop
+
+    def execute(self, trajectory):
+        calls["execute"] += 1
+        if calls["execute"] == 1:  # the first motion of the trial: interrupt it while it runs
+            threading.Timer(0.05, os.kill, args=(os.getpid(), signal.SIGINT)).start()
+        return original(self, trajectory)
+
+    def stop(self):
+        calls["stop"] += 1
+        return original_stop(self)
+
+    monkeypatch.setattr(SimArm, "execute", execute)
+    monkeypatch.setattr(SimArm, "stop", stop)
+    monkeypatch.chdir(tmp_path)
+    rc = main(["run", "--sim", "--target", "cup", "--trials", "3"])
+    err = capsys.readouterr().err
+    assert rc == 130 and "interrupted" in err
+    files = sorted((tmp_path / "logs").glob("run-*/trial-*.rrd"))
+    assert [f.name for f in files] == ["trial-001.rrd"]
+    o = _outcome(files[0])
+    assert o["final_state"] == "aborted" and o["reason"] == "operator_abort" and o["reason_state"] == "grasp"
+    assert calls["stop"] >= 1
