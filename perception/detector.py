@@ -156,9 +156,10 @@ class GraspDetector:
         return self.detect_with_labels(rgb, target)[0]
 
     def detect_with_labels(
-        self, rgb: np.ndarray, target: str | None = None
+        self, rgb: np.ndarray, target: str | None = None, top_k: int = 1
     ) -> tuple[list[Detection], np.ndarray]:
-        """`detect` plus the predicted segmentation: (detections, (H, W) int64 class ids)."""
+        """`detect` plus the predicted segmentation: (detections, (H, W) int64 class ids). With `top_k`
+        > 1 each detection also carries up to `top_k - 1` next-best grasps (`Detection.alternatives`)."""
         class_id = None if target is None else self.class_id(target)
         self._to_tensor(rgb)  # validates shape and dtype before any resizing
         H, W = rgb.shape[:2]
@@ -171,20 +172,23 @@ class GraspDetector:
         x = self._to_tensor(net_rgb)
         h, w = net_rgb.shape[:2]
         min_px = max(1, round(self.min_object_fraction * h * w))
-        found, labels = self.model.predict(x, target_class=class_id, min_object_px=min_px, return_labels=True)
+        found, labels = self.model.predict(x, target_class=class_id, min_object_px=min_px, return_labels=True,
+                                           top_k=top_k)
         labels_np = labels[0].cpu().numpy()
         if scale == 1.0:
             detections = [
-                Detection(class_name=self.class_names[o.class_id], score=o.score, mask=o.mask, grasp=o.grasp)
+                Detection(self.class_names[o.class_id], o.score, o.mask, o.grasp, o.alternatives)
                 for o in found[0]
             ]
             return detections, labels_np
         inv = 1.0 / scale
         detections = []
+        def up(g: GraspRect) -> GraspRect:
+            return GraspRect(g.x * inv, g.y * inv, g.angle_rad, g.opening_px * inv, g.jaw_px * inv)
+
         for o in found[0]:
-            g = o.grasp
             mask = cv2.resize(np.asarray(o.mask, np.uint8), (W, H), interpolation=cv2.INTER_NEAREST).astype(bool)
-            grasp = GraspRect(g.x * inv, g.y * inv, g.angle_rad, g.opening_px * inv, g.jaw_px * inv)
-            detections.append(Detection(self.class_names[o.class_id], o.score, mask, grasp))
+            alts = tuple((s, up(g)) for s, g in o.alternatives)
+            detections.append(Detection(self.class_names[o.class_id], o.score, mask, up(o.grasp), alts))
         labels_full = cv2.resize(labels_np.astype(np.int32), (W, H), interpolation=cv2.INTER_NEAREST)
         return detections, labels_full.astype(labels_np.dtype)
