@@ -1,7 +1,8 @@
 # A real cell: AUBO i5 (ARCS controller, JSON-RPC on port 30004), a Modbus parallel gripper and an
 # Intel RealSense camera. Copy this file, fill in the hosts and ports, measure the table and fixtures
 # in the robot base frame, then run `cell check --config FILE` and `cell calibrate --config FILE`.
-# The controller password is read from the environment variable named by devices.arm.password_env.
+# ARCS controllers set up a session with getRobotNames alone; with devices.arm.login: true the driver
+# also sends login, reading the password from the environment variable named by devices.arm.password_env.
 name: aubo-real
 
 robot:
@@ -45,6 +46,7 @@ devices:
     host: ""              # the controller's address, e.g. set with --set devices.arm.host=...
     port: 30004
     user: aubo
+    login: false          # true: send login [user, password] after connecting
     password_env: CELL_AUBO_PASSWORD
   gripper:
     type: ag95
