@@ -209,10 +209,10 @@ def test_web_viewer_renders_the_recording_in_chromium(run_dir, tmp_path):
             browser = pw.chromium.launch(executable_path=shutil.which("chromium"), args=[
                 "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist"])
             try:
-                page = browser.new_page(viewport={"width": 1024, "height": 640})
+                page = browser.new_page(viewport={"width": 800, "height": 500})  # fewer pixels to rasterize in software
                 page.goto(address, wait_until="commit", timeout=30_000)
                 # The software rasterizer needs about 10 s on a quiet machine; on a busy one much longer.
-                deadline = time.monotonic() + 90.0
+                deadline = time.monotonic() + 120.0
                 shot = page.screenshot(timeout=60_000)
                 magenta, spread = _magenta_pixels(shot)
                 while magenta < 5000 and time.monotonic() < deadline:
