@@ -82,8 +82,6 @@ def build_planner(cfg: CellConfig, model: RobotModel | None = None):
 def sim_world_spec(cfg: CellConfig) -> SimWorldSpec:
     """The simulated world of `cfg`: its `sim` section, with the table, fixtures and start pose taken from
     `workspace` and `robot.home_deg` so that the planner and the simulator see the same cell."""
-    from drivers.sim import FixtureBox
-
     ws = cfg.workspace
     return dataclasses.replace(
         cfg.sim,
@@ -91,15 +89,15 @@ def sim_world_spec(cfg: CellConfig) -> SimWorldSpec:
         table_size_m=ws.table_size_m,
         table_thickness_m=ws.table_thickness_m,
         table_top_z_m=ws.table_top_z_m,
-        fixtures=tuple(FixtureBox(f.name, f.size_m, f.position_m, f.rpy_deg) for f in ws.fixtures),
+        fixtures=ws.fixtures,
         initial_arm_q_rad=tuple(cfg.robot.home_rad),
     )
 
 
 def flange_board(cfg: CellConfig) -> FlangeBoard:
     """The configured ChArUco board as the simulator's flange-mounted print."""
-    from calibration.config import board_spec, nominal_T_flange_board
     from drivers.sim import FlangeBoard
+    from tasks.calibration import board_spec, nominal_T_flange_board
 
     px_per_m, margin_m = 4000.0, 0.01
     return FlangeBoard(board_spec(cfg.calibration).texture(px_per_m, margin_m), px_per_m, margin_m,

@@ -6,16 +6,15 @@ aligned to the colour stream, so one set of intrinsics (the colour stream's) ser
 
 from __future__ import annotations
 
-import dataclasses
 import logging
-import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, TypeVar
+from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 
-from cell.core.errors import ConfigError, DeviceError
+from cell.core.errors import DeviceError
+from cell.core.validate import ConfigSection, FieldError
 from drivers.base import Camera, Frame, Intrinsics
 
 __all__ = ["RealSenseCamera", "RealSenseConfig", "build_realsense", "depth_to_metres"]
@@ -28,8 +27,10 @@ INSTALL_HINT = "pip install 'cell[realsense]'"
 
 
 @dataclass(frozen=True)
-class RealSenseConfig:
+class RealSenseConfig(ConfigSection):
     """Stream settings of a RealSense camera (the `camera:` section, type `realsense`)."""
+
+    SECTION: ClassVar[str] = "devices.camera"
 
     serial: str = ""  # device serial number; empty = the first camera found
     # Both streams; pipeline.start() refuses a mode the camera lacks, and connect() names it.
@@ -42,21 +43,10 @@ class RealSenseConfig:
     depth_min_m: float = field(default=0.1, metadata={"min": 0.0, "max": 20.0})  # nearer -> NaN
     depth_max_m: float = field(default=3.0, metadata={"min": 0.01, "max": 65.0})  # farther -> NaN
 
-    def __post_init__(self) -> None:
-        # The config loader checks the same metadata; checking here too keeps direct construction safe.
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            lo, hi = f.metadata.get("min"), f.metadata.get("max")
-            if isinstance(value, float) and not math.isfinite(value):
-                raise ConfigError(f"devices.camera.{f.name} = {value!r} must be a finite number")
-            if (lo is not None and value < lo) or (hi is not None and value > hi):
-                raise ConfigError(
-                    f"devices.camera.{f.name} = {value!r} is out of range [{lo}, {hi}]; default {f.default!r}"
-                )
+    def validate(self) -> None:
         if self.depth_min_m >= self.depth_max_m:
-            raise ConfigError(
-                f"devices.camera.depth_min_m = {self.depth_min_m} must be below devices.camera.depth_max_m = "
-                f"{self.depth_max_m}"
+            raise FieldError(
+                "depth_min_m", f"expected a value below depth_max_m = {self.depth_max_m}, found {self.depth_min_m}"
             )
 
 

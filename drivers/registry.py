@@ -45,6 +45,7 @@ _BUILTIN: dict[tuple[str, str], _Builtin] = {
     ("gripper", "robotiq"): _Builtin("drivers.gripper_modbus", "RobotiqConfig", "build_robotiq"),
     ("gripper", "sim"): _Builtin("drivers.sim.gripper", "SimGripperConfig", "build_sim_gripper"),
     ("camera", "realsense"): _Builtin("drivers.realsense", "RealSenseConfig", "build_realsense"),
+    ("camera", "replay"): _Builtin("drivers.replay", "ReplayCameraConfig", "build_replay_camera"),
     ("camera", "sim"): _Builtin("drivers.sim.camera", "SimCameraConfig", "build_sim_camera"),
 }
 

@@ -10,7 +10,6 @@ device contracts.
 """
 
 from drivers.sim.config import (
-    FixtureBox,
     SimArmConfig,
     SimCameraConfig,
     SimGripperConfig,
@@ -27,7 +26,6 @@ __all__ = [
     "OBJECTS",
     "OBJECT_CLASSES",
     "OBJECT_NAMES",
-    "FixtureBox",
     "FlangeBoard",
     "GraspLabel",
     "ObjectModel",

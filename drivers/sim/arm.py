@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from cell.core.errors import DeviceError, SafetyError
+from cell.core.geometry import hermite_segment
 from cell.robot.trajectory import JointTrajectory
 from drivers.base import Arm, ExecutionResult, SafetyMode
 from drivers.context import sim_world_of
@@ -41,19 +42,6 @@ class ArmStoppedError(DeviceError):
     def __init__(self, message: str, result: ExecutionResult) -> None:
         super().__init__(message)
         self.result = result
-
-
-def _hermite(
-    q0: np.ndarray, v0: np.ndarray, q1: np.ndarray, v1: np.ndarray, h: float, s: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Cubic Hermite between (q0, v0) and (q1, v1) over `h` seconds at fractions `s` (n,):
-    positions, velocities and accelerations, each (n, dof)."""
-    s = s[:, None]
-    s2, s3 = s * s, s * s * s
-    q = (2 * s3 - 3 * s2 + 1) * q0 + (s3 - 2 * s2 + s) * h * v0 + (-2 * s3 + 3 * s2) * q1 + (s3 - s2) * h * v1
-    qd = ((6 * s2 - 6 * s) * q0 + (-6 * s2 + 6 * s) * q1) / h + (3 * s2 - 4 * s + 1) * v0 + (3 * s2 - 2 * s) * v1
-    qdd = ((12 * s - 6) * (q0 - q1)) / h**2 + ((6 * s - 4) * v0 + (6 * s - 2) * v1) / h
-    return q, qd, qdd
 
 
 class SimArm(Arm):
@@ -196,7 +184,7 @@ class SimArm(Arm):
                 self.last_max_tracking_error_rad = max_err
                 return self._result(False, sent, t0, "aborted")
             self._check_faults(sent, t0)
-            qs, qds, qdds = _hermite(q[i], qd[i], q[i + 1], qd[i + 1], h, s)
+            qs, qds, qdds = hermite_segment(q[i], qd[i], q[i + 1], qd[i + 1], h, s)
             w.track(qs, qds, qdds)
             sent = i + 2
             err = float(np.abs(w.arm_q() - q[i + 1]).max())

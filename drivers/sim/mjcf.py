@@ -347,7 +347,7 @@ def build_mjcf(
         lines.append(
             f'<geom name={quoteattr("fixture/" + fx.name)} type="box" pos="{_v(fx.position_m)}" '
             f'quat="{_v(quat_from_matrix(rpy_matrix(np.radians(fx.rpy_deg))))}" '
-            f'size="{_v(np.divide(fx.size_m, 2))}" rgba="{_v(fx.rgba)}" {_contact_attrs(_CONTACT_FIXTURE)}/>'
+            f'size="{_v(np.divide(fx.size_m, 2))}" rgba="{_v(spec.fixture_rgba)}" {_contact_attrs(_CONTACT_FIXTURE)}/>'
         )
     lines.append(
         f'<camera name="{CAMERA_NAME}" pos="{_v(spec.camera_position_m)}" quat="{_v(quat_from_matrix(R_mj))}" '

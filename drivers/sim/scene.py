@@ -14,8 +14,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from cell.core.errors import ConfigError
-from drivers.sim._math import convex_hull_2d, rpy_matrix
-from drivers.sim.config import FixtureBox, SimWorldSpec
+from cell.core.geometry import convex_hull_2d, rpy_matrix
+from cell.robot.config import BoxConfig
+from drivers.sim.config import SimWorldSpec
 from drivers.sim.objects import OBJECT_NAMES, object_model
 
 __all__ = ["PlacedObject", "Scene", "fixture_outline", "footprint_corners", "sample_scene"]
@@ -88,7 +89,7 @@ def _separated(a: np.ndarray, b: np.ndarray) -> bool:
     return False
 
 
-def fixture_outline(fx: FixtureBox) -> np.ndarray:
+def fixture_outline(fx: BoxConfig) -> np.ndarray:
     """The fixture's outline on the table: convex hull of its corners seen from above. # (M, 2)"""
     half = np.asarray(fx.size_m) / 2
     corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * half

@@ -136,52 +136,33 @@ def _camera_rig(kind: str, request: pytest.FixtureRequest, stack: ExitStack) -> 
     return CameraRig(RealSenseCamera(realsense_config()), {"sdk": sdk})
 
 
-@pytest.fixture(params=ARM_TYPES)
-def arm_rig(request: pytest.FixtureRequest) -> Iterator[ArmRig]:
-    """An unconnected arm of each implementation (disconnected again afterwards)."""
-    with ExitStack() as stack:
-        rig = _arm_rig(request.param, request, stack)
-        stack.callback(rig.arm.disconnect)
-        yield rig
+def _rig_fixtures(kind: str, types: list[str], make: Callable[..., Any]) -> tuple[Any, Any]:
+    """Two fixtures for device `kind` over the implementations in `types`: `<kind>_rig`, an unconnected
+    rig, and `<kind>`, a connected one; both disconnect their device afterwards."""
+
+    def rig_of(request: pytest.FixtureRequest, connect: bool) -> Iterator[Any]:
+        with ExitStack() as stack:
+            rig = make(request.param, request, stack)
+            device = getattr(rig, kind)
+            stack.callback(device.disconnect)
+            if connect:
+                device.connect()
+            yield rig
+
+    @pytest.fixture(name=f"{kind}_rig", params=types)
+    def unconnected(request: pytest.FixtureRequest) -> Iterator[Any]:
+        yield from rig_of(request, connect=False)
+
+    @pytest.fixture(name=kind, params=types)
+    def connected(request: pytest.FixtureRequest) -> Iterator[Any]:
+        yield from rig_of(request, connect=True)
+
+    return unconnected, connected
 
 
-@pytest.fixture
-def arm(arm_rig: ArmRig) -> ArmRig:
-    """A connected arm of each implementation."""
-    arm_rig.arm.connect()
-    return arm_rig
-
-
-@pytest.fixture(params=GRIPPER_TYPES)
-def gripper_rig(request: pytest.FixtureRequest) -> Iterator[GripperRig]:
-    """An unconnected gripper of each implementation (disconnected again afterwards)."""
-    with ExitStack() as stack:
-        rig = _gripper_rig(request.param, request, stack)
-        stack.callback(rig.gripper.disconnect)
-        yield rig
-
-
-@pytest.fixture
-def gripper(gripper_rig: GripperRig) -> GripperRig:
-    """A connected gripper of each implementation."""
-    gripper_rig.gripper.connect()
-    return gripper_rig
-
-
-@pytest.fixture(params=CAMERA_TYPES)
-def camera_rig(request: pytest.FixtureRequest) -> Iterator[CameraRig]:
-    """An unconnected camera of each implementation (disconnected again afterwards)."""
-    with ExitStack() as stack:
-        rig = _camera_rig(request.param, request, stack)
-        stack.callback(rig.camera.disconnect)
-        yield rig
-
-
-@pytest.fixture
-def camera(camera_rig: CameraRig) -> CameraRig:
-    """A connected camera of each implementation."""
-    camera_rig.camera.connect()
-    return camera_rig
+arm_rig, arm = _rig_fixtures("arm", ARM_TYPES, _arm_rig)
+gripper_rig, gripper = _rig_fixtures("gripper", GRIPPER_TYPES, _gripper_rig)
+camera_rig, camera = _rig_fixtures("camera", CAMERA_TYPES, _camera_rig)
 
 
 # ---------------------------------------------------------------------------------------- helpers
@@ -422,9 +403,8 @@ registry.get("arm", "aubo")
 after = loaded()
 print(json.dumps({"listed": listed, "before": before, "after": after}))
 """)
-    assert out["listed"] == {
-        "arm": ["aubo", "sim"], "gripper": ["ag95", "robotiq", "sim"], "camera": ["realsense", "sim"]
-    }
+    assert out["listed"] == {k: sorted(t for (kk, t) in registry._BUILTIN if kk == k) for k in registry.KINDS}
+    assert all("sim" in types for types in out["listed"].values())
     assert out["before"]["drivers"] == ["drivers.registry"]
     assert set(out["after"]["drivers"]) - {"drivers.base"} == {"drivers.registry", "drivers.aubo"}
     assert out["after"]["heavy"] == [] and out["after"]["MUJOCO_GL"] is None
@@ -505,5 +485,7 @@ def test_register_adds_a_driver_and_unknown_names_are_refused(monkeypatch: pytes
         registry.register("camera", "sim", EchoConfig)
     with pytest.raises(ConfigError, match="one of arm, gripper, camera"):
         registry.types_of("lidar")
-    with pytest.raises(ConfigError, match="registered types: echo, realsense, sim"):
+    valid = ", ".join(registry.types_of("camera"))
+    assert valid.startswith("echo, ")
+    with pytest.raises(ConfigError, match=f"unknown camera type 'kinect'; registered types: {valid}$"):
         registry.get("camera", "kinect")

@@ -334,10 +334,13 @@ def test_calls_before_connect_and_after_disconnect_raise_not_connected(sdk):
 
 def test_config_rejects_inverted_depth_range_and_out_of_range_values():
     """depth_min_m must be below depth_max_m, and fields respect their ranges."""
-    with pytest.raises(ConfigError, match="depth_min_m"):
+    inverted = r"devices\.camera\.depth_min_m: expected a value below depth_max_m = 1\.0, found 2\.0"
+    with pytest.raises(ConfigError, match=inverted):
         RealSenseConfig(depth_min_m=2.0, depth_max_m=1.0)
-    with pytest.raises(ConfigError, match=r"camera\.fps = 500"):
+    with pytest.raises(ConfigError, match=r"devices\.camera\.fps: expected a value >= 1 and <= 90, found 500"):
         RealSenseConfig(fps=500)
+    with pytest.raises(ConfigError, match=r"devices\.camera\.timeout_s: expected a number, found nan"):
+        RealSenseConfig(timeout_s=float("nan"))
 
 
 def test_depth_to_metres_marks_exactly_the_invalid_pixels():

@@ -21,6 +21,7 @@ import pytest  # noqa: E402
 
 from cell.core.errors import ConfigError, DeviceError, DeviceNotConnectedError, SafetyError  # noqa: E402
 from cell.core.validate import from_data  # noqa: E402
+from cell.robot.config import BoxConfig  # noqa: E402
 from cell.robot.description import aubo_i5  # noqa: E402
 from cell.robot.trajectory import JointTrajectory  # noqa: E402
 from cell.robot.urdf import to_urdf  # noqa: E402
@@ -43,7 +44,7 @@ from drivers.sim import (  # noqa: E402
 )
 from drivers.sim.arm import SimArm  # noqa: E402
 from drivers.sim.camera import SimCamera  # noqa: E402
-from drivers.sim.config import FixtureBox, tray_fixtures  # noqa: E402
+from drivers.sim.config import tray_fixtures  # noqa: E402
 from drivers.sim.gripper import SimGripper  # noqa: E402
 from drivers.sim.scene import fixture_outline, footprint_corners  # noqa: E402
 
@@ -479,8 +480,6 @@ def test_registry_builds_devices_sharing_one_world() -> None:
     for context in (None, DriverContext(description=DESC)):
         with pytest.raises(ConfigError, match=r"DriverContext\.sim_world"):
             registry.build("arm", "sim", SimArmConfig(), context)
-    with pytest.raises(ConfigError, match="out of range"):
-        SimCameraConfig(width_px=0)
 
 
 def test_world_spec_loads_through_the_config_schema() -> None:
@@ -492,12 +491,63 @@ def test_world_spec_loads_through_the_config_schema() -> None:
         ],
     }
     spec = from_data(SimWorldSpec, data, "test.yaml", "sim")
-    assert spec.timestep_s == 0.001 and isinstance(spec.fixtures[0], FixtureBox)
-    assert SimWorld(DESC, spec).model.opt.timestep == 0.001
-    with pytest.raises(ConfigError, match="timestep_s"):
-        from_data(SimWorldSpec, {"timestep_s": 1.0}, "test.yaml", "sim")
-    with pytest.raises(ConfigError, match="cone"):
-        SimWorldSpec(cone="round")
+    assert spec.timestep_s == 0.001 and isinstance(spec.fixtures[0], BoxConfig)
+    world = SimWorld(DESC, spec)
+    assert world.model.opt.timestep == 0.001
+    np.testing.assert_allclose(world.model.geom("fixture/block").rgba, spec.fixture_rgba)
+
+
+_BAD_FIXTURE = {"fixtures": [{"name": "a", "size_m": [0, 1, 1], "position_m": [0, 0, 0]}]}
+_BAD_SIM_SETTINGS = [
+    (lambda: SimCameraConfig(width_px=0), "devices.camera.width_px: expected a value >= 16 and <= 2048, found 0"),
+    (
+        lambda: SimCameraConfig(min_range_m=4.0),
+        "devices.camera.min_range_m: expected a value below max_range_m = 3.0, found 4.0",
+    ),
+    (
+        lambda: SimCameraConfig(fail_on_capture=(-1,)),
+        "devices.camera.fail_on_capture: expected a value >= 0, found [-1]",
+    ),
+    (
+        lambda: SimArmConfig(kp_nm_per_rad=(1.0, 2.0)),
+        "devices.arm.kp_nm_per_rad: expected a list of 6 values, found [1.0, 2.0]",
+    ),
+    (lambda: SimGripperConfig(speed_m_s="fast"), "devices.gripper.speed_m_s: expected a number, found 'fast'"),
+    (lambda: SimWorldSpec(cone="round"), "sim.cone: expected one of 'elliptic', 'pyramidal', found 'round'"),
+    (
+        lambda: SimWorldSpec(scene_region_m=(0.6, -0.2, 0.3, 0.2)),
+        "sim.scene_region_m: expected (x_min, y_min, x_max, y_max) with x_min < x_max",
+    ),
+    (
+        lambda: SimWorldSpec(scene_region_m=(0.3, -0.2, 1.5, 0.2)),
+        "sim.scene_region_m: expected a region on the table [-0.45, -0.6, 1.15, 0.6], found [0.3, -0.2, 1.5, 0.2]",
+    ),
+    (
+        lambda: SimWorldSpec(camera_look_at_m=(0.6, 0.0, 0.0), camera_position_m=(0.6, 0.0, 0.6)),
+        "sim.camera_look_at_m: expected a point away from camera_position_m",
+    ),
+    (
+        lambda: from_data(SimWorldSpec, {"timestep_s": 1.0}, "test.yaml", "sim"),
+        "test.yaml: sim.timestep_s: expected a value >= 0.0001 and <= 0.01, found 1.0",
+    ),
+    (
+        lambda: from_data(SimWorldSpec, _BAD_FIXTURE, "test.yaml", "sim"),
+        "test.yaml: sim.fixtures[0].size_m: expected a value > 0.0, found [0.0, 1.0, 1.0]",
+    ),
+    (
+        lambda: from_data(SimCameraConfig, {"fps": 30}, "test.yaml", "devices.camera"),
+        "test.yaml: devices.camera.fps: unknown key",
+    ),
+]
+
+
+@pytest.mark.parametrize(("build", "message"), _BAD_SIM_SETTINGS)
+def test_sim_config_errors_name_the_key_expected_and_found(build, message: str) -> None:
+    """A bad sim setting, from code or from YAML, is one ConfigError naming the key as written in a cell
+    config, what was expected and what was found."""
+    with pytest.raises(ConfigError) as info:
+        build()
+    assert message in str(info.value)
 
 
 def test_scenes_keep_clear_of_fixtures() -> None:
