@@ -18,6 +18,7 @@ place. Ground truth (simulator only) is used to *record* scores, never to decide
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
@@ -254,6 +255,11 @@ class GraspTrial(StepTask):
         assert det is not None and self.frame is not None and self.points_m is not None
         dev, g = self.dev, self.cfg.grasp
         gg = dev.model.description.gripper
+        # The fingertips must clear the table by more than the planner's collision margin, or every
+        # low grasp "collides" with the table it hovers above.
+        margin = dev.planner.cfg.collision_margin_m + 0.002
+        if g.table_clearance_m < margin:
+            g = dataclasses.replace(g, table_clearance_m=margin)
         exclude = det.mask.astype(bool)
         heights = self._timed_compute(
             obstacles_from_depth, self.points_m, exclude, table_z_m=dev.table_z_m, region_min_m=dev.region_min_m,
