@@ -265,7 +265,8 @@ class GraspTrial(StepTask):
             obstacles_from_depth, self.points_m, exclude, table_z_m=dev.table_z_m, region_min_m=dev.region_min_m,
             region_max_m=dev.region_max_m, cfg=g,
         )
-        self._timed_compute(dev.model.set_obstacles, heights)
+        fingers = tuple(link.name for link in dev.model.description.links if "finger" in link.name)
+        self._timed_compute(dev.model.set_obstacles, heights, fingers)
         q_now = np.asarray(dev.arm.joint_positions(), float)
         failures: list[tuple[str, str]] = []
         for k, (score, rect) in enumerate(det.candidates()[: self.cfg.retries.grasp_candidates]):

@@ -60,7 +60,7 @@ class GraspGeometryConfig(ConfigSection):
     min_width_ratio: float = field(default=0.5, metadata={"min": 0.0, "max": 1.0})
     width_tolerance_m: float = field(default=0.006, metadata={"min": 0.0, "max": 0.05})
     # Obstacles: height-map cell size, the target mask's dilation, heights below this are the table.
-    obstacle_cell_m: float = field(default=0.01, metadata={"gt": 0.002, "max": 0.1})
+    obstacle_cell_m: float = field(default=0.006, metadata={"gt": 0.002, "max": 0.1})
     obstacle_min_height_m: float = field(default=0.008, metadata={"min": 0.0, "max": 0.1})
     target_dilate_px: int = field(default=4, metadata={"min": 0, "max": 50})
 

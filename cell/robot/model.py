@@ -48,8 +48,10 @@ class HeightMap:
     table_z_m: float = 0.0
 
     def coal_shape(self) -> tuple[coal.HeightFieldAABB, pin.SE3]:
-        """A coal height field covering every cell (vertex heights = the highest adjacent cell, so the
-        field never dips below a cell's height) and its placement in the base frame."""
+        """A coal height field covering every cell and its placement in the base frame. coal's surface
+        runs straight between vertices, so a vertex sits at every cell corner at the height of the
+        highest cell touching it: no cell dips below its height, and an obstacle's flank slopes down
+        within one cell around it."""
         h = np.asarray(self.heights_m, float)
         ny, nx = h.shape
         v = np.zeros((ny + 1, nx + 1))
@@ -102,13 +104,17 @@ class RobotModel:
         self._fixed_geoms = [(o.name, o.parentJoint, o.placement, o.geometry) for o in self.geom_model.geometryObjects]
         self._fixed_links = list(self._link_of)
         self.n_obstacles = 0
+        self._obstacle_exempt: frozenset[str] = frozenset()
         self._add_pairs()
         self.geom_data = pin.GeometryData(self.geom_model)
         self._set_margins()
 
-    def set_obstacles(self, height_map: HeightMap | None = None) -> None:
+    def set_obstacles(self, height_map: HeightMap | None = None, exempt_links: tuple[str, ...] = ()) -> None:
         """Replace the scene's obstacles (what the camera sees on the table besides the target) with
-        `height_map`, one coal height field; None clears them. The table and the fixtures stay."""
+        `height_map`, one coal height field; None clears them. The table and the fixtures stay.
+        `exempt_links` are not checked against the height map (the fingers, whose descent the grasp
+        planner checks against the depth itself, without the margins a height map needs)."""
+        self._obstacle_exempt = frozenset(exempt_links)
         self.geom_model = pin.GeometryModel()
         self._link_of = []
         for (name, joint, placement, shape), link in zip(self._fixed_geoms, self._fixed_links, strict=True):
@@ -180,6 +186,10 @@ class RobotModel:
                     continue
                 if robot_i != robot_j and (a in mounted or b in mounted) and (
                     "table" in (a, b) or a.startswith("obstacle/") or b.startswith("obstacle/")
+                ):
+                    continue
+                if robot_i != robot_j and (a in self._obstacle_exempt or b in self._obstacle_exempt) and (
+                    a.startswith("obstacle/") or b.startswith("obstacle/")
                 ):
                     continue
                 self.geom_model.addCollisionPair(pin.CollisionPair(i, j))
