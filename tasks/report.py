@@ -182,6 +182,8 @@ def read_trial(path: str | Path) -> TrialRecord:
     if meta is None:
         raise RecordingError("no trial/meta: not a trial recording of `cell run`")
     version = meta.get("layout_version")
+    if version is None:
+        raise RecordingError("trial/meta has no layout_version: not a recording in the layout of docs/recording.md")
     if version != LAYOUT_VERSION:
         raise RecordingError(f"recording layout version {version}, this cell reads version {LAYOUT_VERSION} only "
                              "(docs/recording.md): report it with the cell version that wrote it")
