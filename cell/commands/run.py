@@ -90,23 +90,25 @@ def _sha256(path: Path) -> str:
 
 
 def _load_calibration(cfg: CellConfig):
-    from calibration import load_calibration
+    """(path, source, record) of the calibration in use: the user's calibration of this cell (written by
+    `cell calibrate`) ahead of the config's `paths.calibration_file`."""
+    from calibration import load_calibration, resolve_calibration
 
-    path = cfg.calibration_path
-    if not path.is_file():
+    path, source = resolve_calibration(cfg.calibration_path, cfg.name)
+    if not Path(path).is_file():
         raise ConfigError(f"no calibration at {path}: run `cell calibrate` first (or set paths.calibration_file)")
     try:
         rec = load_calibration(path)
     except CellError as e:
         raise ConfigError(f"{e}") from None
     if not cfg.is_sim:
-        age_days = (time.time() - path.stat().st_mtime) / 86400.0
+        age_days = (time.time() - Path(path).stat().st_mtime) / 86400.0
         if age_days > CALIBRATION_MAX_AGE_DAYS:
             raise ConfigError(
                 f"{path} is {age_days:.0f} days old (stale beyond {CALIBRATION_MAX_AGE_DAYS:.0f}): "
                 "run `cell calibrate` first"
             )
-    return path, rec
+    return Path(path), source, rec
 
 
 def _ask(question: str) -> str:
@@ -169,12 +171,13 @@ def execute(cfg: CellConfig, *, argv: list[str] | None = None, resume: Path | No
 
         raise ConfigError(f"--target {task.target!r} is not a class of {ckpt.name}{closest(task.target, classes)}; "
                           f"valid targets: {', '.join(classes)}")
-    cal_path, calib = _load_calibration(cfg)
+    cal_path, cal_source, calib = _load_calibration(cfg)
     model = build_robot_model(cfg)
     planner = build_planner(cfg, model)
     devices = build_devices(cfg, model)
     world = devices.context.sim_world
-    run_dir, first = _open_run_dir(cfg, resume, argv or [], command, ckpt, classes, cal_path, calib, LAYOUT_VERSION)
+    run_dir, first = _open_run_dir(cfg, resume, argv or [], command, ckpt, classes, (cal_path, cal_source), calib,
+                                   LAYOUT_VERSION)
     ws = cfg.workspace
     (cx, cy), (sx, sy) = ws.table_center_xy_m, ws.table_size_m
     region_min, region_max = (cx - sx / 2, cy - sy / 2), (cx + sx / 2, cy + sy / 2)
@@ -237,10 +240,11 @@ def execute(cfg: CellConfig, *, argv: list[str] | None = None, resume: Path | No
     return run_dir, outcomes, 0
 
 
-def _open_run_dir(cfg, resume, argv, command, ckpt, classes, cal_path, calib, layout_version) -> tuple[Path, int]:
+def _open_run_dir(cfg, resume, argv, command, ckpt, classes, cal, calib, layout_version) -> tuple[Path, int]:
     """A new run folder (or the resumed one) with its run.yaml; the next trial number."""
     from cell.core.provenance import versions
 
+    cal_path, cal_source = cal
     if resume is not None:
         done = sorted(resume.glob("trial-*.rrd"))
         numbers = [int(p.stem.split("-")[1]) for p in done if p.stem.split("-")[1].isdigit()]
@@ -260,7 +264,8 @@ def _open_run_dir(cfg, resume, argv, command, ckpt, classes, cal_path, calib, la
         "command": command or "cell " + " ".join(argv),
         "versions": versions(),
         "checkpoint": {"path": str(ckpt), "sha256": _sha256(ckpt), "class_names": classes},
-        "calibration": {"path": str(cal_path), "T_base_camera": np.asarray(calib.T_base_camera).round(9).tolist()},
+        "calibration": {"path": str(cal_path), "source": cal_source,
+                        "T_base_camera": np.asarray(calib.T_base_camera).round(9).tolist()},
         "config": {**cfg.to_data(), "source": str(cfg.source), "overrides": list(cfg.overrides)},
         "task": {"target": cfg.task.target, "trials": cfg.task.trials, "scene": cfg.task.scene, "seed": cfg.task.seed},
     }
