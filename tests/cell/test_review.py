@@ -157,7 +157,8 @@ def _magenta_pixels(png: bytes) -> tuple[int, float]:
 
 def _start_web(run_dir: Path, cwd: Path, port: int) -> tuple[subprocess.Popen, str]:
     """`cell review RUN --trial 1 --web --port P` in its own process; it and the address it printed."""
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    # TMPDIR: the temporary blueprint of a review killed with -9 (no clean-up possible) stays in the test's folder
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "TMPDIR": str(cwd)}
     proc = subprocess.Popen([sys.executable, "-m", "cell.cli", "review", str(run_dir), "--trial", "1", "--web",
                              "--port", str(port)], cwd=cwd, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.DEVNULL, text=True)
