@@ -86,15 +86,16 @@ def run_preflight(cfg: CellConfig, *, connect: bool = True) -> int:
         rep.run("motion", motion)
 
     def calibration() -> str:
-        from calibration import load_calibration
+        from calibration import load_calibration, resolve_calibration
 
-        rec = load_calibration(cfg.calibration_path)
+        path, source = resolve_calibration(cfg.calibration_path, cfg.name)
+        rec = load_calibration(path)
         md = rec.metadata
         t = rec.T_base_camera[:3, 3]
         return (
-            f"{cfg.calibration_path.name}: camera at ({t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}) m, "
+            f"{source} calibration {path}: camera at ({t[0]:.3f}, {t[1]:.3f}, {t[2]:.3f}) m, "
             f"{md.get('method')}, {md.get('samples')} samples, {md.get('residual_position_mm_rms'):.2f} mm rms, "
-            f"made {md.get('created_utc')}"
+            f"made {md.get('created_utc')}{_age(md.get('created_utc'))}"
         )
 
     def checkpoint() -> str:
@@ -169,3 +170,15 @@ def _check_camera(camera) -> str:
     valid = float(np.isfinite(f.depth_m).mean()) * 100
     h, w = f.depth_m.shape
     return f"connected, {w}x{h}, {valid:.0f}% valid depth"
+
+
+def _age(created_utc) -> str:
+    """' (N days ago)' for an ISO UTC time stamp, '' when it cannot be read."""
+    from datetime import UTC, datetime
+
+    try:
+        made = datetime.strptime(str(created_utc), "%Y-%m-%dT%H:%M:%SZ").replace(tzinfo=UTC)
+    except ValueError:
+        return ""
+    days = (datetime.now(UTC) - made).total_seconds() / 86400.0
+    return f" ({days:.0f} days ago)" if days >= 1 else f" ({days * 24:.1f} hours ago)"
