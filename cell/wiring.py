@@ -96,8 +96,8 @@ def sim_world_spec(cfg: CellConfig) -> SimWorldSpec:
 
 def flange_board(cfg: CellConfig) -> FlangeBoard:
     """The configured ChArUco board as the simulator's flange-mounted print."""
+    from calibration.config import board_spec, nominal_T_flange_board
     from drivers.sim import FlangeBoard
-    from tasks.calibration import board_spec, nominal_T_flange_board
 
     px_per_m, margin_m = 4000.0, 0.01
     return FlangeBoard(board_spec(cfg.calibration).texture(px_per_m, margin_m), px_per_m, margin_m,
