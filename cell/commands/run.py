@@ -251,14 +251,9 @@ def _open_run_dir(cfg, resume, argv, command, ckpt, classes, cal, calib, layout_
         with open(resume / "run.yaml", "a") as f:
             f.write(f"# resumed: {command} at {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())}\n")
         return resume, (max(numbers) + 1 if numbers else 1)
-    stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
-    base = cfg.logs_dir
-    run = base / f"run-{stamp}"
-    k = 1
-    while run.exists():
-        k += 1
-        run = base / f"run-{stamp}-{k}"
-    run.mkdir(parents=True)
+    from cell.rundir import make_run_dir
+
+    run = make_run_dir(cfg.logs_dir, "run")
     data = {
         "layout_version": layout_version,
         "command": command or "cell " + " ".join(argv),
