@@ -13,12 +13,12 @@ Conventions (everything else in `perception/` follows them):
   adds ``phi`` to every rectangle's angle.
 * ``opening_px`` = jaw separation along the closing direction (the paper's h).
   ``jaw_px`` = plate width, perpendicular to it (the paper's w).
-* Corners (`GraspRect.corners`, `GraspRect.from_corners`) follow the Cornell files: the edge p0-p1
-  lies along a jaw plate (length ``jaw_px``), the edge p1-p2 along the closing direction (length
-  ``opening_px``). This is what the Cornell dataset's own description says ("the first two points of
-  the rectangle define the line representing the orientation of the gripper plate") and it matches
-  the data: Cornell's first edges are mostly the short side of the rectangle, as plates are narrower
-  than the opening.
+* Corners (`GraspRect.corners`, `GraspRect.from_corners`) follow the common reading of the Cornell
+  files, that of GG-CNN's and GR-ConvNet's readers (both used on real robots): the edge p0-p1 runs
+  along the closing direction (its length is ``opening_px``), the edge p1-p2 along a jaw plate (length
+  ``jaw_px``). Robots that closed along those angles grasped real objects. The other reading (p0-p1 a
+  jaw plate, as one sentence of the Cornell description can be taken) stays available to the dataset
+  readers as ``plate_edge="first"`` (`perception.datasets.common.read_rect_file`).
 * Angle classes follow the paper: ``class = round((theta_deg + 90) / 10)``, 0-based here (the paper
   counts from 1), 19 classes, so class 0 is -90 deg, class 9 is 0 deg and class 18 is +90 deg
   (reached by angles in [85, 90) deg; classes 0 and 18 are the same physical angle, as in the paper).
@@ -105,17 +105,17 @@ class GraspRect:
     def corners(self) -> np.ndarray:
         """The four corners as a (4, 2) float array of (x, y).
 
-        p0-p1 runs along a jaw plate (length ``jaw_px``), p1-p2 along the closing direction
-        (length ``opening_px``): the Cornell order, so ``from_corners(r.corners()) == r``.
+        p0-p1 runs along the closing direction (length ``opening_px``), p1-p2 along a jaw plate
+        (length ``jaw_px``): the common Cornell reading, so ``from_corners(r.corners()) == r``.
         """
         c = self.center
         d = self.closing_dir() * (self.opening_px / 2.0)
         p = self.plate_dir() * (self.jaw_px / 2.0)
-        return np.stack([c - d - p, c - d + p, c + d + p, c + d - p])  # (4, 2)
+        return np.stack([c - d - p, c + d - p, c + d + p, c - d + p])  # (4, 2)
 
     @classmethod
     def from_corners(cls, pts: np.ndarray | list) -> GraspRect:
-        """Build from four corners (x, y) in Cornell order: p0-p1 along a plate, p1-p2 closing.
+        """Build from four corners (x, y) in the common Cornell order: p0-p1 closing, p1-p2 along a plate.
 
         Real annotations are not perfect rectangles: the centre is the corner mean, sizes are the
         means of opposite edges, the closing direction is the mean of the two closing edges.
@@ -128,12 +128,12 @@ class GraspRect:
             raise PerceptionError(f"from_corners got non-finite corners {a.tolist()}")
         p0, p1, p2, p3 = a
         centre = a.mean(axis=0)
-        jaw = 0.5 * (np.linalg.norm(p1 - p0) + np.linalg.norm(p2 - p3))
-        closing = 0.5 * ((p2 - p1) + (p3 - p0))  # (2,)
-        opening = 0.5 * (np.linalg.norm(p2 - p1) + np.linalg.norm(p3 - p0))
+        closing = 0.5 * ((p1 - p0) + (p2 - p3))  # (2,)
+        opening = 0.5 * (np.linalg.norm(p1 - p0) + np.linalg.norm(p2 - p3))
+        jaw = 0.5 * (np.linalg.norm(p2 - p1) + np.linalg.norm(p3 - p0))
         if np.linalg.norm(closing) < 1e-12:
             # Zero-opening rectangle: the closing direction is the normal of the plate edge.
-            plate = 0.5 * ((p1 - p0) + (p2 - p3))
+            plate = 0.5 * ((p2 - p1) + (p3 - p0))
             closing = np.array([plate[1], -plate[0]])
         angle = math.atan2(-closing[1], closing[0])
         return cls(float(centre[0]), float(centre[1]), angle, float(opening), float(jaw))

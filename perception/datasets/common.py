@@ -20,13 +20,17 @@ from perception.grasp import GraspRect
 
 __all__ = [
     "BACKGROUND",
+    "DEFAULT_PLATE_EDGE",
     "PLATE_EDGES",
+    "SYNTH_INFO",
     "Sample",
     "check_plate_edge",
     "class_at",
+    "dataset_plate_edge",
     "grasp_classes_from_mask",
     "read_class_names",
     "read_mask",
+    "read_mask_for",
     "read_rect_file",
     "read_rgb",
     "require_root",
@@ -134,7 +138,12 @@ def read_mask(path: Path) -> np.ndarray:
 
 
 PLATE_EDGES = ("first", "second")
-
+# The common reading (GG-CNN's and GR-ConvNet's Cornell readers): p0-p1 is the closing direction and
+# p1-p2 a jaw plate, i.e. the plate is the second edge.
+DEFAULT_PLATE_EDGE = "second"
+# Synthetic datasets written before their synth.txt recorded the corner order put a plate first.
+_UNRECORDED_SYNTH_PLATE_EDGE = "first"
+SYNTH_INFO = "synth.txt"
 
 
 def read_mask_for(path: Path, shape: tuple[int, int]) -> tuple[np.ndarray, bool]:
@@ -147,23 +156,49 @@ def read_mask_for(path: Path, shape: tuple[int, int]) -> tuple[np.ndarray, bool]
         raise PerceptionError(f"mask {str(path)!r} is {mask.shape}, image is {tuple(shape)}")
     return mask, True
 
+
 def check_plate_edge(plate_edge: str) -> str:
-    """Validate a ``plate_edge`` argument ("first": p0-p1 is a jaw plate; "second": p1-p2 is)."""
+    """Validate a ``plate_edge`` argument ("second": p1-p2 is a jaw plate and p0-p1 the closing
+    direction, the common reading; "first": p0-p1 is a jaw plate)."""
     if plate_edge not in PLATE_EDGES:
         raise PerceptionError(
-            f"plate_edge={plate_edge!r} is not one of {PLATE_EDGES}: 'first' reads p0-p1 as a jaw plate "
-            "(the Cornell description), 'second' reads p1-p2 as the plate"
+            f"plate_edge={plate_edge!r} is not one of {PLATE_EDGES}: 'second' (the default) reads p0-p1 as "
+            "the closing direction and p1-p2 as a jaw plate (GG-CNN's and GR-ConvNet's reading), 'first' "
+            "reads p0-p1 as the plate"
         )
     return plate_edge
 
 
-def read_rect_file(path: Path, plate_edge: str = "first") -> tuple[list[GraspRect], int, list[str]]:
+def dataset_plate_edge(root: str | Path) -> str:
+    """The corner order of the dataset at `root`: what its ``synth.txt`` records (``plate_edge: ...``), "first"
+    for a synthetic dataset whose synth.txt predates that record (its writer put a plate edge first), else
+    the common reading `DEFAULT_PLATE_EDGE`."""
+    info = Path(root) / SYNTH_INFO
+    if not info.is_file():
+        return DEFAULT_PLATE_EDGE
+    try:
+        lines = info.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise PerceptionError(f"cannot read {str(info)!r} ({exc}); it says how the dataset was written") from exc
+    for line in lines:
+        key, sep, value = line.partition(":")
+        if sep and key.strip() == "plate_edge":
+            try:
+                return check_plate_edge(value.strip())
+            except PerceptionError as exc:
+                raise PerceptionError(f"{info}: {exc}") from None
+    log.info("%s records no plate_edge: written before it did, with a jaw plate as the first edge", info)
+    return _UNRECORDED_SYNTH_PLATE_EDGE
+
+
+def read_rect_file(path: Path, plate_edge: str = DEFAULT_PLATE_EDGE) -> tuple[list[GraspRect], int, list[str]]:
     """Read a corner file (4 lines "x y" per rectangle, Cornell / OCID_grasp style).
 
     Returns (rectangles, number skipped for NaN/inf, problems). Never raises on content: a
     trailing incomplete rectangle or an unparsable line is reported in ``problems``.
-    ``plate_edge="first"`` (default) takes p0-p1 as a jaw plate, as `GraspRect.from_corners` does;
-    ``"second"`` takes p1-p2 (the corners are rolled by one before conversion).
+    ``plate_edge="second"`` (default) takes p0-p1 as the closing direction and p1-p2 as a jaw plate, as
+    `GraspRect.from_corners` does; ``"first"`` takes p0-p1 as the plate (the corners are rolled by one
+    before conversion).
     """
     check_plate_edge(plate_edge)
     problems: list[str] = []
@@ -194,7 +229,7 @@ def read_rect_file(path: Path, plate_edge: str = "first") -> tuple[list[GraspRec
         if not np.all(np.isfinite(c)):
             n_nan += 1
             continue
-        if plate_edge == "second":
+        if plate_edge == "first":
             c = np.roll(c, -1, axis=0)
         rects.append(GraspRect.from_corners(c))
     return rects, n_nan, problems

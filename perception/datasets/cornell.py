@@ -13,6 +13,12 @@ Layout read (relative to the root)::
 
 An image key is the RGB path relative to the root, e.g. ``"01/pcd0100r.png"``.
 
+Corner order: by default the first edge of a rectangle, p0 -> p1, is the closing direction (its length
+the opening) and p1 -> p2 a jaw plate, as GG-CNN's and GR-ConvNet's readers take it; ``plate_edge=
+"first"`` reads p0 -> p1 as the plate. A folder written by `cell dataset synth` records its order in
+synth.txt (``plate_edge: second``); one written before that record existed put the plate first and is
+read that way (see `perception.datasets.common.dataset_plate_edge`).
+
 Depth assumptions (documented because the release does not say): a point's *z* is its depth
 along the optical axis; the unit is detected per file: when the median valid depth exceeds
 `MM_THRESHOLD` (20), the values are millimetres and are divided by 1000, otherwise they are taken
@@ -39,6 +45,7 @@ from perception.datasets.common import (
     BACKGROUND,
     Sample,
     check_plate_edge,
+    dataset_plate_edge,
     grasp_classes_from_mask,
     read_class_names,
     read_mask,
@@ -237,7 +244,9 @@ class CornellDataset:
         split_kind: "image" (shuffled images) or "object" (no object in both sets).
         load_depth: read ``pcdNNNNd.tiff`` or else the PCD cloud into ``Sample.depth_m``.
         pcd_depth: "z" (default) or "range" when depth comes from the point cloud.
-        plate_edge: which corner edge is a jaw plate, "first" (p0-p1, the default) or "second".
+        plate_edge: which corner edge is a jaw plate: "second" (p1-p2; p0-p1 is the closing direction,
+            GG-CNN's and GR-ConvNet's reading) or "first" (p0-p1). None (default): what the folder's
+            synth.txt records, "first" for synthetic data written before it recorded one, else "second".
 
     The folder is read on first use (len, indexing, class_names), not in the constructor.
     """
@@ -250,7 +259,7 @@ class CornellDataset:
         *,
         load_depth: bool = False,
         pcd_depth: str = "z",
-        plate_edge: str = "first",
+        plate_edge: str | None = None,
     ) -> None:
         if split is not None and split not in _SPLITS:
             raise PerceptionError(f"Cornell split={split!r} is not one of None, {_SPLITS}")
@@ -263,12 +272,17 @@ class CornellDataset:
         self.split_kind = split_kind
         self.load_depth = load_depth
         self.pcd_depth = pcd_depth
-        self.plate_edge = check_plate_edge(plate_edge)
+        self._plate_edge = None if plate_edge is None else check_plate_edge(plate_edge)
 
     def __repr__(self) -> str:
         return (
             f"CornellDataset(root={str(self.root)!r}, split={self.split!r}, split_kind={self.split_kind!r})"
         )
+
+    @cached_property
+    def plate_edge(self) -> str:
+        """The corner order the rectangle files are read in ("first" or "second", see the class docstring)."""
+        return self._plate_edge or dataset_plate_edge(self.root)
 
     # --- index ------------------------------------------------------------------------------------
     @cached_property
@@ -402,14 +416,15 @@ def _entries_all(root: Path) -> list[_Entry]:
     return [_entry(root, k) for k in keys]
 
 
-def inspect_cornell(root: str | Path, keys: list[str] | None = None, plate_edge: str = "first") -> dict:
+def inspect_cornell(root: str | Path, keys: list[str] | None = None, plate_edge: str | None = None) -> dict:
     """Count images, rectangles, NaN rectangles and grasps per class; list every problem, never raise on one.
 
     Extra keys beyond the common ones: ``format``, ``masks`` (images with a mask) and
     ``edge_px`` (mean length of the first and second corner edges, to check the plate convention:
-    jaw plates are usually the shorter edge).
+    jaw plates are usually the shorter edge). ``plate_edge``: as for `CornellDataset` (None: the folder's own).
     """
     root = require_root(root, _LAYOUT)
+    plate_edge = check_plate_edge(plate_edge) if plate_edge is not None else dataset_plate_edge(root)
     all_keys, orphans = _scan_stems(root)
     whole = keys is None
     keys = all_keys if whole else list(keys)
@@ -486,7 +501,7 @@ def make_splits(
     test_frac: float = 0.2,
     seed: int = 0,
     *,
-    plate_edge: str = "first",
+    plate_edge: str | None = None,
 ) -> dict[str, Path]:
     """Write ``splits/<kind>_train.txt`` and ``splits/<kind>_test.txt`` (sorted keys) under the root.
 

@@ -13,8 +13,9 @@ Layout read (relative to the root)::
 A key is ``"<seq_path>/rgb/<img_name>"``; the object id of an image is its sequence path (one
 scene arrangement). Each grasp's class is taken from ``Annotations_per_class`` when that folder
 exists for the image (the dataset's own labels), otherwise from the mask at the grasp centre (the
-paper's rule). The class names are not shipped here (the order is not certain): they come from an
-optional ``classes.txt`` and default to ``class_<id>``.
+paper's rule). Class names come from an optional ``classes.txt`` and default to the dataset's published
+id-to-name table (`OCID_CLASS_NAMES`, from its ``OCID_class_dict.py``). Rectangle corners are read as
+Cornell's (p0 -> p1 the closing direction by default; ``plate_edge="first"`` for the other order).
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from tqdm import tqdm
 from cell.core.errors import PerceptionError
 from perception.datasets.common import (
     BACKGROUND,
+    DEFAULT_PLATE_EDGE,
     Sample,
     check_plate_edge,
     grasp_classes_from_mask,
@@ -43,11 +45,18 @@ from perception.datasets.common import (
 )
 from perception.grasp import GraspRect
 
-__all__ = ["OCID_N_CLASSES", "OcidDataset", "inspect_ocid", "looks_like_ocid", "read_split_file"]
+__all__ = ["OCID_CLASS_NAMES", "OCID_N_CLASSES", "OcidDataset", "inspect_ocid", "looks_like_ocid", "read_split_file"]
 
 log = logging.getLogger(__name__)
 
-OCID_N_CLASSES = 32  # 31 object classes + background
+# The dataset's own id -> name table (grasp_det_seg_cnn, OCID_class_dict.py): index = class id in the masks.
+OCID_CLASS_NAMES: tuple[str, ...] = (
+    BACKGROUND, "apple", "ball", "banana", "bell_pepper", "binder", "bowl", "cereal_box", "coffee_mug",
+    "flashlight", "food_bag", "food_box", "food_can", "glue_stick", "hand_towel", "instant_noodles", "keyboard",
+    "kleenex", "lemon", "lime", "marker", "orange", "peach", "pear", "potato", "shampoo", "soda_can", "sponge",
+    "stapler", "tomato", "toothpaste", "unknown",
+)
+OCID_N_CLASSES = len(OCID_CLASS_NAMES)  # 31 object classes + background
 SPLIT_FILES = {"train": "training_0.txt", "val": "validation_0.txt"}
 _LAYOUT = (
     "OCID_grasp layout <root>/data_split/{training_0,validation_0}.txt and per sequence rgb/, "
@@ -177,7 +186,8 @@ class OcidDataset:
         split: "train" (data_split/training_0.txt), "val" (validation_0.txt) or None for every image
             listed in either file (or, without split files, every rgb/*.png found).
         load_depth: read ``depth/<img>`` (uint16 millimetres) into ``Sample.depth_m``.
-        plate_edge: which corner edge is a jaw plate, "first" (p0-p1, default) or "second".
+        plate_edge: which corner edge is a jaw plate, "second" (p1-p2, default: p0-p1 is the closing
+            direction) or "first" (p0-p1).
 
     The folder is read on first use, not in the constructor.
     """
@@ -188,7 +198,7 @@ class OcidDataset:
         split: str | None = "train",
         *,
         load_depth: bool = False,
-        plate_edge: str = "first",
+        plate_edge: str = DEFAULT_PLATE_EDGE,
     ) -> None:
         if split is not None and split not in SPLIT_FILES:
             raise PerceptionError(f"OCID split={split!r} is not one of None, {tuple(SPLIT_FILES)}")
@@ -229,11 +239,11 @@ class OcidDataset:
 
     @cached_property
     def class_names(self) -> list[str]:
-        """Index 0 = "background"; from classes.txt, else "class_<id>" for the 31 OCID classes."""
+        """Index 0 = "background"; from classes.txt, else the dataset's published table (`OCID_CLASS_NAMES`)."""
         names = read_class_names(self.root / "classes.txt")
         if names is not None:
             return names
-        return [BACKGROUND] + [f"class_{i}" for i in range(1, OCID_N_CLASSES)]
+        return list(OCID_CLASS_NAMES)
 
     def __len__(self) -> int:
         return len(self._entries)
@@ -276,7 +286,7 @@ class OcidDataset:
         return inspect_ocid(self.root, split=self.split, plate_edge=self.plate_edge)
 
 
-def inspect_ocid(root: str | Path, split: str | None = None, plate_edge: str = "first") -> dict:
+def inspect_ocid(root: str | Path, split: str | None = None, plate_edge: str = DEFAULT_PLATE_EDGE) -> dict:
     """Count images, rectangles, NaN rectangles and grasps per class; list problems, never raise on one."""
     root = require_root(root, _LAYOUT)
     ds = OcidDataset(root, split=split, plate_edge=plate_edge)
@@ -291,7 +301,7 @@ def inspect_ocid(root: str | Path, split: str | None = None, plate_edge: str = "
         names = ds.class_names
     except PerceptionError as exc:
         missing.append(str(exc))
-        names = [BACKGROUND] + [f"class_{i}" for i in range(1, OCID_N_CLASSES)]
+        names = list(OCID_CLASS_NAMES)
     try:
         entries = ds._entries
     except PerceptionError as exc:

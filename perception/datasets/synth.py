@@ -2,7 +2,8 @@
 
 Each image is a seeded scene (one object, or a target among distractors) seen by the tripod camera.
 Labels come from the objects' grasp frames: each frame is projected into the image as a grasp
-rectangle and kept as a positive when it is visible (its centre shows that object), approached
+rectangle and kept as a positive when it is visible (its centre shows that object, or, where the centre
+shows the table through a hole as with a tape roll, both contacts on the rim do), approached
 roughly along the view (the rectangle metric is a top view), and collision-free (the finger pads land
 on nothing but the table or the object itself); visible frames that fail the collision test are
 written as negatives. Objects are tinted with one of a few colour variants per image; the variant is
@@ -23,9 +24,21 @@ import cv2
 import numpy as np
 
 from cell.core.errors import PerceptionError
+from perception.datasets.common import DEFAULT_PLATE_EDGE
 from perception.grasp import GraspRect
 
-__all__ = ["COLOUR_VARIANTS", "SynthStats", "project_grasp", "write_synthetic"]
+__all__ = [
+    "COLOUR_VARIANTS",
+    "GraspLabels",
+    "LabelledView",
+    "SynthStats",
+    "camera_matrix",
+    "grasp_visible",
+    "label_grasps",
+    "project_grasp",
+    "render_labelled",
+    "write_synthetic",
+]
 
 log = logging.getLogger(__name__)
 
@@ -41,6 +54,9 @@ PLATE_WIDTH_M = 0.022  # the paper's w: the width of a gripper plate
 OPENING_MARGIN_M = 0.02  # the jaws open this much wider than the object at the grasp
 PAD_THICKNESS_M = 0.012
 MAX_APPROACH_TILT_DEG = 30.0  # from the camera ray: beyond this the top-view rectangle misrepresents it
+# Where the jaws meet the object, as a share of its width out from the grasp centre: a little inside the
+# contact faces, so that the point lies on the object's top and not on its silhouette's edge.
+CONTACT_FRACTION = 0.4
 
 
 @dataclass
@@ -109,7 +125,127 @@ def _pads_free(rect: GraspRect, instance: np.ndarray, own: int, pad_px: float) -
     return True
 
 
+def camera_matrix(fovy_deg: float, width_px: int, height_px: int) -> np.ndarray:
+    """Pinhole intrinsics of the rendered view: square pixels, principal point at the image centre. # (3, 3)"""
+    f = height_px / 2 / math.tan(math.radians(fovy_deg) / 2)
+    return np.array([[f, 0, (width_px - 1) / 2], [0, f, (height_px - 1) / 2], [0, 0, 1.0]])
+
+
+def _shows(instance: np.ndarray, uv: np.ndarray) -> int:
+    """The instance id at pixel uv (x, y), -1 off the image."""
+    u, v = round(float(uv[0])), round(float(uv[1]))
+    h, w = instance.shape
+    return int(instance[v, u]) if 0 <= u < w and 0 <= v < h else -1
+
+
+def grasp_visible(
+    T_world_grasp: np.ndarray, width_m: float, rect: GraspRect, instance: np.ndarray, own: int,
+    T_world_camera: np.ndarray, K: np.ndarray,
+) -> bool:
+    """Whether the camera sees the grasp on its object (instance `own` in `instance`, (H, W)).
+
+    Visible when the centre pixel shows the object; or, when it shows the table (through a tape's hole,
+    into a cup), when both points where the jaws close on the object do (judged on the rim, not at
+    the centre: `CONTACT_FRACTION` of the width out from the centre along the closing line). A centre
+    on another object is occluded.
+    """
+    at_centre = _shows(instance, rect.center)
+    if at_centre == own:
+        return True
+    if at_centre != 0:
+        return False
+    T_camera_world = np.linalg.inv(T_world_camera)
+    c, closing = T_world_grasp[:3, 3], T_world_grasp[:3, 1]
+    for side in (-1.0, 1.0):
+        uv, depth = _project(T_camera_world, K, c + side * closing * CONTACT_FRACTION * width_m)
+        if depth <= 0 or _shows(instance, uv) != own:
+            return False
+    return True
+
+
+@dataclass
+class GraspLabels:
+    """The labels of one object's grasp frames in one view."""
+
+    positives: list[GraspRect]
+    negatives: list[GraspRect]  # visible, upright enough, but a finger pad lands on another object
+    occluded: int = 0  # not visible (centre off the image, on another object, or its contacts unseen)
+    tilted: int = 0  # approached too far from the camera ray for a top-view rectangle
+
+
+def label_grasps(
+    grasps: Sequence[tuple[np.ndarray, float]],
+    instance: np.ndarray,
+    own: int,
+    T_world_camera: np.ndarray,
+    K: np.ndarray,
+    *,
+    max_opening_m: float,
+    pad_px: float,
+) -> GraspLabels:
+    """Sort an object's grasp frames [(T_world_grasp (4, 4), width_m)] seen in a view into positives and
+    negatives: visible (`grasp_visible`) and approached within `MAX_APPROACH_TILT_DEG` of the camera
+    ray, then positive when both finger pads (`pad_px` thick) are free (`_pads_free`)."""
+    out = GraspLabels([], [])
+    for T_world_grasp, width_m in grasps:
+        rect, tilt = project_grasp(T_world_grasp, width_m, T_world_camera, K, max_opening_m)
+        if not grasp_visible(T_world_grasp, width_m, rect, instance, own, T_world_camera, K):
+            out.occluded += 1
+            continue
+        if tilt > MAX_APPROACH_TILT_DEG:
+            out.tilted += 1
+            continue
+        (out.positives if _pads_free(rect, instance, own, pad_px) else out.negatives).append(rect)
+    return out
+
+
+@dataclass
+class LabelledView:
+    """One rendered view of a scene with its grasp labels (pixels of that view)."""
+
+    rgb: np.ndarray  # (H, W, 3) uint8
+    depth_m: np.ndarray  # (H, W) float32, planar depth
+    class_id: np.ndarray  # (H, W) uint8 class ids (0 = background)
+    instance_id: np.ndarray  # (H, W) int32
+    positives: list[GraspRect]
+    negatives: list[GraspRect]
+    positive_classes: list[int]  # the class of the object each positive belongs to
+    occluded: int
+    tilted: int
+    per_class: dict[str, int]  # positives per object name
+
+
+def render_labelled(world: Any, width_px: int, height_px: int, max_opening_m: float) -> LabelledView:
+    """Render the current state of `world` (a `drivers.sim.SimWorld`, reset to a scene) and label the grasp
+    frames of every object in it (`label_grasps`)."""
+    from drivers.sim import OBJECT_CLASSES, object_model  # rendering only (see DESIGN)
+
+    T_world_camera = world.camera_pose()
+    K = camera_matrix(world.camera_fovy_deg(), width_px, height_px)
+    r = world.render(width_px, height_px, rgb=True, depth=True, masks=True)
+    inst = r.masks.instance_id
+    pad_px = PAD_THICKNESS_M * K[0, 0] / max(float(np.nanmedian(r.depth_m)), 0.1)
+    pos: list[GraspRect] = []
+    neg: list[GraspRect] = []
+    pos_classes: list[int] = []
+    per_class: dict[str, int] = {}
+    occluded = tilted = 0
+    for k, (name, T_world_object) in enumerate(world.object_poses().items(), start=1):
+        own = r.masks.instance_names.index(name) if name in r.masks.instance_names else k
+        frames = [(T_world_object @ g.T_object_grasp, g.width_m) for g in object_model(name).grasps]
+        labels = label_grasps(frames, inst, own, T_world_camera, K, max_opening_m=max_opening_m, pad_px=pad_px)
+        pos += labels.positives
+        neg += labels.negatives
+        pos_classes += [OBJECT_CLASSES.index(name)] * len(labels.positives)
+        occluded += labels.occluded
+        tilted += labels.tilted
+        if labels.positives:
+            per_class[name] = per_class.get(name, 0) + len(labels.positives)
+    return LabelledView(r.rgb, r.depth_m, r.masks.class_id, inst, pos, neg, pos_classes, occluded, tilted, per_class)
+
+
 def _write_rects(path: Path, rects: list[GraspRect]) -> None:
+    """Corner files in the common Cornell order (`GraspRect.corners`: p0-p1 closing, p1-p2 a plate)."""
     lines = []
     for r in rects:
         for x, y in r.corners():
@@ -140,7 +276,7 @@ def write_synthetic(
     `COLOUR_VARIANTS` that objects may wear (default all); leaving one out of a training set makes
     every instance in that tint unseen, for an object-wise figure on a test set that has it.
     """
-    from drivers.sim import OBJECT_CLASSES, object_model, sample_scene  # rendering only (see DESIGN)
+    from drivers.sim import OBJECT_CLASSES, sample_scene  # rendering only (see DESIGN)
 
     if n_images < 1:
         raise PerceptionError(f"--images must be at least 1, got {n_images}")
@@ -156,10 +292,6 @@ def write_synthetic(
     if any(out.glob("[0-9][0-9]/pcd*r.png")):
         raise PerceptionError(f"{out} already holds a dataset; choose an empty --out folder")
     (out / "classes.txt").write_text("\n".join(OBJECT_CLASSES) + "\n")
-    T_world_camera = world.camera_pose()
-    fovy = math.radians(world.camera_fovy_deg())
-    f = height_px / 2 / math.tan(fovy / 2)
-    K = np.array([[f, 0, (width_px - 1) / 2], [0, f, (height_px - 1) / 2], [0, 0, 1.0]])
     stats = SynthStats(per_class={})
     objects_lines = []
     bar = None
@@ -179,37 +311,21 @@ def write_synthetic(
             for name, v in tints.items():
                 world.set_object_tint(name, COLOUR_VARIANTS[v])
             world.reset(scene, arm_q_rad=arm_q_rad)
-            r = world.render(width_px, height_px, rgb=True, depth=True, masks=True)
-            inst, cls = r.masks.instance_id, r.masks.class_id
-            pos, neg = [], []
-            pad_px = PAD_THICKNESS_M * f / max(float(np.nanmedian(r.depth_m)), 0.1)
-            for k, (name, T_world_object) in enumerate(world.object_poses().items(), start=1):
-                own = r.masks.instance_names.index(name) if name in r.masks.instance_names else k
-                for g in object_model(name).grasps:
-                    rect, tilt = project_grasp(T_world_object @ g.T_object_grasp, g.width_m, T_world_camera, K,
-                                               max_opening_m)
-                    u, v = round(rect.x), round(rect.y)
-                    if not (0 <= u < width_px and 0 <= v < height_px) or inst[v, u] != own:
-                        stats.occluded += 1
-                        continue
-                    if tilt > MAX_APPROACH_TILT_DEG:
-                        stats.tilted += 1
-                        continue
-                    if _pads_free(rect, inst, own, pad_px):
-                        pos.append(rect)
-                        stats.per_class[name] = stats.per_class.get(name, 0) + 1
-                    else:
-                        neg.append(rect)
-            cv2.imwrite(str(d / f"{stem}r.png"), cv2.cvtColor(r.rgb, cv2.COLOR_RGB2BGR))
-            cv2.imwrite(str(d / f"{stem}d.tiff"), r.depth_m.astype(np.float32))
-            cv2.imwrite(str(d / f"{stem}mask.png"), cls.astype(np.uint8))
-            _write_rects(d / f"{stem}cpos.txt", pos)
-            _write_rects(d / f"{stem}cneg.txt", neg)
+            view = render_labelled(world, width_px, height_px, max_opening_m)
+            cv2.imwrite(str(d / f"{stem}r.png"), cv2.cvtColor(view.rgb, cv2.COLOR_RGB2BGR))
+            cv2.imwrite(str(d / f"{stem}d.tiff"), view.depth_m.astype(np.float32))
+            cv2.imwrite(str(d / f"{stem}mask.png"), view.class_id.astype(np.uint8))
+            _write_rects(d / f"{stem}cpos.txt", view.positives)
+            _write_rects(d / f"{stem}cneg.txt", view.negatives)
             target = scene.objects[0].name
             objects_lines.append(f"{stem} {target}#{tints[target]}")
             stats.images += 1
-            stats.positives += len(pos)
-            stats.negatives += len(neg)
+            stats.positives += len(view.positives)
+            stats.negatives += len(view.negatives)
+            stats.occluded += view.occluded
+            stats.tilted += view.tilted
+            for name, n in view.per_class.items():
+                stats.per_class[name] = stats.per_class.get(name, 0) + n
             if bar is not None:
                 bar.update(1)
     finally:
@@ -220,5 +336,7 @@ def write_synthetic(
         f"command: {command}\nimages: {n_images}\nscene: {scene_mode}\nseed: {seed}\n"
         f"variants: {' '.join(map(str, allowed))}\n"
         f"positives: {stats.positives}\nnegatives: {stats.negatives}\n"
+        # How the corner files read: p0-p1 the closing direction, p1-p2 a jaw plate (the readers' default).
+        f"plate_edge: {DEFAULT_PLATE_EDGE}\n"
     )
     return stats

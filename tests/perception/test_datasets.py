@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 import pytest
 
@@ -11,6 +12,7 @@ from cell.core.errors import PerceptionError
 from perception.datasets import CornellDataset, OcidDataset, detect_format, inspect_dataset, make_splits
 from perception.datasets.common import read_rect_file
 from perception.datasets.cornell import read_pcd_depth
+from perception.grasp import GraspRect
 from tests.perception.writers import CORNELL_CLASSES, cornell_key, write_cornell, write_garbage, write_ocid
 
 SIZE = (96, 128)  # small images keep the suite fast; the readers do not assume 640x480
@@ -55,16 +57,67 @@ def test_cornell_nan_rectangles_skipped_and_counted(cornell):
 
 
 def test_cornell_corner_file_convention(tmp_path):
-    """A cpos first edge is a jaw plate: corners (10,10) (10,20) (50,20) (50,10) give jaw 10, opening 40."""
+    """A cpos first edge is the closing direction by default: corners (10,10) (10,20) (50,20) (50,10) close
+    along y over 10 px with 40 px plates; plate_edge="first" reads the other way round."""
     f = tmp_path / "pcd0100cpos.txt"
     f.write_text("10 10\n10 20\n50 20\n50 10\n")
     (r,), nan, problems = read_rect_file(f)
-    assert (r.x, r.y, r.angle_rad, r.opening_px, r.jaw_px) == pytest.approx((30, 15, 0, 40, 10))
+    assert (r.x, r.y, r.opening_px, r.jaw_px, r.angle_deg) == pytest.approx((30, 15, 10, 40, -90))
     assert nan == 0 and problems == []
-    (r2,), _, _ = read_rect_file(f, plate_edge="second")
-    assert (r2.opening_px, r2.jaw_px, r2.angle_deg) == pytest.approx((10, 40, -90))
+    (r2,), _, _ = read_rect_file(f, plate_edge="first")
+    assert (r2.x, r2.y, r2.angle_rad, r2.opening_px, r2.jaw_px) == pytest.approx((30, 15, 0, 40, 10))
     with pytest.raises(PerceptionError, match="plate_edge"):
         read_rect_file(f, plate_edge="third")
+
+
+def test_rectangle_across_a_thin_object_closes_across_it(tmp_path):
+    """An annotator's rectangle across a pen's short axis (first edge across the pen, second along it) reads
+    as closing across the pen: the closing direction is the mask's short axis and the opening spans the pen."""
+    h, w = 96, 128
+    mask = np.zeros((h, w), np.uint8)
+    pen = GraspRect(64.0, 48.0, math.radians(25.0), 90.0, 8.0)  # its geometry only: 90 px long, 8 px thick
+    cv2.fillPoly(mask, [np.round(pen.corners()).astype(np.int32)], 1)
+    along = pen.closing_dir()  # the pen's long axis
+    across = pen.plate_dir()
+    c = pen.center
+    # Drawn as an annotator does: p0 -> p1 across the pen (20 px, wider than it), p1 -> p2 along it (10 px).
+    p0 = c - across * 10 - along * 5
+    corners = [p0, p0 + across * 20, p0 + across * 20 + along * 10, p0 + along * 10]
+    f = tmp_path / "pcd0100cpos.txt"
+    f.write_text("".join(f"{x:.3f} {y:.3f}\n" for x, y in corners))
+    (g,), _, _ = read_rect_file(f)
+    ys, xs = np.nonzero(mask)
+    pts = np.c_[xs, ys].astype(float)
+    _, evecs = np.linalg.eigh(np.cov((pts - pts.mean(axis=0)).T))
+    short_axis = evecs[:, 0]  # smallest spread
+    assert abs(float(g.closing_dir() @ short_axis)) > 0.99
+    assert g.opening_px == pytest.approx(20.0, abs=1e-2) and g.jaw_px == pytest.approx(10.0, abs=1e-2)
+    for side in (-1, 1):  # both jaws start off the pen, on either side of it
+        x, y = g.center + side * g.closing_dir() * g.opening_px / 2
+        assert mask[round(y), round(x)] == 0
+    assert mask[round(g.y), round(g.x)] == 1
+
+
+def test_synthetic_folders_are_read_in_the_order_they_were_written(tmp_path):
+    """A synth.txt's plate_edge line sets the corner order; one without it (written before it recorded the
+    order, plate first) is read plate first; a plain Cornell folder takes the common reading."""
+    root = write_cornell(tmp_path / "c", n_images=2, size=SIZE, seed=3)
+    truth = [g.to_array() for g in CornellDataset(root)[0].grasps]
+    assert CornellDataset(root).plate_edge == "second"
+    # Rewrite the corner files as the old synthetic writer did: a plate edge first.
+    for f in root.glob("*/pcd*cpos.txt"):
+        rects, _, _ = read_rect_file(f)
+        f.write_text("".join(f"{x:.4f} {y:.4f}\n" for r in rects for x, y in np.roll(r.corners(), 1, axis=0)))
+    (root / "synth.txt").write_text("command: cell dataset synth\nimages: 2\n")
+    ds = CornellDataset(root)
+    assert ds.plate_edge == "first"
+    np.testing.assert_allclose([g.to_array() for g in ds[0].grasps], truth, atol=1e-3)
+    assert CornellDataset(root, plate_edge="second").plate_edge == "second"  # an explicit choice wins
+    (root / "synth.txt").write_text("images: 2\nplate_edge: second\n")
+    assert CornellDataset(root).plate_edge == "second"
+    (root / "synth.txt").write_text("plate_edge: third\n")
+    with pytest.raises(PerceptionError, match=r"synth\.txt: plate_edge='third'"):
+        _ = CornellDataset(root).plate_edge
 
 
 def test_rect_file_problems_reported_not_raised(tmp_path):
@@ -217,8 +270,17 @@ def test_ocid_reads_splits_and_classes(ocid):
     assert s.object_id == "YCB10/floor/top/seq03"
     for g, c in zip(s.grasps, s.grasp_classes, strict=True):
         assert s.mask[round(g.y), round(g.x)] == c
-    assert train.class_names[0] == "background" and train.class_names[31] == "class_31"
     assert len(train.class_names) == 32
+
+
+def test_ocid_class_names_default_to_the_published_table(ocid):
+    """Without classes.txt the OCID classes carry the dataset's own names (OCID_class_dict.py), by id."""
+    names = OcidDataset(ocid, "train").class_names
+    assert names[:4] == ["background", "apple", "ball", "banana"]
+    assert (names[8], names[12], names[28], names[31]) == ("coffee_mug", "food_can", "stapler", "unknown")
+    assert len(names) == 32 and not any(n.startswith("class_") for n in names)
+    st = inspect_dataset(ocid)  # grasp counts are named the same way
+    assert set(st["classes"]) <= set(names[1:]) and st["classes"]
 
 
 def test_ocid_classes_from_mask_without_per_class(tmp_path):

@@ -61,23 +61,27 @@ def test_corners_round_trip():
         np.testing.assert_allclose(back.to_array(), r.to_array(), atol=1e-9)
 
 
-def test_corner_order_convention_plate_first():
-    """Corners follow Cornell: p0-p1 is a jaw plate (length jaw_px), p1-p2 runs along the closing line."""
+def test_corner_order_convention_closing_first():
+    """Corners follow the common Cornell reading: p0-p1 runs along the closing line (length opening_px),
+    p1-p2 along a jaw plate (length jaw_px)."""
     r = GraspRect(100.0, 50.0, math.radians(30), opening_px=40.0, jaw_px=10.0)
     p = r.corners()
-    assert np.linalg.norm(p[1] - p[0]) == pytest.approx(10.0)
-    assert np.linalg.norm(p[2] - p[1]) == pytest.approx(40.0)
-    closing = (p[2] - p[1]) / 40.0
-    assert abs(float(np.dot(closing, r.closing_dir()))) == pytest.approx(1.0)
+    assert np.linalg.norm(p[1] - p[0]) == pytest.approx(40.0)
+    assert np.linalg.norm(p[2] - p[1]) == pytest.approx(10.0)
+    closing = (p[1] - p[0]) / 40.0
+    assert float(np.dot(closing, r.closing_dir())) == pytest.approx(1.0)
 
 
 def test_closing_direction_counter_clockwise_on_screen():
     """A positive angle turns the closing direction up on screen (towards smaller rows)."""
     d = GraspRect(0, 0, math.radians(45), 1, 1).closing_dir()
     np.testing.assert_allclose(d, [math.sqrt(0.5), -math.sqrt(0.5)], atol=1e-12)
-    # A horizontal Cornell rectangle: plate edge vertical, closing along x -> angle 0, opening 40.
-    r = GraspRect.from_corners([[10, 10], [10, 20], [50, 20], [50, 10]])
+    # A horizontal Cornell rectangle: first edge along x (closing, 40 px), second vertical (plate) -> angle 0.
+    r = GraspRect.from_corners([[10, 10], [50, 10], [50, 20], [10, 20]])
     assert (r.x, r.y, r.angle_rad, r.opening_px, r.jaw_px) == pytest.approx((30, 15, 0, 40, 10))
+    # A zero-opening rectangle still has a closing direction: the normal of its plate edge.
+    z = GraspRect.from_corners([[10, 10], [10, 10], [10, 30], [10, 30]])
+    assert (z.opening_px, z.jaw_px, z.angle_deg) == pytest.approx((0, 20, 0))
 
 
 def test_from_corners_rejects_nan_and_bad_shapes():

@@ -144,7 +144,8 @@ def write_cornell(
 
     Image i (key `cornell_key(i, per_folder)`) shows one object of class ``1 + i % (len(classes) - 1)``
     with ``rects_per_image`` valid positive rectangles centred on it plus ``nan_per_image``
-    rectangles holding a NaN, written in Cornell corner order (``GraspRect.corners``).
+    rectangles holding a NaN, written in the common Cornell corner order (``GraspRect.corners``: p0-p1
+    along the closing direction, p1-p2 along a jaw plate).
     with_masks: write ``pcdNNNNmask.png`` (object pixels = class id); with_classes_txt: write
     ``classes.txt``. n_objects: also write ``objects.txt`` mapping image i to ``obj<i % n_objects>``.
     depth: "none", "tiff" (``pcdNNNNd.tiff`` float32) or "pcd" (``pcdNNNN.txt`` ASCII point cloud,
