@@ -37,8 +37,6 @@ from drivers.sim.camera import SimCamera
 from drivers.sim.gripper import SimGripper
 
 PERIOD_S = 0.008
-AUBO_PASSWORD_ENV = "CELL_BENCH_AUBO_PASSWORD"  # the fake's password, for this process only
-AUBO_PASSWORD = "bench-fake-controller"
 
 
 def _ms(samples: list[float]) -> float:
@@ -67,26 +65,33 @@ def _back_and_forth(q0: np.ndarray, q1: np.ndarray, duration_s: float) -> JointT
 
 def _aubo_fake_roundtrips(n: int) -> tuple[list[float], list[float]]:
     """Round trips against a `FakeAuboController` on 127.0.0.1: `AuboArm.joint_positions()` with the
-    connection and login made beforehand, so that the JSON-RPC call is counted alone; and, as the
-    baseline, the same request encoded, written, its reply read and decoded on a bare socket."""
-    os.environ[AUBO_PASSWORD_ENV] = AUBO_PASSWORD
+    session (getRobotNames) set up beforehand, so that the JSON-RPC call is counted alone; and, as the
+    baseline, the same bare-JSON request encoded, written, its reply read and decoded on a bare socket."""
     method = "rob1.RobotState.getJointPositions"
-    with FakeAuboController(password=AUBO_PASSWORD) as fake:
-        with AuboArm(AuboConfig(host=fake.host, port=fake.port, password_env=AUBO_PASSWORD_ENV)) as arm:
+    with FakeAuboController() as fake:
+        with AuboArm(AuboConfig(host=fake.host, port=fake.port)) as arm:
             driver = _timed(arm.joint_positions, n)
-        with socket.create_connection((fake.host, fake.port), timeout=2.0) as sock, sock.makefile("rb") as reader:
+        with socket.create_connection((fake.host, fake.port), timeout=2.0) as sock:
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # as the driver does
             ids = itertools.count(1)
+            decoder = json.JSONDecoder()
 
             def call(name: str, params: list) -> object:
-                request = {"jsonrpc": "2.0", "id": next(ids), "method": name, "params": params}
-                sock.sendall(json.dumps(request, separators=(",", ":")).encode() + b"\n")
-                reply = json.loads(reader.readline())
+                request = {"jsonrpc": "2.0", "method": name, "params": params, "id": next(ids)}
+                sock.sendall(json.dumps(request, separators=(",", ":")).encode())
+                text = ""
+                while True:  # one bare JSON object, no delimiter: decode until it is whole
+                    text += sock.recv(65536).decode()
+                    try:
+                        reply, _ = decoder.raw_decode(text)
+                        break
+                    except json.JSONDecodeError:
+                        continue
                 if "result" not in reply:
                     raise RuntimeError(f"fake AUBO controller answered {name} with {reply}")
                 return reply["result"]
 
-            call("login", ["aubo", AUBO_PASSWORD])
+            call("getRobotNames", [])
             bare = _timed(lambda: call(method, []), n)
     return driver, bare
 
@@ -156,6 +161,9 @@ def main() -> int:
         "timestep_s": float(world.model.opt.timestep),
         "mujoco_version": mujoco.__version__,
         "gl_backend": os.environ.get("MUJOCO_GL", ""),
+        # Other work on the machine slows rendering most: say how busy it was.
+        "load_average_1min": os.getloadavg()[0],
+        "cpu_count": os.cpu_count(),
     }
     if args.json:
         print(json.dumps(result))
@@ -175,7 +183,8 @@ def main() -> int:
         ("bare JSON-RPC round trip (baseline)", f"{result['bare_jsonrpc_roundtrip_median_ms']:.3f} ms", "1.00x"),
     ]
     print(f"sim benchmark: {w}x{h}, {len(scene.objects)} objects, MuJoCo {mujoco.__version__}, "
-          f"MUJOCO_GL={result['gl_backend']}")
+          f"MUJOCO_GL={result['gl_backend']}; load average {result['load_average_1min']:.2f} "
+          f"on {result['cpu_count']} cores")
     width = max(len(r[0]) for r in rows)
     for name, value, ratio in rows:
         print(f"  {name:<{width}}  {value:>10}  {ratio}")
