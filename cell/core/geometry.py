@@ -83,13 +83,8 @@ def hermite_segment(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Cubic Hermite between (q0, v0) and (q1, v1) lasting `h` (time or path units), at fractions
     `s` (n,) in [0, 1]: value, first and second derivative per unit. # each (n, dof)"""
-    s = np.asarray(s, float)[:, None]
-    s2, s3 = s * s, s * s * s
-    m0, m1 = np.asarray(v0) * h, np.asarray(v1) * h
-    q = (2 * s3 - 3 * s2 + 1) * q0 + (s3 - 2 * s2 + s) * m0 + (-2 * s3 + 3 * s2) * q1 + (s3 - s2) * m1
-    qs = (6 * s2 - 6 * s) * q0 + (3 * s2 - 4 * s + 1) * m0 + (-6 * s2 + 6 * s) * q1 + (3 * s2 - 2 * s) * m1
-    qss = (12 * s - 6) * q0 + (6 * s - 4) * m0 + (-12 * s + 6) * q1 + (6 * s - 2) * m1
-    return q, qs / h, qss / h**2
+    knots = np.array([0.0, float(h)])
+    return hermite_spline(knots, np.stack([q0, q1]), np.stack([v0, v1]), np.asarray(s, float) * h)
 
 
 def hermite_spline(u_k: np.ndarray, q_k: np.ndarray, dq_k: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, ...]:
