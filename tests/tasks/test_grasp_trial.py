@@ -141,18 +141,34 @@ def test_two_simulated_trials_end_to_end_are_recorded(tmp_path, monkeypatch, cap
     ("fault", "reason", "state"),
     [
         ("devices.camera.fail_on_capture=[0,1,2,3]", "camera_error", "capture"),
+        ("devices.camera.drop_every=1", "camera_error", "capture"),
         ("devices.arm.protective_stop_at_s=0.3", "device_fault", "grasp"),
+        ("devices.arm.lose_connection_at_s=0.3", "device_fault", "grasp"),
+        ("devices.gripper.fault_on_close=[0]", "device_fault", "grasp"),
     ],
 )
 def test_injected_fault_ends_the_trial_with_its_reason(tmp_path, monkeypatch, capsys, fault, reason, state):
-    """An injected fault leaves the cell in a safe stop and records the trial failed with that reason."""
+    """An injected fault leaves the cell in a safe stop and records the trial failed with that reason;
+    the run goes on with the next trial (task.on_failure: continue), which starts from a known state."""
     monkeypatch.chdir(tmp_path)
-    rc = main(["run", "--sim", "--target", "cup", "--trials", "1", "--set", fault, "--json"])
+    rc = main(["run", "--sim", "--target", "cup", "--trials", "2", "--set", fault, "--json"])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    files = sorted((tmp_path / "logs").glob("run-*/trial-*.rrd"))
+    assert [f.name for f in files] == ["trial-001.rrd", "trial-002.rrd"]
+    o = _outcome(files[0])
+    assert o["reason"] == reason and o["reason_state"] == state and o["final_state"] == "failed"
+    assert _outcome(files[1])["trial"] == 2
+
+
+def test_on_failure_stop_ends_the_run_after_a_failed_trial(tmp_path, monkeypatch, capsys):
+    """With task.on_failure: stop, the first failed trial is the last one."""
+    monkeypatch.chdir(tmp_path)
+    rc = main(["run", "--sim", "--target", "cup", "--trials", "3", "--set", "devices.camera.drop_every=1",
+               "--set", "task.on_failure=stop", "--json"])
     capsys.readouterr()
     assert rc == 0
-    (f,) = (tmp_path / "logs").glob("run-*/trial-001.rrd")
-    o = _outcome(f)
-    assert o["reason"] == reason and o["reason_state"] == state and o["final_state"] == "failed"
+    assert [f.name for f in (tmp_path / "logs").glob("run-*/trial-*.rrd")] == ["trial-001.rrd"]
 
 
 @pytest.mark.parametrize(
