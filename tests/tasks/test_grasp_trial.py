@@ -225,3 +225,20 @@ def test_ctrl_c_during_motion_records_an_aborted_trial_and_exits_130(tmp_path, m
     o = _outcome(files[0])
     assert o["final_state"] == "aborted" and o["reason"] == "operator_abort" and o["reason_state"] == "grasp"
     assert calls["stop"] >= 1
+
+
+def test_a_trajectory_the_safety_envelope_refuses_never_reaches_the_arm(tmp_path, monkeypatch, capsys):
+    """A streamed step above safety.max_step_rad is refused before the arm sees it: safety_refused."""
+    from drivers.sim.arm import SimArm
+
+    calls = []
+    original = SimArm.execute
+    monkeypatch.setattr(SimArm, "execute", lambda self, traj: calls.append(traj.label) or original(self, traj))
+    monkeypatch.chdir(tmp_path)
+    rc = main(["run", "--sim", "--target", "cup", "--trials", "1", "--set", "safety.max_step_rad=0.0005", "--json"])
+    capsys.readouterr()
+    assert rc == 0
+    (f,) = (tmp_path / "logs").glob("run-*/trial-001.rrd")
+    o = _outcome(f)
+    assert o["reason"] == "safety_refused" and o["reason_state"] == "grasp"
+    assert "to_pregrasp" not in calls
