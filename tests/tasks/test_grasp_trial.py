@@ -242,3 +242,68 @@ def test_a_trajectory_the_safety_envelope_refuses_never_reaches_the_arm(tmp_path
     o = _outcome(f)
     assert o["reason"] == "safety_refused" and o["reason_state"] == "grasp"
     assert "to_pregrasp" not in calls
+
+
+@pytest.fixture(scope="module")
+def trial_rig():
+    """The simulated cell's trial devices, built once: arm, gripper, camera, detector, planner."""
+    import dataclasses
+
+    from calibration import load_calibration
+    from cell.wiring import build_devices, build_planner, build_robot_model
+    from drivers.sim import sample_scene
+    from perception.detector import GraspDetector
+    from tasks.grasp import TrialDevices
+
+    cfg = load_config(shipped_config_path("sim.yaml"))
+    model = build_robot_model(cfg)
+    planner = build_planner(cfg, model)
+    devices = build_devices(cfg, model)
+    for d in (devices.arm, devices.gripper, devices.camera):
+        d.connect()
+    world = devices.context.sim_world
+    x0, y0, x1, y1 = cfg.sim.scene_region_m
+    tdev = TrialDevices(devices.arm, devices.gripper, devices.camera, GraspDetector.from_checkpoint(cfg.checkpoint_path),
+                        planner, load_calibration(cfg.calibration_path).T_base_camera, 0.0, (x0 - 0.1, y0 - 0.1),
+                        (x1 + 0.1, y1 + 0.1))
+
+    def reset(seed: int) -> None:
+        devices.gripper.open()
+        world.reset(sample_scene(world.spec, mode="single", target="cup", seed=seed),
+                    arm_q_rad=np.asarray(planner.home_rad))
+
+    yield dataclasses.replace(cfg.task, target="cup"), tdev, reset
+    devices.disconnect()
+    world.close()
+
+
+@pytest.mark.parametrize("state", ["capture", "segment", "select_target", "plan", "grasp", "verify_lift", "place"])
+def test_every_grasp_trial_state_reaches_failed_and_aborted(trial_rig, state):
+    """A failure in any state ends the trial in failed with that state, Ctrl-C there in aborted with
+    operator_abort; both leave the arm able to move and the recorded reason names the state."""
+    from tasks.grasp import GraspTrial
+    from tasks.machine import TaskFailedError
+
+    task, tdev, reset = trial_rig
+    for how in ("fail", "abort"):
+        reset(11)
+        trial = GraspTrial(tdev, task)
+        original = getattr(trial, f"work_{state}")
+
+        def broken(original=original, how=how):
+            original()
+            if how == "fail":
+                raise TaskFailedError("device_fault", f"injected in {state}")
+            raise KeyboardInterrupt
+
+        setattr(trial, f"work_{state}", broken)
+        if how == "fail":
+            o = trial.run_trial()
+            assert o.final_state == "failed" and o.reason == "device_fault"
+        else:
+            with pytest.raises(KeyboardInterrupt):
+                trial.run_trial()
+            o = trial.outcome
+            assert o.final_state == "aborted" and o.reason == "operator_abort"
+        assert o.reason_state == state and not o.lifted
+        assert tdev.arm.safety_mode().can_move
