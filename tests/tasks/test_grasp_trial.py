@@ -263,8 +263,8 @@ def trial_rig():
         d.connect()
     world = devices.context.sim_world
     x0, y0, x1, y1 = cfg.sim.scene_region_m
-    tdev = TrialDevices(devices.arm, devices.gripper, devices.camera, GraspDetector.from_checkpoint(cfg.checkpoint_path),
-                        planner, load_calibration(cfg.calibration_path).T_base_camera, 0.0, (x0 - 0.1, y0 - 0.1),
+    detector = GraspDetector.from_checkpoint(cfg.checkpoint_path)
+    tdev = TrialDevices(devices.arm, devices.gripper, devices.camera, detector, planner, load_calibration(cfg.calibration_path).T_base_camera, 0.0, (x0 - 0.1, y0 - 0.1),
                         (x1 + 0.1, y1 + 0.1))
 
     def reset(seed: int) -> None:
