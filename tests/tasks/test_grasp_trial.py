@@ -264,8 +264,9 @@ def trial_rig():
     world = devices.context.sim_world
     x0, y0, x1, y1 = cfg.sim.scene_region_m
     detector = GraspDetector.from_checkpoint(cfg.checkpoint_path)
-    tdev = TrialDevices(devices.arm, devices.gripper, devices.camera, detector, planner, load_calibration(cfg.calibration_path).T_base_camera, 0.0, (x0 - 0.1, y0 - 0.1),
-                        (x1 + 0.1, y1 + 0.1))
+    T_base_camera = load_calibration(cfg.calibration_path).T_base_camera
+    tdev = TrialDevices(devices.arm, devices.gripper, devices.camera, detector, planner, T_base_camera, 0.0,
+                        (x0 - 0.1, y0 - 0.1), (x1 + 0.1, y1 + 0.1))
 
     def reset(seed: int) -> None:
         devices.gripper.open()
