@@ -171,7 +171,7 @@ class GraspTrial(StepTask):
         except DeviceError as e:
             raise TaskFailedError("camera_error", str(e), device="camera") from None
         if self.rec:
-            truth = self.truth.truth_mask() if self.truth else None
+            truth = self.truth.truth_mask() if self.truth else None  # the simulator's cost, not the cell's
             self._timed_compute(self.rec.frame, self._t(), frame, self.dev.T_base_camera, truth)
         return frame
 

@@ -78,8 +78,17 @@ class GraspPose:
 
 
 def _rays_base(u: np.ndarray, v: np.ndarray, K: Intrinsics, T_base_camera: np.ndarray) -> np.ndarray:
-    """Unit-less ray directions (camera z = 1) of pixels, rotated into the base frame. # (N, 3)"""
-    d = np.stack([(u - K.cx_px) / K.fx_px, (v - K.cy_px) / K.fy_px, np.ones_like(u, dtype=float)], axis=-1)
+    """Unit-less ray directions (camera z = 1) of pixels, rotated into the base frame; pixels of a lens
+    with distortion (`K.distortion`, OpenCV's k1 k2 p1 p2 k3) are undistorted first. # (N, 3)"""
+    x, y = (u - K.cx_px) / K.fx_px, (v - K.cy_px) / K.fy_px
+    if any(K.distortion):
+        import cv2
+
+        uv = np.stack([u, v], axis=-1).reshape(-1, 1, 2).astype(np.float64)
+        criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-9)  # to ~1e-6 px
+        xy = cv2.undistortPoints(uv, K.K, np.asarray(K.distortion, float), criteria=criteria)
+        x, y = xy[:, 0, 0].reshape(np.shape(u)), xy[:, 0, 1].reshape(np.shape(u))
+    d = np.stack([x, y, np.ones_like(x, dtype=float)], axis=-1)
     return d @ T_base_camera[:3, :3].T
 
 
@@ -90,7 +99,7 @@ def points_in_base(depth_m: np.ndarray, K: Intrinsics, T_base_camera: np.ndarray
     """Every pixel's 3D point in the base frame (NaN where depth is missing). # (H, W, 3)"""
     h, w = depth_m.shape
     # The camera stands still between captures: its rays are computed once per intrinsics and pose.
-    key = (h, w, K.fx_px, K.fy_px, K.cx_px, K.cy_px, np.asarray(T_base_camera, float).tobytes())
+    key = (h, w, K.fx_px, K.fy_px, K.cx_px, K.cy_px, tuple(K.distortion), np.asarray(T_base_camera, float).tobytes())
     rays = _RAYS.get(key)
     if rays is None:
         v, u = np.mgrid[0:h, 0:w].astype(np.float32)
@@ -150,15 +159,25 @@ def grasp_pose(
     if depth_m.shape != mask.shape:
         raise PlanningError(f"mask {mask.shape} and depth {depth_m.shape} differ in size")
     pts = points_in_base(depth_m, K, T_base_camera) if points_m is None else points_m
+    # Everything below happens within reach of the jaws: work on a window around the rectangle, sized
+    # for the full stroke seen from as close as the camera can measure (0.25 m).
+    reach_px = K.fx_px * (stroke_m / 2 + finger_thickness_m + 0.02) / 0.25 + max(rect.opening_px, rect.jaw_px)
+    h, w = mask.shape
+    r0, r1 = max(0, int(rect.y - reach_px)), min(h, int(rect.y + reach_px) + 1)
+    c0, c1 = max(0, int(rect.x - reach_px)), min(w, int(rect.x + reach_px) + 1)
+    full_mask = mask
+    pts, mask = pts[r0:r1, c0:c1], mask[r0:r1, c0:c1]
     z = pts[..., 2]
     # The rectangle grown by half its size: the object's top may show beyond the rectangle's ends.
-    inside = _rect_mask(mask.shape, rect.x, rect.y, rect.angle_rad, rect.opening_px * 1.5, max(rect.jaw_px * 1.5, 4))
+    inside = _rect_mask(mask.shape, rect.x - c0, rect.y - r0, rect.angle_rad, rect.opening_px * 1.5,
+                        max(rect.jaw_px * 1.5, 4))
     on = mask & inside & np.isfinite(z)
     if on.sum() < 5:
         on = mask & np.isfinite(z)
     if on.sum() < 5:
         raise PlanningError(
-            f"no depth on the target ({int(mask.sum())} mask pixels, {int((mask & np.isfinite(z)).sum())} with depth)"
+            f"no depth on the target near the grasp ({int(full_mask.sum())} mask pixels in all, "
+            f"{int((mask & np.isfinite(z)).sum())} with depth within reach)"
         )
     top = float(np.percentile(z[on], cfg.top_percentile))
     floor = table_z_m + tcp_inset_m + cfg.table_clearance_m  # TCP height with the fingertips just clear
@@ -240,7 +259,8 @@ def obstacles_from_depth(
     if cfg.target_dilate_px:
         k = 2 * cfg.target_dilate_px + 1
         keep = ~cv2.dilate(exclude.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
-    p = points_m[keep]
+    # Every other row and column: at about 1.3 mm a pixel there are still several points per cell.
+    p = points_m[::2, ::2][keep[::2, ::2]]
     p = p[np.all(np.isfinite(p), axis=1)]
     (x0, y0), (x1, y1) = region_min_m, region_max_m
     cell = cfg.obstacle_cell_m
@@ -252,8 +272,11 @@ def obstacles_from_depth(
     if len(p):
         ix = np.clip(((p[:, 0] - x0) / cell).astype(int), 0, nx - 1)
         iy = np.clip(((p[:, 1] - y0) / cell).astype(int), 0, ny - 1)
-        np.maximum.at(grid, (iy, ix), h)
-        count = np.zeros((ny, nx), int)
-        np.add.at(count, (iy, ix), 1)
+        lin = iy * nx + ix
+        order = np.lexsort((h, lin))  # by cell, then height: a cell's last entry is its highest point
+        lin, h = lin[order], h[order]
+        last = np.r_[lin[1:] != lin[:-1], True]
+        grid.flat[lin[last]] = h[last]
+        count = np.bincount(lin, minlength=nx * ny).reshape(ny, nx)
         grid[count < 2] = 0.0  # a lone point is noise
     return HeightMap((float(x0), float(y0)), float(cell), grid, float(table_z_m))
