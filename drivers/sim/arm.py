@@ -1,7 +1,10 @@
 """The simulated AUBO i5: joint servos in MuJoCo that play a trajectory sample by sample.
 
 Between two samples the set-point follows the cubic through both samples' positions and velocities,
-one physics step at a time, as a real controller interpolates its servo stream. A tracking error beyond
+one physics step at a time, as a real controller interpolates its servo stream. The servos regulate what
+the encoders read, and the encoders are not the URDF's: each has a zero offset (the body stands at the
+reading plus `joint_zero_offset_rad`) and reads with noise (`encoder_noise_std_rad`); the arm is never
+exactly its nominal kinematics. A tracking error beyond
 `collision_error_rad` means the arm ran into something: the controller enters ProtectiveStop, like
 the real one on a collision. Faults can be injected at given sim times (see `SimArmConfig`).
 """
@@ -58,6 +61,9 @@ class SimArm(Arm):
         self._protective_stop_fired = False
         self._connection_loss_fired = False
         self.last_max_tracking_error_rad = 0.0  # largest joint error of the last execute(), at samples
+        self._zero_offset_rad = np.array(config.joint_zero_offset_rad, float)  # (6,) body - encoder
+        self._rng = np.random.default_rng(config.seed)
+        self._reading: tuple[bytes, np.ndarray] | None = None  # (physical state, the angles read in it)
         world.configure_arm(config)
 
     # ---------------------------------------------------------------------------------- lifecycle
@@ -82,7 +88,24 @@ class SimArm(Arm):
 
     def joint_positions(self) -> np.ndarray:
         self._require_connected()
-        return self.world.arm_q()
+        return self._read()
+
+    def _encoder_q(self) -> np.ndarray:
+        """The encoder angles without their noise: what the servos regulate. # (6,)"""
+        return self.world.arm_q() - self._zero_offset_rad
+
+    def _read(self) -> np.ndarray:
+        """One noisy reading of the encoders, the same while the physical state stays the same. # (6,)"""
+        w = self.world
+        with w.lock:
+            q_body = w.arm_q()
+            key = np.float64(w.time_s).tobytes() + q_body.tobytes()
+        if self._reading is None or self._reading[0] != key:
+            q = q_body - self._zero_offset_rad
+            if self.config.encoder_noise_std_rad > 0:
+                q = q + self._rng.normal(0.0, self.config.encoder_noise_std_rad, DOF)
+            self._reading = (key, q)
+        return self._reading[1].copy()
 
     def safety_mode(self) -> SafetyMode:
         self._require_connected()
@@ -106,7 +129,7 @@ class SimArm(Arm):
             w.set_arm_targets(w.arm_q(), np.zeros(DOF))
 
     def _result(self, completed: bool, sent: int, t0: float, reason: str = "") -> ExecutionResult:
-        return ExecutionResult(completed, sent, self.world.time_s - t0, self.world.arm_q(), reason)
+        return ExecutionResult(completed, sent, self.world.time_s - t0, self._read(), reason)
 
     def _check_faults(self, sent: int, t0: float) -> None:
         cfg, now = self.config, self.world.time_s
@@ -148,7 +171,7 @@ class SimArm(Arm):
             )
         if traj.period_s <= 0:
             raise SafetyError(f"sim arm: trajectory period_s = {traj.period_s} must be positive")
-        err = np.abs(q[0] - self.world.arm_q())
+        err = np.abs(q[0] - self._read())
         if err.max() > self.config.start_tolerance_rad:
             j = int(err.argmax())
             raise SafetyError(
@@ -168,7 +191,8 @@ class SimArm(Arm):
         n_sub = max(1, round(trajectory.period_s / dt))
         h = n_sub * dt  # the period the sim realises (a whole number of physics steps)
         # The set-point of a step is the reference at the step's start: the servo force acts on the
-        # position at the start of the step, and the step then carries the arm to the next one.
+        # position at the start of the step, and the step then carries the arm to the next one. Set-points
+        # are body angles: the reference plus the encoders' zero offsets.
         s = np.arange(n_sub) / n_sub
         q, qd = trajectory.q_rad, trajectory.qd_rad_s
         if not np.any(qd) and len(q) > 1 and np.ptp(q, axis=0).max() > 0:
@@ -178,6 +202,7 @@ class SimArm(Arm):
         max_err = 0.0
         sent = 1
         cd = self.config.collision_error_rad
+        offset = self._zero_offset_rad
         for i in range(len(q) - 1):
             if self._abort.is_set():
                 self._hold()
@@ -185,9 +210,9 @@ class SimArm(Arm):
                 return self._result(False, sent, t0, "aborted")
             self._check_faults(sent, t0)
             qs, qds, qdds = hermite_segment(q[i], qd[i], q[i + 1], qd[i + 1], h, s)
-            w.track(qs, qds, qdds)
+            w.track(qs + offset, qds, qdds)
             sent = i + 2
-            err = float(np.abs(w.arm_q() - q[i + 1]).max())
+            err = float(np.abs(self._encoder_q() - q[i + 1]).max())
             max_err = max(max_err, err)
             if cd > 0 and err > cd:
                 self.last_max_tracking_error_rad = max_err
@@ -199,13 +224,13 @@ class SimArm(Arm):
                 ahead = (w.time_s - t0) - (time.perf_counter() - wall0)
                 if ahead > 0:
                     time.sleep(ahead)
-        w.set_arm_targets(q[-1], np.zeros(DOF))
+        w.set_arm_targets(q[-1] + offset, np.zeros(DOF))
         settle_steps = round(_SETTLE_MAX_S / dt)
         for _ in range(0, settle_steps, n_sub):
             if np.abs(w.arm_qd()).max() < _SETTLE_SPEED_RAD_S:
                 break
             w.step(n_sub)
-        self.last_max_tracking_error_rad = max(max_err, float(np.abs(w.arm_q() - q[-1]).max()))
+        self.last_max_tracking_error_rad = max(max_err, float(np.abs(self._encoder_q() - q[-1]).max()))
         return self._result(True, len(q), t0)
 
 

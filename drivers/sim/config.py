@@ -162,6 +162,19 @@ class SimCameraConfig(ConfigSection):
     min_range_m: float = field(default=0.28, metadata={"min": 0.0, "max": 10.0})
     max_range_m: float = field(default=3.0, metadata={"min": 0.1, "max": 20.0})
     seed: int = field(default=0, metadata={"min": 0})
+    # Colour sensor noise, added behind the lens: Gaussian read noise of this standard deviation (DN,
+    # 8-bit levels) plus shot noise whose variance grows with the signal, rgb_shot_noise_gain_dn * DN
+    # (the DN one photo-electron adds; 0 = none). The defaults give about 1.9 DN in mid-grey, what a
+    # RealSense D435's colour stream shows indoors; both 0 = the clean render.
+    rgb_read_noise_dn: float = field(default=1.0, metadata={"min": 0.0, "max": 50.0})
+    rgb_shot_noise_gain_dn: float = field(default=0.02, metadata={"min": 0.0, "max": 10.0})
+    # Lens distortion, Brown-Conrady in OpenCV's order (k1, k2, p1, p2, k3) on normalised image
+    # coordinates: the camera renders the ideal pinhole view, warps it through this lens and reports
+    # the coefficients in its Intrinsics. The defaults are of the size OpenCV fits to a D435 colour
+    # lens (at most 6 px displacement, in the corners; 1.4 px halfway out); all 0 = a pinhole camera.
+    distortion: tuple[float, ...] = field(
+        default=(0.08, -0.2, 5e-4, -4e-4, 0.1), metadata={"min": -2.0, "max": 2.0, "length": 5}
+    )
     # Render quality: shadows from the key light, multisample anti-aliasing (each costs render time).
     shadows: bool = True
     antialias_samples: int = field(default=0, metadata={"min": 0, "max": 16})
@@ -174,6 +187,19 @@ class SimCameraConfig(ConfigSection):
         if self.min_range_m >= self.max_range_m:
             raise FieldError(
                 "min_range_m", f"expected a value below max_range_m = {self.max_range_m}, found {self.min_range_m}"
+            )
+        # The lens must map radii one to one out to the image corners (a little beyond, for the
+        # tangential terms), or the image could not be warped through it.
+        k1, k2, _, _, k3 = self.distortion
+        f_px = (self.height_px / 2.0) / math.tan(math.radians(self.fovy_deg) / 2.0)
+        r = np.linspace(0.0, 1.1 * math.hypot(self.width_px / 2.0, self.height_px / 2.0) / f_px, 256)
+        slope = 1.0 + 3.0 * k1 * r**2 + 5.0 * k2 * r**4 + 7.0 * k3 * r**6  # d(r_distorted)/dr
+        if slope.min() <= 0.05:
+            raise FieldError(
+                "distortion",
+                f"expected a lens that keeps the image one to one out to its corners, found {list(self.distortion)}, "
+                f"which folds the image back at {r[int(np.argmin(slope > 0.05))] * f_px:.0f} px from the centre; "
+                "use smaller k1, k2, k3",
             )
 
 
@@ -199,6 +225,18 @@ class SimArmConfig(ConfigSection):
     max_torque_nm: tuple[float, ...] = field(
         default=(400.0, 400.0, 300.0, 120.0, 120.0, 80.0), metadata={"min": 1.0, "max": 1e5, "length": 6}
     )
+    # What the joint encoders report. Each reading carries Gaussian noise of this standard deviation
+    # (about one count of a 19-bit absolute encoder), drawn once per physical state: reading twice
+    # while nothing moved gives the same angles, as one controller cycle's state does.
+    encoder_noise_std_rad: float = field(default=1e-5, metadata={"min": 0.0, "max": 0.01})
+    # Zero offsets of the encoders: the body stands at the encoder angle plus this. The servos regulate
+    # the encoder angle, so a commanded q puts the body at q + offset while joint_positions() reads q
+    # (plus noise): the error of a real arm against its nominal kinematics (the URDF, which planning
+    # and calibration use) until its zeros are calibrated. About 0.3 mm at the flange at the defaults.
+    joint_zero_offset_rad: tuple[float, ...] = field(
+        default=(3e-4, -2e-4, 4e-4, -3e-4, 2e-4, -4e-4), metadata={"min": -0.05, "max": 0.05, "length": 6}
+    )
+    seed: int = field(default=0, metadata={"min": 0})  # of the encoder noise
     # A trajectory must start this close to the measured position (a real controller refuses a jump).
     start_tolerance_rad: float = field(default=0.02, metadata={"min": 0.0, "max": 1.0})
     # Tracking error above this means the arm hit something: the controller enters ProtectiveStop,

@@ -167,8 +167,10 @@ def test_tcp_matches_pinocchio_fk(world: SimWorld) -> None:
         q = rng.uniform(-math.pi, math.pi, 6)
         world.set_arm_configuration(q)
         T_sim, T_pin = world.tcp_pose(), _fk(q)
-        assert np.linalg.norm(T_sim[:3, 3] - T_pin[:3, 3]) < 1e-3
-        assert np.linalg.norm(T_sim[:3, :3] - T_pin[:3, :3]) < 1e-6
+        # Measured: 5.5e-16 m and 2.1e-15 (rotation matrix norm) over these 25: the MJCF carries the
+        # description's numbers exactly, so a nanometre already means a rounded or misplaced origin.
+        assert np.linalg.norm(T_sim[:3, 3] - T_pin[:3, 3]) < 1e-9
+        assert np.linalg.norm(T_sim[:3, :3] - T_pin[:3, :3]) < 1e-9
 
 
 def test_camera_pose_is_the_papers_tripod() -> None:
@@ -231,7 +233,7 @@ def test_arm_refuses_unsafe_trajectories(world: SimWorld) -> None:
     beyond[0] = math.radians(179)
     with pytest.raises(SafetyError, match="limits"):
         arm.execute(_quintic(Q_ABOVE, beyond, 0.5))
-    assert np.allclose(arm.joint_positions(), Q_ABOVE, atol=1e-4)
+    assert np.allclose(world.arm_q(), Q_ABOVE, atol=1e-4)  # the body never moved
 
 
 def test_arm_abort_ends_execution_early(world: SimWorld) -> None:
