@@ -52,13 +52,14 @@ def test_shipped_sim_calibration_was_made_by_the_calibrate_command():
     cfg = load_config(shipped_config_path("sim.yaml"))
     rec = load_calibration(cfg.calibration_path)
     assert rec.metadata["command"].startswith("cell calibrate --sim")
-    # Measured: 0.023 mm and 0.0045 deg from the truth (the README's figures); a file remade from a worse
-    # run, or a moved simulated camera, breaks these bounds. A file remade on a noisier simulator must
-    # bring its own measured bound.
+    # Measured: 0.306 mm and 0.035 deg from the truth (the README's figures), with the simulator's
+    # realistic sensors (colour noise, lens distortion, encoder noise and zero offsets); a file remade
+    # from a worse run, or a moved simulated camera, breaks these bounds. A file remade on a different
+    # simulator must bring its own measured bound.
     truth = camera_pose(cfg.sim)
-    assert np.linalg.norm(rec.T_base_camera[:3, 3] - truth[:3, 3]) * 1000 < 0.1
+    assert np.linalg.norm(rec.T_base_camera[:3, 3] - truth[:3, 3]) * 1000 < 0.4
     R = truth[:3, :3].T @ rec.T_base_camera[:3, :3]
-    assert np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))) < 0.02
+    assert np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))) < 0.05
 
 
 def test_check_sim_is_all_ok(capsys):

@@ -88,15 +88,16 @@ def _error_to_truth(cfg, T_base_camera):
 
 def test_simulated_calibration_recovers_the_true_camera(tmp_path):
     """A short simulated calibration runs plan, a visit per view, home, solve, store, and finds
-    T_base_camera within 0.15 mm and 0.03 deg of the simulator's truth (measured on the noise-free
-    simulator with these 8 views: 0.053 mm, 0.013 deg); the check agrees to 0.3 mm (measured 0.08)."""
+    T_base_camera within 0.8 mm and 0.1 deg of the simulator's truth (measured with its realistic
+    sensors and these 8 views: 0.53 mm, 0.074 deg; 0.26-0.52 mm, 0.04-0.06 deg with other view seeds);
+    the check agrees to 0.5 mm and 0.16 deg (measured 0.24 mm, 0.11 deg)."""
     cfg = _cfg(tmp_path)
     out = tmp_path / "cal.yaml"
     proc = _calibrate(cfg, tmp_path / "run", out)
     assert proc.state == "done" and proc.reason is None
     assert [r.state for r in proc.records] == ["plan", *["visit"] * 8, "home", "solve", "store"]
     err_mm, err_deg = _error_to_truth(cfg, proc.record.T_base_camera)
-    assert err_mm < 0.15 and err_deg < 0.03, (err_mm, err_deg)
+    assert err_mm < 0.8 and err_deg < 0.1, (err_mm, err_deg)
     stored = load_calibration(out)
     assert np.allclose(stored.T_base_camera, proc.record.T_base_camera)
     assert stored.metadata["samples"] >= 6
@@ -112,7 +113,7 @@ def test_simulated_calibration_recovers_the_true_camera(tmp_path):
     with _Devices(cfg) as d:
         res = check_calibration(cfg.calibration, stored, d.arm, d.camera, d.planner)
     assert res.within(cfg.calibration.check_tolerance_mm, cfg.calibration.check_tolerance_deg)
-    assert max(res.position_errors_mm) < 0.3 and max(res.rotation_errors_deg) < 0.1
+    assert max(res.position_errors_mm) < 0.5 and max(res.rotation_errors_deg) < 0.16
 
 
 def test_worse_run_never_replaces_a_better_calibration(tmp_path):
