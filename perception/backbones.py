@@ -14,7 +14,8 @@ their channel counts. Input height and width must be multiples of 32; the model 
 * ``mobilenet_v2``: inverted residual blocks with depthwise 3x3 convs; fewer FLOPs, but on this
   CPU the depthwise convs are memory-bound and slower per FLOP than the ResNet's dense convs.
 
-``width`` multiplies every channel count (tests use tiny widths).
+``width`` multiplies every channel count (tests use tiny widths); ``in_channels`` is 3 for RGB and 5 for
+the RGB-D input (colour, normalised depth, depth validity: see `perception.model.depth_channels`).
 """
 
 from __future__ import annotations
@@ -59,10 +60,10 @@ class VGG16Backbone(nn.Module):
 
     _BLOCKS = ((64, 2), (128, 2), (256, 3), (512, 3), (512, 3))
 
-    def __init__(self, *, width: float = 1.0, batch_norm: bool = True) -> None:
+    def __init__(self, *, width: float = 1.0, batch_norm: bool = True, in_channels: int = 3) -> None:
         super().__init__()
         stages = []
-        in_ch = 3
+        in_ch = in_channels
         out_channels = []
         for ch, n_convs in self._BLOCKS:
             ch = _scaled(ch, width)
@@ -77,7 +78,7 @@ class VGG16Backbone(nn.Module):
         self.out_channels: tuple[int, ...] = tuple(out_channels)
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
-        """(B, 3, H, W) -> [F1..F5], F_i of shape (B, out_channels[i-1], H / 2**i, W / 2**i)."""
+        """(B, in_channels, H, W) -> [F1..F5], F_i of shape (B, out_channels[i-1], H / 2**i, W / 2**i)."""
         feats = []
         for stage in self.stages:
             x = stage(x)
@@ -124,10 +125,10 @@ class MobileNetV2Backbone(nn.Module):
     # After which setting row each of F1..F5 is taken (strides 2, 4, 8, 16, 32).
     _TAPS = (0, 1, 2, 4, 6)
 
-    def __init__(self, *, width: float = 1.0) -> None:
+    def __init__(self, *, width: float = 1.0, in_channels: int = 3) -> None:
         super().__init__()
         in_ch = _scaled(32, width)
-        self.stem = conv_bn_relu(3, in_ch, stride=2, act=nn.ReLU6)
+        self.stem = conv_bn_relu(in_channels, in_ch, stride=2, act=nn.ReLU6)
         rows = []
         for t, c, n, s in self._SETTINGS:
             out_ch = _scaled(c, width)
@@ -140,7 +141,7 @@ class MobileNetV2Backbone(nn.Module):
         self.out_channels: tuple[int, ...] = tuple(_scaled(self._SETTINGS[i][1], width) for i in self._TAPS)
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
-        """(B, 3, H, W) -> [F1..F5], F_i of shape (B, out_channels[i-1], H / 2**i, W / 2**i)."""
+        """(B, in_channels, H, W) -> [F1..F5], F_i of shape (B, out_channels[i-1], H / 2**i, W / 2**i)."""
         x = self.stem(x)
         feats = []
         for i, row in enumerate(self.rows):
@@ -174,10 +175,10 @@ class _BasicBlock(nn.Module):
 class ResNet18Backbone(nn.Module):
     """ResNet-18 layout: 7x7/2 stem (F1), max-pool + layer1 (F2), layer2..4 (F3..F5), two blocks each."""
 
-    def __init__(self, *, width: float = 1.0) -> None:
+    def __init__(self, *, width: float = 1.0, in_channels: int = 3) -> None:
         super().__init__()
         chs = [_scaled(c, width) for c in (64, 64, 128, 256, 512)]
-        self.stem = conv_bn_relu(3, chs[0], kernel=7, stride=2)
+        self.stem = conv_bn_relu(in_channels, chs[0], kernel=7, stride=2)
         layers = []
         in_ch = chs[0]
         for i, ch in enumerate(chs[1:]):
@@ -189,7 +190,7 @@ class ResNet18Backbone(nn.Module):
         self.out_channels: tuple[int, ...] = tuple(chs)
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
-        """(B, 3, H, W) -> [F1..F5], F_i of shape (B, out_channels[i-1], H / 2**i, W / 2**i)."""
+        """(B, in_channels, H, W) -> [F1..F5], F_i of shape (B, out_channels[i-1], H / 2**i, W / 2**i)."""
         f1 = self.stem(x)
         x = self.layers[0](self.pool(f1))
         feats = [f1, x]
@@ -206,12 +207,14 @@ BACKBONES: dict[str, Callable[..., nn.Module]] = {
 }
 
 
-def build_backbone(name: str, *, width: float = 1.0, batch_norm: bool = True) -> nn.Module:
+def build_backbone(name: str, *, width: float = 1.0, batch_norm: bool = True, in_channels: int = 3) -> nn.Module:
     """Backbone by registry name; ``batch_norm`` only affects ``vgg16`` (the others always use it)."""
     if name not in BACKBONES:
         raise PerceptionError(f"unknown backbone {name!r}; choose one of {sorted(BACKBONES)}")
     if not width > 0:
         raise PerceptionError(f"backbone width multiplier must be > 0, got {width}")
+    if in_channels < 1:
+        raise PerceptionError(f"backbone in_channels must be >= 1, got {in_channels}")
     if name == "vgg16":
-        return VGG16Backbone(width=width, batch_norm=batch_norm)
-    return BACKBONES[name](width=width)
+        return VGG16Backbone(width=width, batch_norm=batch_norm, in_channels=in_channels)
+    return BACKBONES[name](width=width, in_channels=in_channels)

@@ -2,10 +2,11 @@
 
 Contents: ``format`` (version), ``state_dict`` (model weights), ``model_config`` (the resolved
 config, see `perception.model.resolve_config`), ``class_names`` (index 0 = background),
-``metrics``, ``command`` (the command line that trained it), ``seed``, ``epoch`` and, for
-resuming, ``optimizer`` / ``scheduler`` / ``scaler`` state dicts. Saved atomically (write to a
-temporary file beside the target, then `os.replace`), loaded with ``torch.load(weights_only=True)``
-so a checkpoint cannot run code.
+``metrics``, ``command`` (the command line that trained it), ``seed``, ``epoch``, optionally
+``detection`` (the calibrated presence threshold, see `perception.calibrate`; a checkpoint without one
+reports every detection) and, for resuming, ``optimizer`` / ``scheduler`` / ``scaler`` state dicts.
+Saved atomically (write to a temporary file beside the target, then `os.replace`), loaded with
+``torch.load(weights_only=True)`` so a checkpoint cannot run code.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ __all__ = [
     "model_from_checkpoint",
     "network_and_classes",
     "save_checkpoint",
+    "store_detection",
 ]
 
 log = logging.getLogger(__name__)
@@ -68,6 +70,7 @@ def save_checkpoint(
     scaler: dict[str, Any] | None = None,
     preprocess: dict[str, Any] | None = None,
     training_objects: Sequence[str] | None = None,
+    detection: dict[str, Any] | None = None,
 ) -> Path:
     """Write a checkpoint atomically; ``model`` may be wrapped (DDP), its ``.module`` is saved.
 
@@ -75,7 +78,8 @@ def save_checkpoint(
     images are prepared for the network, e.g. ``{"input_width_px": 320}`` when it was trained on images
     of that width (the detector resizes other images to it). ``training_objects``: the object
     instances (dataset object ids) the model was trained on, so that an evaluation can tell images of
-    unseen instances (object-wise) from the rest. Returns the path.
+    unseen instances (object-wise) from the rest. ``detection``: the calibrated presence threshold and how it
+    was chosen (`perception.calibrate.ScoreCalibration.to_dict`). Returns the path.
     """
     net, names = network_and_classes(model, class_names, "save_checkpoint")
     ckpt: dict[str, Any] = {
@@ -91,9 +95,18 @@ def save_checkpoint(
         "preprocess": _plain(preprocess or {}),
         "training_objects": sorted({str(o) for o in training_objects or ()}),
     }
+    if detection:
+        ckpt["detection"] = _plain(detection)
     for key, value in (("optimizer", optimizer), ("scheduler", scheduler), ("scaler", scaler)):
         if value is not None:
             ckpt[key] = value
+    path = _write(path, ckpt)
+    log.debug("saved checkpoint %s (epoch %d)", path, epoch)
+    return path
+
+
+def _write(path: str | Path, ckpt: dict[str, Any]) -> Path:
+    """torch.save to a temporary file beside `path`, then `os.replace`: a reader never sees half a file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -106,8 +119,17 @@ def save_checkpoint(
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-    log.debug("saved checkpoint %s (epoch %d)", path, epoch)
     return path
+
+
+def store_detection(path: str | Path, detection: dict[str, Any]) -> Path:
+    """Record a calibrated presence threshold (``detection``, see `save_checkpoint`) in the checkpoint at `path`,
+    keeping everything else in it; written atomically. Returns the path."""
+    ckpt = load_checkpoint(path)
+    ckpt["detection"] = _plain(detection)
+    _write(path, ckpt)
+    log.info("stored the presence threshold in %s", path)
+    return Path(path)
 
 
 def _plain(value: Any) -> Any:
@@ -173,7 +195,11 @@ def check_compatible(
     """PerceptionError naming every differing architecture key or the class-list difference."""
     if expected_config is not None:
         want = resolve_config(expected_config)
-        have = ckpt["model_config"]
+        # Resolved too: a key added since the checkpoint was written (e.g. ``input``) reads as its default.
+        try:
+            have = resolve_config(ckpt["model_config"])
+        except PerceptionError as exc:
+            raise PerceptionError(f"{where} has an unusable model config: {exc}") from None
         diffs = [
             f"{k}: checkpoint {have.get(k)!r} vs expected {want[k]!r}" for k in want if have.get(k) != want[k]
         ]

@@ -1,8 +1,12 @@
-"""`GraspDetector`: RGB image in, one best grasp per detected object out.
+"""`GraspDetector`: RGB image (and depth, for an RGB-D checkpoint) in, one best grasp per detected object out.
 
 A detected object is a class with enough predicted pixels (semantic segmentation: one object per
 class, as in the paper's scenes). Each object keeps only its highest-confidence grasp among those
 whose centre lies on its predicted mask. With a ``target`` the attention runs for that class only.
+A checkpoint with a calibrated presence threshold (`perception.calibrate`, chosen on held-out images so
+that a class absent from the image is rarely reported) drops objects whose presence (the mean
+probability of their class over their mask, `Detection.presence`) is below it; a checkpoint without one
+reports every object found, as before calibration existed.
 """
 
 from __future__ import annotations
@@ -61,6 +65,7 @@ class GraspDetector:
         fuse: bool = True,
         input_width_px: int | None = None,
         info: dict | None = None,
+        presence_threshold: float | None = None,
     ) -> None:
         net, names = network_and_classes(model, class_names, "GraspDetector")
         if not 0.0 <= min_object_fraction < 1.0:
@@ -75,6 +80,9 @@ class GraspDetector:
         # mapped back, so a checkpoint trained at half resolution serves full-resolution camera frames.
         self.input_width_px = input_width_px
         self.info = dict(info or {})
+        if presence_threshold is not None and not 0.0 <= presence_threshold <= 1.0:
+            raise PerceptionError(f"presence_threshold must be in [0, 1], got {presence_threshold}")
+        self.presence_threshold = None if presence_threshold is None else float(presence_threshold)
 
     @classmethod
     def from_checkpoint(
@@ -94,6 +102,7 @@ class GraspDetector:
             "loaded grasp detector %s (%s, epoch %s)", path, ckpt["model_config"]["backbone"], ckpt["epoch"]
         )
         pre = ckpt.get("preprocess") or {}
+        detection = dict(ckpt.get("detection") or {})
         info = {
             "backbone": ckpt["model_config"].get("backbone"),
             "epoch": ckpt.get("epoch"),
@@ -101,21 +110,46 @@ class GraspDetector:
             "command": ckpt.get("command", ""),
             "seed": ckpt.get("seed"),
             "training_objects": list(ckpt.get("training_objects") or []),
+            "detection": detection,
         }
         return cls(
             model, ckpt["class_names"], device=device, min_object_fraction=min_object_fraction,
             input_width_px=pre.get("input_width_px"), info=info,
+            presence_threshold=detection.get("presence_threshold"),
         )
 
+    def without_threshold(self) -> GraspDetector:
+        """The same detector (sharing its network) reporting every object found, whatever its presence:
+        what a threshold is chosen from."""
+        other = copy.copy(self)
+        other.presence_threshold = None
+        return other
+
+    @property
+    def needs_depth(self) -> bool:
+        """True when the checkpoint's model takes RGB-D input: `detect` then needs ``depth_m``."""
+        return self.model.needs_depth
+
+
     def describe(self) -> str:
-        """One line: backbone, classes, training epoch and the recorded validation accuracy."""
+        """One line: backbone, input, classes, training epoch, the recorded validation accuracy and the presence
+        threshold (or that there is none)."""
         metrics = self.info.get("metrics") or {}
         best = metrics.get("best")
         acc = f", validation {best * 100:.1f}%" if isinstance(best, float) and best == best else ""
         size = f", input width {self.input_width_px} px" if self.input_width_px else ""
+        if self.presence_threshold is None:
+            threshold = "; no presence threshold (the checkpoint has none: every object found is reported)"
+        else:
+            det = self.info.get("detection") or {}
+            where = (
+                f", chosen on {det['images']} images for <= {det['max_false_per_100_images']:g} false detections "
+                "per 100" if "images" in det and "max_false_per_100_images" in det else ""
+            )
+            threshold = f"; presence threshold {self.presence_threshold:.3f}{where}"
         return (
-            f"{self.info.get('backbone', '?')} backbone, {len(self.object_classes)} classes, "
-            f"epoch {self.info.get('epoch', '?')}{acc}{size}"
+            f"{self.info.get('backbone', '?')} backbone, {'RGB-D' if self.needs_depth else 'RGB'} input, "
+            f"{len(self.object_classes)} classes, epoch {self.info.get('epoch', '?')}{acc}{size}{threshold}"
         )
 
     @property
@@ -147,16 +181,43 @@ class GraspDetector:
         t = torch.from_numpy(np.ascontiguousarray(rgb)).to(self.device)
         return t.permute(2, 0, 1)[None].float().div_(255.0)
 
-    def detect(self, rgb: np.ndarray, target: str | None = None) -> list[Detection]:
+    def _depth_tensor(self, depth_m: np.ndarray | None, shape: tuple[int, int], size: tuple[int, int] | None):
+        """The (1, h, w) depth tensor for the network (None for an RGB model); `size` (w, h) resizes."""
+        if not self.needs_depth:
+            return None
+        if depth_m is None:
+            raise PerceptionError(
+                "this checkpoint's model takes RGB-D input (model.input: rgbd); pass depth_m, the (H, W) depth "
+                "in metres aligned to the image"
+            )
+        d = np.asarray(depth_m)
+        if d.shape != tuple(shape) or not np.issubdtype(d.dtype, np.floating):
+            raise PerceptionError(
+                f"depth_m must be an (H, W) float array in metres matching the image {tuple(shape)}, got shape "
+                f"{d.shape} dtype {d.dtype}"
+            )
+        d = d.astype(np.float32)
+        if size is not None:
+            # Nearest: averaging across an object's edge would invent depths between object and table.
+            d = cv2.resize(d, size, interpolation=cv2.INTER_NEAREST)
+        return torch.from_numpy(np.ascontiguousarray(d))[None].to(self.device)
+
+    def detect(
+        self, rgb: np.ndarray, depth_m: np.ndarray | None = None, target: str | None = None
+    ) -> list[Detection]:
         """Detections sorted by descending score: one per object with a grasp on it.
 
-        rgb: (H, W, 3) uint8, any size. target: a class name to look for that class only (its
-        mask alone gates the grasp head); None = every detected class. An empty scene gives [].
+        rgb: (H, W, 3) uint8, any size. depth_m: (H, W) float metres aligned to it, NaN where unknown
+        (required by an RGB-D checkpoint, ignored by an RGB one). target: a class name to look for that
+        class only (its mask alone gates the grasp head); None = every detected class. An empty scene gives
+        []. ``detect(rgb, "cup")``, the form before depth existed, still means target="cup".
         """
-        return self.detect_with_labels(rgb, target)[0]
+        if isinstance(depth_m, str):
+            depth_m, target = None, depth_m
+        return self.detect_with_labels(rgb, target, depth_m=depth_m)[0]
 
     def detect_with_labels(
-        self, rgb: np.ndarray, target: str | None = None, top_k: int = 1
+        self, rgb: np.ndarray, target: str | None = None, top_k: int = 1, depth_m: np.ndarray | None = None
     ) -> tuple[list[Detection], np.ndarray]:
         """`detect` plus the predicted segmentation: (detections, (H, W) int64 class ids). With `top_k`
         > 1 each detection also carries up to `top_k - 1` next-best grasps (`Detection.alternatives`)."""
@@ -165,19 +226,23 @@ class GraspDetector:
         H, W = rgb.shape[:2]
         scale = 1.0
         net_rgb = rgb
+        size = None
         if self.input_width_px and self.input_width_px != W:
             scale = self.input_width_px / W
             size = (self.input_width_px, max(1, round(H * scale)))
             net_rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+        depth = self._depth_tensor(depth_m, (H, W), size)
         x = self._to_tensor(net_rgb)
         h, w = net_rgb.shape[:2]
         min_px = max(1, round(self.min_object_fraction * h * w))
-        found, labels = self.model.predict(x, target_class=class_id, min_object_px=min_px, return_labels=True,
-                                           top_k=top_k)
+        found, labels = self.model.predict(
+            x, target_class=class_id, min_object_px=min_px, return_labels=True, top_k=top_k,
+            depth_m=depth, min_presence=self.presence_threshold,
+        )
         labels_np = labels[0].cpu().numpy()
         if scale == 1.0:
             detections = [
-                Detection(self.class_names[o.class_id], o.score, o.mask, o.grasp, o.alternatives)
+                Detection(self.class_names[o.class_id], o.score, o.mask, o.grasp, o.alternatives, o.presence)
                 for o in found[0]
             ]
             return detections, labels_np
@@ -189,6 +254,6 @@ class GraspDetector:
         for o in found[0]:
             mask = cv2.resize(np.asarray(o.mask, np.uint8), (W, H), interpolation=cv2.INTER_NEAREST).astype(bool)
             alts = tuple((s, up(g)) for s, g in o.alternatives)
-            detections.append(Detection(self.class_names[o.class_id], o.score, mask, up(o.grasp), alts))
+            detections.append(Detection(self.class_names[o.class_id], o.score, mask, up(o.grasp), alts, o.presence))
         labels_full = cv2.resize(labels_np.astype(np.int32), (W, H), interpolation=cv2.INTER_NEAREST)
         return detections, labels_full.astype(labels_np.dtype)

@@ -227,6 +227,9 @@ class Detection:
     grasp: GraspRect
     # The next-best grasps on the same object as (score, GraspRect), best first (`top_k` > 1).
     alternatives: tuple[tuple[float, GraspRect], ...] = ()
+    # How sure the segmentation is that the object is of this class: the mean probability of the class over
+    # its mask, in [0, 1]. The calibrated threshold (`perception.calibrate`) is compared with it.
+    presence: float = 1.0
 
     def candidates(self) -> list[tuple[float, GraspRect]]:
         """The chosen grasp then the alternatives, as (score, GraspRect)."""

@@ -13,6 +13,11 @@ The fusion path always exists because the segmentation head needs it; the ``gras
 picks which map the grasp head reads, the ``attention`` switch whether it is masked. `VARIANTS`
 holds the rows of the paper's Table I.
 
+Input: ``model.input`` is ``rgb`` (3 channels) or ``rgbd``: colour plus two depth channels from
+`depth_channels` (the depth in metres minus the image's median valid depth, in units of
+`DEPTH_SCALE_M`, and a validity channel, so holes and NaN read as "no reading", not as a height).
+Every backbone takes either.
+
 Per-cell regression (see `perception.targets`): ``dx, dy`` = grasp centre minus the cell centre in
 units of the cell stride; ``log(opening_px / size_ref_px)``, ``log(jaw_px / size_ref_px)``.
 """
@@ -36,11 +41,14 @@ from perception.targets import decode_grasp_maps, ranked_grasps_on_class
 
 __all__ = [
     "DEFAULT_BACKBONE",
+    "DEPTH_SCALE_M",
     "GRASP_LEVELS",
+    "INPUTS",
     "VARIANTS",
     "AttentionGraspNet",
     "ObjectGrasp",
     "build_model",
+    "depth_channels",
     "resolve_config",
     "seg_labels",
 ]
@@ -85,6 +93,11 @@ DEFAULT_BACKBONE = "resnet18"  # the light CPU model; "vgg16" is the paper's bac
 _PAD_MULTIPLE = 32  # five down-samplings
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
 _IMAGENET_STD = (0.229, 0.224, 0.225)
+INPUTS = {"rgb": 3, "rgbd": 5}  # model.input -> input channels (rgbd: colour, depth, depth validity)
+# Depth enters in units of this many metres about the image's median: a fixed scale keeps heights metric
+# (a 2 cm lipstick and a 9 cm cup stay apart, which dividing by each image's spread would blur).
+DEPTH_SCALE_M = 0.05
+_DEPTH_CLIP = 10.0  # |normalised depth| cap: half a metre off the median is far off the table already
 
 _CONFIG_KEYS = (
     "n_classes",
@@ -98,6 +111,7 @@ _CONFIG_KEYS = (
     "head_channels",
     "n_angle_classes",
     "size_ref_px",
+    "input",
 )
 
 
@@ -108,7 +122,8 @@ def resolve_config(cfg: dict[str, Any]) -> dict[str, Any]:
     ``attention`` and ``grasp_level``, which must then agree if also given), ``backbone``,
     ``width`` (multiplies backbone, fusion and head channels; default per backbone: 0.5 for
     ``resnet18``, 1.0 otherwise), ``batch_norm``, ``fusion_channels``
-    (C1..C4), ``fusion_block`` (``conv`` or ``separable``), ``head_channels``, ``n_angle_classes``, ``size_ref_px``.
+    (C1..C4), ``fusion_block`` (``conv`` or ``separable``), ``head_channels``, ``n_angle_classes``, ``size_ref_px``,
+    ``input`` (``rgb``, the default and what a config written before the key existed meant, or ``rgbd``).
     """
     if not isinstance(cfg, dict):
         raise PerceptionError(f"model config must be a dict, got {type(cfg).__name__}")
@@ -146,6 +161,7 @@ def resolve_config(cfg: dict[str, Any]) -> dict[str, Any]:
         "head_channels": int(cfg.get("head_channels") or defaults["head_channels"]),
         "n_angle_classes": int(cfg.get("n_angle_classes", N_ANGLE_CLASSES)),
         "size_ref_px": float(cfg.get("size_ref_px", 32.0)),
+        "input": str(cfg.get("input") or "rgb"),
     }
     if out["n_classes"] < 2:
         raise PerceptionError(
@@ -161,6 +177,8 @@ def resolve_config(cfg: dict[str, Any]) -> dict[str, Any]:
         raise PerceptionError(f"fusion_block must be 'conv' or 'separable', got {out['fusion_block']!r}")
     if out["n_angle_classes"] < 2:
         raise PerceptionError(f"n_angle_classes must be >= 2, got {out['n_angle_classes']}")
+    if out["input"] not in INPUTS:
+        raise PerceptionError(f"model input {out['input']!r} is not one of {sorted(INPUTS)}")
     if not out["size_ref_px"] > 0 or not out["width"] > 0:
         raise PerceptionError(f"size_ref_px and width must be > 0, got {out['size_ref_px']}, {out['width']}")
     return out
@@ -173,6 +191,24 @@ def seg_labels(seg_logits: torch.Tensor) -> torch.Tensor:
     is about 10x slower (44 ms vs 4 ms at 480x480x11 here).
     """
     return seg_logits.max(1).indices
+
+
+def depth_channels(depth_m: torch.Tensor) -> torch.Tensor:
+    """(B, H, W) or (B, 1, H, W) depth in metres (NaN, inf or <= 0 where unknown) -> (B, 2, H, W) float32:
+    channel 0 the depth minus the image's median valid depth in units of `DEPTH_SCALE_M`, clipped to
+    +-10 and 0 where unknown; channel 1 the validity (1 where there was a reading). An image without any
+    reading gives zeros in both."""
+    d = depth_m.float()
+    if d.ndim == 3:
+        d = d[:, None]
+    if d.ndim != 4 or d.shape[1] != 1:
+        raise PerceptionError(f"depth must be (B, H, W) or (B, 1, H, W) metres, got {tuple(depth_m.shape)}")
+    valid = torch.isfinite(d) & (d > 0)
+    d = torch.where(valid, d, torch.full_like(d, math.nan))
+    median = torch.nanmedian(d.flatten(1), dim=1).values.nan_to_num(0.0)  # (B,)
+    z = ((d - median[:, None, None, None]) / DEPTH_SCALE_M).clamp(-_DEPTH_CLIP, _DEPTH_CLIP)
+    z = torch.where(valid, z, torch.zeros_like(z))
+    return torch.cat([z, valid.float()], dim=1)
 
 
 def _scale(ch: int, width: float) -> int:
@@ -209,6 +245,8 @@ class ObjectGrasp:
     mask: np.ndarray  # (H, W) bool: the predicted segmentation of this class
     grasp: GraspRect
     alternatives: tuple[tuple[float, GraspRect], ...] = ()  # the next-best (score, grasp), best first
+    # How sure the segmentation is of the class: its mean softmax probability over the object's mask.
+    presence: float = 1.0
 
 
 class AttentionGraspNet(nn.Module):
@@ -232,6 +270,7 @@ class AttentionGraspNet(nn.Module):
         head_channels: int | None = None,
         n_angle_classes: int = N_ANGLE_CLASSES,
         size_ref_px: float = 32.0,
+        input: str = "rgb",  # the config key users write (model.input), though it shadows a builtin
     ) -> None:
         super().__init__()
         cfg = resolve_config(
@@ -247,6 +286,7 @@ class AttentionGraspNet(nn.Module):
                 "head_channels": head_channels,
                 "n_angle_classes": n_angle_classes,
                 "size_ref_px": size_ref_px,
+                "input": input,
             }
         )
         self._config = cfg
@@ -256,8 +296,11 @@ class AttentionGraspNet(nn.Module):
         self.grasp_level = cfg["grasp_level"]
         self.grasp_stride = GRASP_LEVELS[self.grasp_level]
         self.size_ref_px = cfg["size_ref_px"]
+        self.input = cfg["input"]
 
-        self.backbone = build_backbone(cfg["backbone"], width=cfg["width"], batch_norm=cfg["batch_norm"])
+        self.backbone = build_backbone(
+            cfg["backbone"], width=cfg["width"], batch_norm=cfg["batch_norm"], in_channels=INPUTS[self.input]
+        )
         f_ch = self.backbone.out_channels  # F1..F5
         c_ch = [_scale(c, cfg["width"]) for c in cfg["fusion_channels"]]  # C1..C4
         block = cfg["fusion_block"]
@@ -292,17 +335,23 @@ class AttentionGraspNet(nn.Module):
         return cls(**resolve_config(cfg))
 
     @property
+    def needs_depth(self) -> bool:
+        """True for an RGB-D model (``input: rgbd``): every call must bring the depth."""
+        return self.input == "rgbd"
+
+    @property
     def config(self) -> dict[str, Any]:
         """The resolved config (plain types): ``from_config(m.config)`` rebuilds the architecture."""
         return {k: (list(v) if isinstance(v, list) else v) for k, v in self._config.items()}
 
     # --- forward ----------------------------------------------------------------------------------
-    def encode(self, images: torch.Tensor) -> dict[str, Any]:
+    def encode(self, images: torch.Tensor, depth_m: torch.Tensor | None = None) -> dict[str, Any]:
         """Run backbone, fusion and segmentation once (shared by all target classes).
 
         images: (B, 3, H, W) float RGB in [0, 1], any H, W (padded to a multiple of 32 inside).
-        Returns ``seg_logits_padded`` (B, n_classes, Hp, Wp), ``features`` (B, C, Hp/s, Wp/s) at the
-        grasp level (before attention), ``size`` (H, W) and ``padded`` (Hp, Wp).
+        depth_m: (B, H, W) or (B, 1, H, W) metres, NaN where unknown; required by an ``rgbd`` model,
+        ignored by an ``rgb`` one. Returns ``seg_logits_padded`` (B, n_classes, Hp, Wp), ``features``
+        (B, C, Hp/s, Wp/s) at the grasp level (before attention), ``size`` (H, W) and ``padded`` (Hp, Wp).
         """
         if images.ndim != 4 or images.shape[1] != 3:
             raise PerceptionError(
@@ -312,8 +361,21 @@ class AttentionGraspNet(nn.Module):
         Hp = math.ceil(H / _PAD_MULTIPLE) * _PAD_MULTIPLE
         Wp = math.ceil(W / _PAD_MULTIPLE) * _PAD_MULTIPLE
         x = (images - self.pixel_mean) / self.pixel_std
+        if self.needs_depth:
+            if depth_m is None:
+                raise PerceptionError(
+                    "this model takes RGB-D input (model.input: rgbd) and was given no depth; pass depth_m, "
+                    "the (H, W) depth in metres aligned to the image"
+                )
+            if depth_m.shape[0] != images.shape[0] or tuple(depth_m.shape[-2:]) != (H, W):
+                raise PerceptionError(
+                    f"depth_m must be (B, H, W) = ({images.shape[0]}, {H}, {W}) like the images, "
+                    f"got {tuple(depth_m.shape)}"
+                )
+            x = torch.cat([x, depth_channels(depth_m).to(x.dtype)], dim=1)
         if (Hp, Wp) != (H, W):
-            # Zero after normalisation = the mean colour: the least surprising filler.
+            # Zero after normalisation = the mean colour (and the median depth, marked as no reading):
+            # the least surprising filler.
             x = nnf.pad(x, (0, Wp - W, 0, Hp - H))
         f = self.backbone(x)  # [F1..F5]
         c = [None, None, None, None]
@@ -386,10 +448,12 @@ class AttentionGraspNet(nn.Module):
         images: torch.Tensor,
         target_class: torch.Tensor | None = None,
         attention_mask: torch.Tensor | None = None,
+        depth_m: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         """Segmentation and per-cell grasp maps for one target class per image.
 
         images: (B, 3, H, W) float RGB in [0, 1]; any H, W.
+        depth_m: (B, H, W) or (B, 1, H, W) metres, NaN where unknown (required when ``needs_depth``).
         target_class: (B,) long, the class whose predicted mask (argmax == class) gates the grasp
             features; None attends to every object pixel (argmax != 0). Ignored without attention.
         attention_mask: (B, H, W) {0, 1} override of that mask (training uses the ground-truth mask
@@ -403,7 +467,7 @@ class AttentionGraspNet(nn.Module):
         * ``score_logits`` (B, 1, h, w): graspable logit (sigmoid = score)
         * ``attention`` (B, 1, h, w): the {0, 1} cell mask applied (all ones without attention)
         """
-        enc = self.encode(images)
+        enc = self.encode(images, depth_m)
         att = self._attention_mask(enc, target_class, attention_mask)
         out = self.grasp_outputs(enc["features"], att)
         H, W = enc["size"]
@@ -425,6 +489,8 @@ class AttentionGraspNet(nn.Module):
         min_object_px: int = 1,
         return_labels: bool = False,
         top_k: int = 1,
+        depth_m: torch.Tensor | None = None,
+        min_presence: float | None = None,
     ) -> list[list[ObjectGrasp]] | tuple[list[list[ObjectGrasp]], torch.Tensor]:
         """One best grasp per object, per image (the model must be in eval mode for sensible output).
 
@@ -439,10 +505,11 @@ class AttentionGraspNet(nn.Module):
         """
         if target_class is not None and not 0 < int(target_class) < self.n_classes:
             raise PerceptionError(f"target_class {target_class} is out of range 1..{self.n_classes - 1}")
-        enc = self.encode(images)
+        enc = self.encode(images, depth_m)
         H, W = enc["size"]
         Hp, Wp = enc["padded"]
-        labels_all = seg_labels(enc["seg_logits_padded"][:, :, :H, :W])  # (B, H, W)
+        seg_logits = enc["seg_logits_padded"][:, :, :H, :W]
+        labels_all = seg_labels(seg_logits)  # (B, H, W)
         results: list[list[ObjectGrasp]] = []
         for b in range(labels_all.shape[0]):
             labels = labels_all[b]
@@ -456,6 +523,16 @@ class AttentionGraspNet(nn.Module):
             if not classes:
                 results.append([])
                 continue
+            # log p(class) = logit - logsumexp over classes, pixel by pixel; averaged over each object's mask.
+            log_norm = torch.logsumexp(seg_logits[b].float(), dim=0)  # (H, W)
+            presence = {
+                c: float((seg_logits[b, c].float() - log_norm)[labels == c].exp().mean()) for c in classes
+            }
+            if min_presence is not None:
+                classes = [c for c in classes if presence[c] >= min_presence]
+                if not classes:
+                    results.append([])
+                    continue
             feats = enc["features"][b : b + 1]
             if self.attention:
                 masks = torch.stack([(labels == c) for c in classes]).float()  # (K, H, W)
@@ -479,7 +556,7 @@ class AttentionGraspNet(nn.Module):
                 score, rect = ranked[0]
                 found.append(
                     ObjectGrasp(class_id=c, score=score, mask=(labels == c).cpu().numpy(), grasp=rect,
-                                alternatives=tuple(ranked[1:]))
+                                alternatives=tuple(ranked[1:]), presence=presence[c])
                 )
             found.sort(key=lambda o: -o.score)
             results.append(found)

@@ -21,6 +21,10 @@ Choices, with the reasons:
   ``best.pt`` keeps the best such epoch; ``last.pt`` the latest (for ``resume``).
 * A non-finite loss stops training with PerceptionError; checkpoints are only written at the end
   of an epoch whose weights are finite, so ``last.pt`` stays the last good one.
+* At the end, the detection presence threshold of ``best.pt`` is chosen on the validation set
+  (`perception.calibrate`: at most 1 false detection per 100 images of classes an image does not hold)
+  and stored in it, so that the detector reports no class absent from the image. Without masks in the
+  validation data (nothing to count false detections against) best.pt is left without one, saying so.
 """
 
 from __future__ import annotations
@@ -45,7 +49,7 @@ from cell.core.errors import PerceptionError
 from cell.core.provenance import versions
 from cell.core.validate import to_data
 from perception.augment import crop, random_augment
-from perception.checkpoint import load_checkpoint, load_state, save_checkpoint
+from perception.checkpoint import load_checkpoint, load_state, model_from_checkpoint, save_checkpoint, store_detection
 from perception.config import TrainConfig
 from perception.evaluate import evaluate
 from perception.loss import IGNORE_INDEX, grasp_net_loss
@@ -70,7 +74,8 @@ class GraspTrainingSet(Dataset):
 
     Items are dicts of tensors: ``image`` (3, S, S) float in [0, 1], ``mask`` (S, S) long
     (255 = ignore), ``target_class`` () long, ``attention_mask`` (S, S) float {0, 1}, ``score``
-    (h, w) float, ``offsets`` (4, h, w) float, ``angle`` (h, w) long; S = ``input_size``.
+    (h, w) float, ``offsets`` (4, h, w) float, ``angle`` (h, w) long; S = ``input_size``; for an RGB-D
+    model (``input: rgbd``) also ``depth`` (S, S) float metres, NaN where unknown.
     Randomness is a function of (seed, epoch, index), so a resumed run sees the same views.
     """
 
@@ -91,6 +96,7 @@ class GraspTrainingSet(Dataset):
         self.stride = {"F3": 8, "C3": 8, "C4": 16}[cfg["grasp_level"]]
         self.size_ref_px = cfg["size_ref_px"]
         self.n_angle_classes = cfg["n_angle_classes"]
+        self.needs_depth = cfg["input"] == "rgbd"
         self.augment = augment
         self.seed = int(seed)
         self.epoch = 0
@@ -142,7 +148,13 @@ class GraspTrainingSet(Dataset):
             n_angle_classes=self.n_angle_classes,
         )
         image = torch.from_numpy(np.ascontiguousarray(s.image)).permute(2, 0, 1).float().div_(255.0)
+        extra = {}
+        if self.needs_depth:
+            if s.depth_m is None:
+                raise PerceptionError(_no_depth(s.key))
+            extra["depth"] = torch.from_numpy(np.ascontiguousarray(s.depth_m, dtype=np.float32))
         return {
+            **extra,
             "image": image,
             "mask": torch.from_numpy(mask),
             "target_class": torch.tensor(target, dtype=torch.long),
@@ -151,6 +163,14 @@ class GraspTrainingSet(Dataset):
             "offsets": torch.from_numpy(enc["offsets"]),
             "angle": torch.from_numpy(enc["angle"]),
         }
+
+
+def _no_depth(key: str) -> str:
+    return (
+        f"the model takes RGB-D input (model.input: rgbd) but sample {key!r} has no depth; give every image "
+        "its depth (Cornell layout: pcdNNNNd.tiff or the pcdNNNN.txt point cloud, as `cell dataset synth` "
+        "writes; OCID_grasp: depth/) or train with model.input: rgb"
+    )
 
 
 def compute_loss(
@@ -312,13 +332,35 @@ def _train(run: _Run, train_set: Any, val_set: Any, *, resume: bool, init_checkp
             _end_epoch(run, opt, progress, val_set, epoch, train_loss)
         if run.distributed:
             dist.barrier()
+    detection = _calibrate_best(run, val_set) if run.rank == 0 else None
     return {
         "history": progress.history,
         "best": progress.best,
         "best_path": run.best_path,
         "last_path": run.last_path,
         "epochs_run": run.cfg.epochs - progress.start_epoch,
+        "detection": detection,
     }
+
+
+def _calibrate_best(run: _Run, val_set: Any) -> dict[str, Any] | None:
+    """Choose best.pt's presence threshold on the validation set and store it there; None (logged) when the
+    validation data cannot tell false detections (no set, no masks, or every image holds every class)."""
+    from perception.calibrate import calibrate_scores  # it builds on evaluate, as this module does
+
+    if val_set is None or len(val_set) == 0 or not run.best_path.is_file():
+        log.warning("no validation set: %s gets no presence threshold and reports every detection", run.best_path)
+        return None
+    net, _ = model_from_checkpoint(run.best_path, device=run.device)
+    try:
+        cal = calibrate_scores(net, val_set, class_names=run.class_names, device=run.device,
+                               data="the validation split of the training data")
+    except PerceptionError as exc:
+        log.warning("%s gets no presence threshold and reports every detection: %s", run.best_path, exc)
+        return None
+    store_detection(run.best_path, cal.to_dict())
+    log.info("%s: %s", run.best_path, cal.describe())
+    return cal.to_dict()
 
 
 # --- set-up ---------------------------------------------------------------------------------------
@@ -336,6 +378,11 @@ def _check_data(cfg: TrainConfig, train_set: Any, val_set: Any) -> tuple[dict[st
     if len(train_set) == 0:
         raise PerceptionError("train_set is empty")
     model_cfg = resolve_config({"n_classes": len(class_names), **cfg.model})
+    if model_cfg["input"] == "rgbd":
+        # One clear line before any training, not a failure deep inside the first epoch.
+        for data in (train_set, val_set):
+            if data is not None and len(data) and data[0].depth_m is None:
+                raise PerceptionError(_no_depth(data[0].key))
     if model_cfg["n_classes"] != len(class_names):
         raise PerceptionError(
             f"model n_classes={model_cfg['n_classes']} but the dataset has {len(class_names)}: {class_names}"
@@ -475,7 +522,8 @@ def _train_epoch(
         batch = {k: v.to(run.device, non_blocking=True) for k, v in batch.items()}
         with torch.autocast(device_type=run.device.type, dtype=torch.float16, enabled=run.use_amp):
             outputs = model(
-                batch["image"], batch["target_class"], batch["attention_mask"] if opt.net.attention else None
+                batch["image"], batch["target_class"], batch["attention_mask"] if opt.net.attention else None,
+                batch.get("depth"),
             )
         loss, parts = compute_loss(outputs, batch, **run.loss_options)
         _stop_unless_finite(run, loss, parts, epoch, step)

@@ -1,4 +1,6 @@
-"""`cell eval`: the rectangle metric (the paper's Tables III and IV), mIoU, per-class accuracy, latency."""
+"""`cell eval`: the rectangle metric (the paper's Tables III and IV), mIoU, per-class accuracy, false detections
+on images without the class, the no-learning baseline beside the network, latency; `--set-threshold` chooses
+the checkpoint's detection presence threshold on the data and stores it."""
 
 from __future__ import annotations
 
@@ -6,10 +8,12 @@ import argparse
 import json
 from pathlib import Path
 
-HELP = "evaluate a checkpoint: accuracy at Jaccard 0.20-0.35 and angle 10-30 deg, mIoU, per class, latency"
+HELP = ("evaluate a checkpoint: accuracy at Jaccard 0.20-0.35 and angle 10-30 deg beside a no-learning baseline, "
+        "mIoU, per class, false detections, latency")
 EXAMPLE = (
     "cell eval --checkpoint runs/light/best.pt --data data/synth-test-single\n"
-    "cell eval --data data/cornell --split object --json   # the shipped checkpoint"
+    "cell eval --data data/cornell --split object --json   # the shipped checkpoint\n"
+    "cell eval --checkpoint runs/light/best.pt --data data/synth-val --set-threshold   # store a presence threshold"
 )
 
 
@@ -20,12 +24,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="evaluate every image (default) or the test list of the image-/object-wise split")
     p.add_argument("--max-images", type=int, help="evaluate at most this many images")
     p.add_argument("--device", default="cpu", help="cpu (default), cuda or cuda:N")
+    p.add_argument("--set-threshold", action="store_true",
+                   help="choose the detection presence threshold on this data (held-out images with masks, not the "
+                        "test set you report) and store it in the checkpoint; the figures are then at it")
+    # The default (perception.calibrate.MAX_FALSE_PER_100_IMAGES) is filled in by run(): the parser is built
+    # for every command, and importing perception.calibrate would pull torch into `cell --help`.
+    p.add_argument("--max-false-per-100", type=float, metavar="F",
+                   help="with --set-threshold: false detections allowed per 100 images (default 1)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
 def main(args: argparse.Namespace) -> int:
     return run(args.checkpoint, args.data, split=args.split, max_images=args.max_images, device=args.device,
-               as_json=args.json)
+               as_json=args.json, set_threshold=args.set_threshold, max_false_per_100=args.max_false_per_100)
 
 
 def run(
@@ -36,42 +47,74 @@ def run(
     max_images: int | None = None,
     device: str = "cpu",
     as_json: bool = False,
+    set_threshold: bool = False,
+    max_false_per_100: float | None = None,
 ) -> int:
     """Evaluate `checkpoint` (None: the shipped one) on the dataset folder `data` and print the tables
-    (or one JSON object)."""
+    (or one JSON object); with `set_threshold` first choose its presence threshold on `data` and store it."""
     from cell.config import shipped_checkpoint_path
+    from perception.calibrate import MAX_FALSE_PER_100_IMAGES, choose_threshold
+    from perception.checkpoint import store_detection
     from perception.datasets import open_dataset
     from perception.detector import GraspDetector
     from perception.device import resolve_device
-    from perception.evaluate import evaluate
+    from perception.evaluate import collect, summarise
 
     ckpt = Path(checkpoint) if checkpoint else shipped_checkpoint_path()
     device = resolve_device(device)
     det = GraspDetector.from_checkpoint(ckpt, device=device)
-    ds = open_dataset(data, split)
-    res = evaluate(det, ds, device=device, progress=not as_json, max_images=max_images)
+    ds = open_dataset(data, split, load_depth=det.needs_depth)
+    collected = collect(det, ds, max_images=max_images, progress=not as_json)
+    threshold = det.presence_threshold
+    calibration = None
+    if set_threshold:
+        limit = MAX_FALSE_PER_100_IMAGES if max_false_per_100 is None else max_false_per_100
+        calibration = choose_threshold(collected, limit, data=f"{data} ({split})")
+        store_detection(ckpt, calibration.to_dict())
+        threshold = calibration.presence_threshold
+    res = summarise(collected, threshold)
     res["checkpoint"] = str(ckpt)
     res["data"] = str(data)
     res["split"] = split
+    if calibration is not None:
+        res["calibration"] = calibration.to_dict()
     if as_json:
         print(json.dumps(res, default=float))
         return 0
+    if calibration is not None:
+        print(f"stored in {ckpt}: {calibration.describe()}")
+        det = GraspDetector.from_checkpoint(ckpt, device=device)  # describe() then names the new threshold
+    base = res["baseline"]
     print(f"checkpoint {ckpt} ({det.describe()})")
     print(f"data       {data} ({split}), {res['n_images']} images, {res['n_pairs']} (image, class) pairs")
-    print(f"image-wise accuracy (J 0.25, 30 deg): {res['image_accuracy'] * 100:.2f}%")
+    print(f"image-wise accuracy (J 0.25, 30 deg): {res['image_accuracy'] * 100:.2f}%"
+          + (f"   (no-learning baseline {base['image_accuracy'] * 100:.2f}%)" if base else ""))
     inst = res.get("by_instance")
     if inst:
         seen, unseen = inst["seen"], inst["unseen"]
         print(f"  instances seen in training:   {_pct(seen['image_accuracy'])} of {seen['images']} images")
         print(f"  unseen (object-wise):         {_pct(unseen['image_accuracy'])} of {unseen['images']} images")
-    print("accuracy at Jaccard (angle 30 deg):  " + "  ".join(
-        f"{k}: {v * 100:.2f}%" for k, v in res["accuracy_jaccard"].items()))
-    print("accuracy at angle (Jaccard 0.25):    " + "  ".join(
-        f"{k} deg: {v * 100:.2f}%" for k, v in res["accuracy_angle"].items()))
+    print(f"(image, class) pairs: {res['accuracy'] * 100:.2f}% correct, {res['recall'] * 100:.2f}% detected"
+          + (f" ({res['recall_without_threshold'] * 100:.2f}% without the presence threshold)"
+             if "recall_without_threshold" in res else ""))
+    for key, label, unit in (("accuracy_jaccard", "accuracy at Jaccard (angle 30 deg):  ", ""),
+                             ("accuracy_angle", "accuracy at angle (Jaccard 0.25):    ", " deg")):
+        print(label + "  ".join(f"{k}{unit}: {v * 100:.2f}%" for k, v in res[key].items()))
+        if base:
+            print("  baseline" + " " * (len(label) - 10) + "  ".join(
+                f"{k}{unit}: {v * 100:.2f}%" for k, v in base[key].items()))
     print(f"segmentation mIoU: {res['miou'] * 100:.2f} (objects only {res['miou_objects'] * 100:.2f})")
-    print("per class:")
+    fd = res["false_detections"]
+    if fd["images"]:
+        raw = res.get("false_detections_without_threshold")
+        print(f"false detections (a class the image does not hold): {fd['per_100_images']:.2f} per 100 images, "
+              f"{fd['count']} on {fd['images']} images"
+              + (f" ({raw['per_100_images']:.2f} without the presence threshold)" if raw else ""))
+    print(f"per class: {'network':>8} {'baseline':>9} {'false/100 without it':>21}")
     for name, acc in res["per_class_accuracy"].items():
-        print(f"  {name:<16} {acc * 100:6.2f}%")
+        b = f"{base['per_class_accuracy'][name] * 100:8.2f}%" if base else f"{'n/a':>9}"
+        f = fd["per_class"].get(name, {}).get("per_100_images", float("nan"))
+        print(f"  {name:<16} {acc * 100:6.2f}% {b} {_num(f):>21}")
     if res.get("latency_ms_median") is not None:
         print(f"latency median {res['latency_ms_median']:.1f} ms per image on {device}")
     return 0
@@ -79,3 +122,7 @@ def run(
 
 def _pct(x: float) -> str:
     return "n/a" if x != x else f"{x * 100:.2f}%"
+
+
+def _num(x: float) -> str:
+    return "n/a" if x != x else f"{x:.2f}"

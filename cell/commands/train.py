@@ -10,7 +10,8 @@ from pathlib import Path
 
 from perception.config import TrainConfig
 
-HELP = "train the attention grasp network (checkpoints: state_dict + config + classes + metrics)"
+HELP = ("train the attention grasp network (checkpoints: state_dict + config + classes + metrics), then choose "
+        "its detection presence threshold on the validation split")
 EXAMPLE = (
     "cell train --config cell/configs/train-light.yaml --data data/synth-train-multi "
     "--data data/synth-train-single --out runs/light\n"
@@ -22,7 +23,7 @@ EXAMPLE = (
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", required=True, metavar="FILE", help="training config YAML (cell/configs/train-*.yaml)")
     p.add_argument("--data", required=True, action="append", metavar="DIR",
-                   help="dataset folder in the Cornell layout with splits/ (repeatable)")
+                   help="dataset folder in the Cornell layout with splits/, or an OCID_grasp folder (repeatable)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder for last.pt, best.pt, run.json")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.add_argument("--init", metavar="CKPT", help="start from this checkpoint's weights with a fresh optimizer "
@@ -74,15 +75,18 @@ def run(
     progress: bool = True,
     command: str = "",
 ) -> int:
-    """Train `cfg` on the `split` lists of the dataset folders `data` into `out`; prints one line per epoch."""
+    """Train `cfg` on the `split` lists of the dataset folders `data` into `out`; prints one line per epoch and
+    the presence threshold chosen for best.pt on the validation split."""
     from perception.datasets import open_training_data
     from perception.device import resolve_device
+    from perception.model import resolve_config
     from perception.train import train
 
     # Per-epoch validation lines are part of what this command shows.
     logging.getLogger("perception.train").setLevel(logging.INFO)
     device = resolve_device(device)
-    sets = open_training_data(data, split, val_max_images=cfg.val_max_images, seed=cfg.seed)
+    rgbd = resolve_config({"n_classes": 2, **cfg.model})["input"] == "rgbd"
+    sets = open_training_data(data, split, val_max_images=cfg.val_max_images, seed=cfg.seed, load_depth=rgbd)
     res = train(
         cfg, sets.train_set, sets.val_set, out, resume=resume, init_checkpoint=init, device=device,
         command=command, progress=progress, preprocess={"input_width_px": sets.input_width_px},
@@ -94,4 +98,11 @@ def run(
               f"validation image-wise {val.get('image_accuracy', float('nan')) * 100:.2f}%, "
               f"mIoU {val.get('miou', float('nan')) * 100:.1f}")
     print(f"checkpoints: {res['best_path']} (best), {res['last_path']} (last)")
+    det = res.get("detection")
+    if det:
+        from perception.calibrate import ScoreCalibration
+
+        print(f"best.pt {ScoreCalibration(**det).describe()}")
+    else:
+        print("best.pt has no presence threshold (see the warning above): it reports every detection")
     return 0

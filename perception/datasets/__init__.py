@@ -58,15 +58,16 @@ def inspect_dataset(root: str | Path) -> dict:
     return inspect_cornell(root)
 
 
-def open_dataset(root: str | Path, split: str = "all") -> CornellDataset | OcidDataset:
+def open_dataset(root: str | Path, split: str = "all", *, load_depth: bool = False) -> CornellDataset | OcidDataset:
     """The dataset at `root` for evaluation: every image (`split` "all"), or the test list of its
-    "image" or "object" split (an OCID_grasp folder has one validation list, used for either)."""
+    "image" or "object" split (an OCID_grasp folder has one validation list, used for either);
+    `load_depth` reads each image's depth too (for an RGB-D model)."""
     fmt = detect_format(root)
     if fmt == "ocid":
-        return OcidDataset(root, split=None if split == "all" else "val")
+        return OcidDataset(root, split=None if split == "all" else "val", load_depth=load_depth)
     if split == "all":
-        return CornellDataset(root)
-    return CornellDataset(root, split="test", split_kind=split)
+        return CornellDataset(root, load_depth=load_depth)
+    return CornellDataset(root, split="test", split_kind=split, load_depth=load_depth)
 
 
 @dataclass(frozen=True)
@@ -82,19 +83,30 @@ class TrainingData:
 
 
 def open_training_data(
-    roots: Sequence[str | Path], split_kind: str = "image", *, val_max_images: int | None = None, seed: int = 0
+    roots: Sequence[str | Path],
+    split_kind: str = "image",
+    *,
+    val_max_images: int | None = None,
+    seed: int = 0,
+    load_depth: bool = False,
 ) -> TrainingData:
     """The train and test lists of `split_kind` ("image" or "object") of Cornell-layout folders `roots`,
-    each read as one data set; validation keeps a seeded subset of at most `val_max_images`."""
+    each read as one data set; validation keeps a seeded subset of at most `val_max_images`. `load_depth`
+    reads each image's depth too (for an RGB-D model). An OCID_grasp folder brings its own lists
+    (data_split/training_0.txt and validation_0.txt, whatever `split_kind`)."""
     train_parts, val_parts = [], []
     for d in roots:
+        if detect_format(d) == "ocid":
+            train_parts.append(OcidDataset(d, split="train", load_depth=load_depth))
+            val_parts.append(OcidDataset(d, split="val", load_depth=load_depth))
+            continue
         if not (Path(d) / "splits" / f"{split_kind}_train.txt").is_file():
             raise PerceptionError(
                 f"{d}: no splits/{split_kind}_train.txt; write the split lists with `cell dataset synth` "
                 "or perception.datasets.make_splits"
             )
-        train_parts.append(CornellDataset(d, split="train", split_kind=split_kind))
-        val_parts.append(CornellDataset(d, split="test", split_kind=split_kind))
+        train_parts.append(CornellDataset(d, split="train", split_kind=split_kind, load_depth=load_depth))
+        val_parts.append(CornellDataset(d, split="test", split_kind=split_kind, load_depth=load_depth))
     train_set = ConcatSamples(train_parts)
     return TrainingData(
         train_set=train_set,

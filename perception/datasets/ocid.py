@@ -252,6 +252,15 @@ class OcidDataset:
         """The sequence path of image i."""
         return self._entries[i].seq
 
+    @property
+    def has_object_ids(self) -> bool:
+        """True: an image's object id is its sequence (one arrangement of objects)."""
+        return True
+
+    def object_ids(self) -> set[str]:
+        """The sequences of this split's images."""
+        return {e.seq for e in self._entries}
+
     def __getitem__(self, i: int) -> Sample:
         if not -len(self) <= i < len(self):
             raise IndexError(f"index {i} out of range for {len(self)} OCID images")

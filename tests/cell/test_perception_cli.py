@@ -62,22 +62,40 @@ def test_synth_colour_variants_can_be_left_out(tmp_path, capsys):
 
 
 def test_train_then_eval(synth_dir, tmp_path, capsys):
-    """`cell train` writes checkpoints with the command recorded; `cell eval --json` reports the tables."""
+    """`cell train` writes checkpoints with the command recorded and best.pt's presence threshold chosen on the
+    validation split; `cell eval --json` reports the tables, false detections and the baseline;
+    `cell eval --set-threshold` stores a threshold chosen on its data."""
     cfg = tmp_path / "tiny.yaml"
     cfg.write_text("model: {backbone: resnet18, width: 0.25}\nepochs: 1\nlr: 1.0e-3\nbatch_size: 4\n"
                    "input_size: 64\nval_max_images: 2\n")
     out = tmp_path / "run"
     assert main(["train", "--config", str(cfg), "--data", str(synth_dir), "--out", str(out), "--no-progress"]) == 0
     assert (out / "best.pt").is_file() and (out / "last.pt").is_file()
-    capsys.readouterr()
+    assert "best.pt presence threshold" in capsys.readouterr().out
+
+    from perception.checkpoint import load_checkpoint
+
+    chosen = load_checkpoint(out / "best.pt")["detection"]
+    assert chosen["images"] == 2 and chosen["max_false_per_100_images"] == 1.0
+    assert chosen["data"] == "the validation split of the training data"
     assert main(["eval", "--checkpoint", str(out / "best.pt"), "--data", str(synth_dir), "--split", "image",
                  "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert set(res["accuracy_jaccard"]) == {"0.20", "0.25", "0.30", "0.35"}
     assert set(res["accuracy_angle"]) == {"10", "20", "30"}
     assert 0.0 <= res["miou"] <= 1.0
-
-    from perception.checkpoint import load_checkpoint
+    assert res["presence_threshold"] == chosen["presence_threshold"]
+    assert res["false_detections"]["images"] == res["n_images"]
+    assert set(res["false_detections"]["per_class"]) == set((synth_dir / "classes.txt").read_text().split()[1:])
+    assert set(res["baseline"]) >= {"accuracy", "image_accuracy", "accuracy_jaccard", "per_class_accuracy"}
+    assert main(["eval", "--checkpoint", str(out / "best.pt"), "--data", str(synth_dir), "--set-threshold",
+                 "--max-false-per-100", "0", "--json"]) == 0
+    cal = json.loads(capsys.readouterr().out)["calibration"]
+    stored = load_checkpoint(out / "best.pt")["detection"]
+    assert stored == cal and stored["images"] == 8 and stored["false_per_100_images"] == 0.0
+    assert main(["eval", "--checkpoint", str(out / "best.pt"), "--data", str(synth_dir)]) == 0
+    text = capsys.readouterr().out
+    assert "no-learning baseline" in text and "false detections" in text and "presence threshold" in text
 
     ck = load_checkpoint(out / "best.pt")
     assert "cell train" in ck["command"] and ck["preprocess"]["input_width_px"] == 128
