@@ -224,7 +224,8 @@ class GraspTrial(StepTask):
         assert self.frame is not None
         try:
             dets, labels = self._timed_compute(
-                self.dev.detector.detect_with_labels, self.frame.rgb, None, self.cfg.retries.grasp_candidates
+                self.dev.detector.detect_with_labels, self.frame.rgb, None, self.cfg.retries.grasp_candidates,
+                depth_m=self.frame.depth_m,
             )
         except CellError as e:
             raise TaskFailedError("device_fault", f"perception failed: {e}", device="perception") from None
