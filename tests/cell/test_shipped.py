@@ -45,6 +45,36 @@ def test_shipped_checkpoint_detects_in_a_simulated_frame():
     assert truth[round(g.y), round(g.x)] == cup_id  # the grasp centre lies on the cup
 
 
+# Scene seeds of the held-out check: the training data drew its scene seeds at random from [0, 2**31) (4000 of
+# them), so small seeds like these are not among them (see the README for the training commands).
+HELD_OUT = (("cup", 9001), ("stapler", 9002), ("screwdriver", 9003), ("tape", 9004), ("spectacle-case", 9005))
+
+
+def test_shipped_checkpoint_meets_the_rectangle_metric_on_held_out_scenes():
+    """On 5 rendered single-object scenes from held-out seeds, at full camera resolution, the shipped
+    detector's grasp for the object matches a true grasp (Jaccard > 0.25, angle < 30 deg) in at least 4."""
+    from cell.wiring import build_sim_world
+    from drivers.sim import sample_scene
+    from perception.datasets.synth import render_labelled
+    from perception.metrics import rectangle_match
+
+    cfg = load_config(shipped_config_path("sim.yaml"))
+    det = GraspDetector.from_checkpoint(shipped_checkpoint_path())
+    world = build_sim_world(cfg)
+    hits = []
+    try:
+        for name, seed in HELD_OUT:
+            world.reset(sample_scene(world.spec, mode="single", target=name, seed=seed), arm_q_rad=cfg.robot.home_rad)
+            world.set_object_tint(name, (1.0, 1.0, 1.0))
+            view = render_labelled(world, 640, 480, cfg.robot.gripper.stroke_m)
+            assert view.positives, name  # the scene has true grasps to match
+            found = [d for d in det.detect(view.rgb) if d.class_name == name]
+            hits.append(bool(found) and rectangle_match(found[0].grasp, view.positives, 0.25, 30.0))
+    finally:
+        world.close()
+    assert sum(hits) >= 4, dict(zip([n for n, _ in HELD_OUT], hits, strict=True))
+
+
 def test_shipped_sim_calibration_was_made_by_the_calibrate_command():
     """The simulated cell's calibration file exists, was made by `cell calibrate --sim` and is close to truth."""
     from drivers.sim import camera_pose
