@@ -1,17 +1,24 @@
-"""Perception benchmark: grasp-network latency per backbone, GraspDetector.detect, and training steps.
+"""Perception benchmark: grasp-network latency per backbone, the shipped detector on a rendered frame, and
+training steps.
 
     python tests/bench/bench_perception.py [--json] [--quick] [--runs N] [--threads N]
 
-Models come from the shipped training configs (`cell/configs/train-light.yaml`: ResNet-18 at width 0.5;
-`train-vgg16.yaml`: the paper's VGG16) plus MobileNetV2, all with fusion + attention at C3, random
-weights and 11 classes (background + the simulator's 10 objects). Latencies are forward passes in eval
-mode at 480x480 on the CPU with `torch.set_num_threads(2)`, medians over N runs after warm-up.
+Architecture rows: models from the shipped training configs (`cell/configs/train-light.yaml`: ResNet-18 at
+width 0.5; `train-vgg16.yaml`: the paper's VGG16) plus MobileNetV2, all with fusion + attention at C3,
+random weights and 11 classes (background + the simulator's 10 objects): forward passes in eval mode at
+480x480. Detector rows: the SHIPPED checkpoint (`cell/checkpoints/light.pt`) through `GraspDetector`, as
+the grasp trial runs it (`detect_with_labels(rgb, None, top_k)`, BatchNorm folded, the 640x480 frame
+resized to the width it was trained at and the results mapped back), on a multi-object scene rendered by
+the simulated cell (`cell.wiring.build_sim_world`, a target among distractors), and on a 480x480 crop of
+it (the latency budget's size). All on the CPU with `torch.set_num_threads(2)`, medians over N runs
+after warm-up.
 
 Baseline measured in the same run: a plain VGG16 conv stack (`perception.backbones.build_backbone
-("vgg16")`, no fusion, no heads) at the same size, so the ratios compare across machines. With CUDA
-the forward latencies are measured on the GPU too (skipped otherwise). The header and the JSON carry
-the 1-minute load average: with another CPU job running, torch's threads contend for the cores and the
-times inflate many-fold, so compare only runs on an otherwise idle machine.
+("vgg16")`, no fusion, no heads) at 480x480, so the ratios compare across machines. `--quick` (fewer
+runs) skips the two VGG16 rows, the slowest by far, and takes the light model's forward pass as the
+baseline instead. With CUDA the forward latencies are measured on the GPU too (skipped otherwise). The
+header and the JSON carry the 1-minute load average: with another CPU job running, torch's threads
+contend for the cores and the times inflate many-fold, so compare only runs on an otherwise idle machine.
 """
 
 from __future__ import annotations
@@ -29,9 +36,11 @@ from typing import Any
 import numpy as np
 import torch
 
+os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo is imported: the frame is rendered headless
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from cell.commands.train import load_train_config
+from cell.config import load_config, shipped_checkpoint_path, shipped_config_path
 from drivers.sim import OBJECT_CLASSES
 from perception.backbones import build_backbone
 from perception.detector import GraspDetector
@@ -47,6 +56,8 @@ TARGET = "cup"
 TARGET_CLASS = CLASS_NAMES.index(TARGET)
 LATENCY_SIZE_PX = 480
 DETECT_SIZE_PX = (640, 480)  # width, height: a camera frame
+SCENE_SEED = 5  # the rendered scene: the cup among 2-5 distractors
+TOP_K = 5  # grasp candidates per object, as the trial asks for (task.retries.grasp_candidates)
 CONFIGS = ROOT / "cell" / "configs"
 
 
@@ -155,10 +166,27 @@ def _train_step_time(cfg: dict[str, Any], lr: float, batch: int, size_px: int, r
     return _timed(step, runs, warmup)
 
 
+def _rendered_frame() -> np.ndarray:
+    """A 640x480 RGB frame of a multi-object scene, rendered by the simulated cell."""
+    from cell.wiring import build_sim_world
+    from drivers.sim import sample_scene
+
+    cfg = load_config(shipped_config_path("sim.yaml"))
+    world = build_sim_world(cfg)
+    try:
+        scene = sample_scene(world.spec, mode="multi", target=TARGET, seed=SCENE_SEED)
+        world.reset(scene, arm_q_rad=cfg.robot.home_rad)
+        w, h = DETECT_SIZE_PX
+        return world.render(w, h, rgb=True, depth=False).rgb
+    finally:
+        world.close()
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
-    ap.add_argument("--quick", action="store_true", help="2 runs after 1 warm-up each: checks that it works")
+    ap.add_argument("--quick", action="store_true",
+                    help="2 runs after 1 warm-up each and no VGG16 rows (the light model is the baseline)")
     ap.add_argument("--runs", type=int, default=10, help="timed runs per forward-latency measurement")
     ap.add_argument("--train-runs", type=int, default=5, help="timed training steps per measurement")
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
@@ -169,24 +197,31 @@ def main() -> int:
     configs = _model_configs()
     light_train = load_train_config(str(CONFIGS / "train-light.yaml"))
 
-    torch.manual_seed(0)
-    baseline = build_backbone("vgg16")
-    r: dict[str, Any] = {}
-    r["vgg16_backbone_median_ms"] = _ms(_forward_latency(baseline, LATENCY_SIZE_PX, runs, warmup, cpu, target=False))
-    r["vgg16_backbone_params_m"] = _n_params(baseline) / 1e6
+    r: dict[str, Any] = {"quick": bool(args.quick)}
+    baseline = None
+    if not args.quick:
+        torch.manual_seed(0)
+        baseline = build_backbone("vgg16")
+        r["vgg16_backbone_median_ms"] = _ms(_forward_latency(baseline, LATENCY_SIZE_PX, runs, warmup, cpu, False))
+        r["vgg16_backbone_params_m"] = _n_params(baseline) / 1e6
     models = {}
     for name, cfg in configs.items():
+        if args.quick and name == "vgg16":
+            continue
         torch.manual_seed(0)
         models[name] = build_model(cfg)
         r[f"{name}_latency_median_ms"] = _ms(_forward_latency(models[name], LATENCY_SIZE_PX, runs, warmup, cpu, True))
         r[f"{name}_params_m"] = _n_params(models[name]) / 1e6
 
-    detector = GraspDetector(models["light"], CLASS_NAMES)
-    w, h = DETECT_SIZE_PX
-    rgb = np.random.default_rng(0).integers(0, 256, size=(h, w, 3), dtype=np.uint8)
-    r["light_detect_median_ms"] = _ms(_timed(lambda: detector.detect(rgb), runs, warmup))
-    r["light_detect_target_median_ms"] = _ms(_timed(lambda: detector.detect(rgb, TARGET), runs, warmup))
-    r["light_detections_on_noise"] = len(detector.detect(rgb))
+    detector = GraspDetector.from_checkpoint(shipped_checkpoint_path())
+    r["shipped_input_width_px"] = detector.input_width_px
+    rgb = _rendered_frame()
+    crop = rgb[:, (rgb.shape[1] - LATENCY_SIZE_PX) // 2 :][:, :LATENCY_SIZE_PX]  # (480, 480, 3)
+    r["shipped_detect_median_ms"] = _ms(_timed(lambda: detector.detect_with_labels(rgb, None, TOP_K), runs, warmup))
+    r["shipped_detect_target_median_ms"] = _ms(_timed(lambda: detector.detect(rgb, target=TARGET), runs, warmup))
+    r["shipped_detect_480_median_ms"] = _ms(_timed(lambda: detector.detect_with_labels(crop, None, TOP_K), runs,
+                                                   warmup))
+    r["shipped_detections"] = sorted(d.class_name for d in detector.detect(rgb))
 
     r["light_train_step_b1_480_median_ms"] = _ms(_train_step_time(configs["light"], light_train.lr, 1, 480,
                                                                    train_runs, warmup))
@@ -200,23 +235,26 @@ def main() -> int:
     )
     r["light_train_step_batch_size"], r["light_train_step_input_px"] = shipped
 
-    base = r["vgg16_backbone_median_ms"]
-    for key in ("light_latency", "vgg16_latency", "mobilenet_v2_latency", "light_detect", "light_detect_target",
-                "light_train_step_b1_480", "light_train_step_b8_240"):
-        r[f"{key}_vs_vgg16_backbone"] = r[f"{key}_median_ms"] / base
+    base_key = "light_latency" if args.quick else "vgg16_backbone"
+    r["baseline"] = base_key
+    base = r[f"{base_key}_median_ms"]
+    for key in ("light_latency", "vgg16_latency", "mobilenet_v2_latency", "shipped_detect", "shipped_detect_target",
+                "shipped_detect_480", "light_train_step_b1_480", "light_train_step_b8_240"):
+        if f"{key}_median_ms" in r:
+            r[f"{key}_vs_baseline"] = r[f"{key}_median_ms"] / base
 
     if torch.cuda.is_available():
         gpu = torch.device("cuda")
         r["gpu_name"] = torch.cuda.get_device_name(gpu)
         gpu_runs = max(runs, 20) if not args.quick else runs
-        r["gpu_vgg16_backbone_median_ms"] = _ms(_forward_latency(baseline, LATENCY_SIZE_PX, gpu_runs, 3, gpu, False))
+        gpu_base = baseline if baseline is not None else models["light"]
+        r["gpu_baseline_median_ms"] = _ms(_forward_latency(gpu_base, LATENCY_SIZE_PX, gpu_runs, 3, gpu,
+                                                           baseline is None))
         for name, model in models.items():
             r[f"gpu_{name}_latency_median_ms"] = _ms(
                 _forward_latency(model, LATENCY_SIZE_PX, gpu_runs, 3, gpu, True)
             )
-            r[f"gpu_{name}_latency_vs_vgg16_backbone"] = (
-                r[f"gpu_{name}_latency_median_ms"] / r["gpu_vgg16_backbone_median_ms"]
-            )
+            r[f"gpu_{name}_latency_vs_baseline"] = r[f"gpu_{name}_latency_median_ms"] / r["gpu_baseline_median_ms"]
     else:
         r["gpu_name"] = None
 
@@ -228,32 +266,40 @@ def main() -> int:
         print(json.dumps(r))
         return 0
 
-    def row(label: str, key: str, ratio_key: str | None = None, note: str = "") -> tuple[str, str, str]:
-        ratio = f"{r[ratio_key]:.2f}x" if ratio_key else ""
+    def row(label: str, key: str, note: str = "") -> tuple[str, str, str]:
+        ratio_key = f"{key.removesuffix('_median_ms')}_vs_baseline"
+        ratio = f"{r[ratio_key]:.2f}x" if ratio_key in r else "1.00x"
         return label, f"{r[key]:.1f} ms", f"{ratio} {note}".strip()
 
-    rows = [
-        row("VGG16 conv stack alone (baseline)", "vgg16_backbone_median_ms", note="1.00x"),
-        row("light model (resnet18 x0.5)", "light_latency_median_ms", "light_latency_vs_vgg16_backbone",
-            f"{r['light_params_m']:.2f} M params"),
-        row("mobilenet_v2 model", "mobilenet_v2_latency_median_ms", "mobilenet_v2_latency_vs_vgg16_backbone",
+    rows = []
+    if not args.quick:
+        rows.append(row("VGG16 conv stack alone (baseline)", "vgg16_backbone_median_ms"))
+    rows += [
+        row("light model (resnet18 x0.5), random weights" + (" (baseline)" if args.quick else ""),
+            "light_latency_median_ms", f"{r['light_params_m']:.2f} M params"),
+        row("mobilenet_v2 model, random weights", "mobilenet_v2_latency_median_ms",
             f"{r['mobilenet_v2_params_m']:.2f} M params"),
-        row("vgg16 model (paper)", "vgg16_latency_median_ms", "vgg16_latency_vs_vgg16_backbone",
-            f"{r['vgg16_params_m']:.2f} M params"),
-        row(f"light detect {w}x{h}, all classes", "light_detect_median_ms", "light_detect_vs_vgg16_backbone",
-            f"{r['light_detections_on_noise']} detections"),
-        row(f"light detect {w}x{h}, target {TARGET}", "light_detect_target_median_ms",
-            "light_detect_target_vs_vgg16_backbone"),
-        row("light train step, batch 1 at 480x480", "light_train_step_b1_480_median_ms",
-            "light_train_step_b1_480_vs_vgg16_backbone"),
-        row("light train step, batch 8 at 240x240", "light_train_step_b8_240_median_ms",
-            "light_train_step_b8_240_vs_vgg16_backbone"),
+    ]
+    if not args.quick:
+        rows.append(row("vgg16 model (paper), random weights", "vgg16_latency_median_ms",
+                        f"{r['vgg16_params_m']:.2f} M params"))
+    seen = ", ".join(r["shipped_detections"]) or "nothing"
+    w, h = DETECT_SIZE_PX
+    rows += [
+        row(f"shipped detector, rendered {w}x{h} frame, all classes, top {TOP_K}", "shipped_detect_median_ms",
+            f"finds {seen}; net at {r['shipped_input_width_px']} px wide"),
+        row(f"shipped detector, rendered {w}x{h} frame, target {TARGET}", "shipped_detect_target_median_ms"),
+        row(f"shipped detector, {LATENCY_SIZE_PX}x{LATENCY_SIZE_PX} crop of it, all classes",
+            "shipped_detect_480_median_ms", "budget 100 ms"),
+        row("light train step, batch 1 at 480x480", "light_train_step_b1_480_median_ms"),
+        row("light train step, batch 8 at 240x240", "light_train_step_b8_240_median_ms"),
     ]
     if r["gpu_name"]:
-        rows.append(row("GPU: VGG16 conv stack (baseline)", "gpu_vgg16_backbone_median_ms", note="1.00x"))
+        rows.append(("GPU: " + ("light model (baseline)" if args.quick else "VGG16 conv stack (baseline)"),
+                     f"{r['gpu_baseline_median_ms']:.1f} ms", "1.00x"))
         for name in models:
-            rows.append(row(f"GPU: {name} model", f"gpu_{name}_latency_median_ms",
-                            f"gpu_{name}_latency_vs_vgg16_backbone"))
+            rows.append((f"GPU: {name} model", f"{r[f'gpu_{name}_latency_median_ms']:.1f} ms",
+                         f"{r[f'gpu_{name}_latency_vs_baseline']:.2f}x"))
     print(f"perception benchmark: forward at {LATENCY_SIZE_PX}x{LATENCY_SIZE_PX}, {r['threads']} CPU threads, "
           f"median of {runs} runs ({train_runs} training steps) after {warmup} warm-up, torch {torch.__version__}, "
           f"GPU: {r['gpu_name'] or 'none (skipped)'}; load average {r['load_average_1min']:.2f} "
