@@ -93,7 +93,7 @@ def test_train_then_eval(synth_dir, tmp_path, capsys):
     cal = json.loads(capsys.readouterr().out)["calibration"]
     stored = load_checkpoint(out / "best.pt")["detection"]
     assert stored == cal and stored["images"] == 8 and stored["false_per_100_images"] == 0.0
-    assert main(["eval", "--checkpoint", str(out / "best.pt"), "--data", str(synth_dir)]) == 0
+    assert main(["eval", "--checkpoint", str(out / "best.pt"), "--data", str(synth_dir), "--max-images", "3"]) == 0
     text = capsys.readouterr().out
     assert "no-learning baseline" in text and "false detections" in text and "presence threshold" in text
 
@@ -111,6 +111,19 @@ def test_train_then_eval(synth_dir, tmp_path, capsys):
     assert main(["train", "--config", str(cfg), "--data", str(synth_dir), "--out", str(out2), "--no-progress",
                  "--init", str(out / "best.pt")]) == 0
     assert "--init" in load_checkpoint(out2 / "last.pt")["command"]
+
+
+def test_rgbd_train_and_eval_read_the_depth(synth_dir, tmp_path, capsys):
+    """With model.input: rgbd, `cell train` reads each image's depth (the synthetic pcdNNNNd.tiff) and `cell eval`
+    hands it to the detector."""
+    cfg = tmp_path / "rgbd.yaml"
+    cfg.write_text("model: {backbone: resnet18, width: 0.25, input: rgbd}\nepochs: 1\nlr: 1.0e-3\n"
+                   "batch_size: 4\ninput_size: 64\nval_max_images: 2\n")
+    out = tmp_path / "run"
+    assert main(["train", "--config", str(cfg), "--data", str(synth_dir), "--out", str(out), "--no-progress"]) == 0
+    capsys.readouterr()
+    assert main(["eval", "--checkpoint", str(out / "best.pt"), "--data", str(synth_dir), "--max-images", "2"]) == 0
+    assert "RGB-D input" in capsys.readouterr().out
 
 
 def test_ablation_trains_each_row_and_writes_the_table(synth_dir, tmp_path, capsys):

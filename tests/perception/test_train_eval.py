@@ -278,3 +278,28 @@ def test_cornell_train_checkpoint_detector_evaluate(tmp_path: Path) -> None:
     assert 0.0 <= m["miou"] <= 1.0 and m["latency_ms_median"] > 0
     found = det.detect(data[0].image)
     assert all(d.class_name in data.class_names[1:] for d in found)
+
+
+def test_rgbd_model_trains_on_cornell_depth_and_evaluates(tmp_path: Path) -> None:
+    """model.input: rgbd trains on a Cornell folder's depth (pcdNNNNd.tiff, with NaN holes), its checkpoint says
+    so, and evaluation hands each image's depth to the detector; data without depth is one clear error."""
+    root = write_cornell(tmp_path / "cornell", n_images=4, size=(72, 96), seed=2, depth="tiff", depth_unit="m")
+    for tiff in root.glob("*/pcd*d.tiff"):  # holes, as a real sensor leaves
+        d = cv2.imread(str(tiff), cv2.IMREAD_UNCHANGED)
+        d[:5, :7] = np.nan
+        cv2.imwrite(str(tiff), d)
+    data = CornellDataset(root, load_depth=True)
+    views = GraspTrainingSet(data, input_size=48, model_config={"n_classes": 4, "input": "rgbd", **TINY_CFG})
+    item = views[0]
+    assert item["depth"].shape == (48, 48) and torch.isnan(item["depth"]).any()
+    cfg = TrainConfig(model={**TINY_CFG, "input": "rgbd"}, epochs=1, lr=1e-3, batch_size=2, input_size=48)
+    res = train(cfg, data, data, tmp_path / "run", progress=False)
+    det = GraspDetector.from_checkpoint(res["best_path"])
+    assert det.needs_depth and load_checkpoint(res["best_path"])["model_config"]["input"] == "rgbd"
+    m = evaluate(det, data, measure_latency=False)
+    assert m["n_pairs"] == 4 and 0.0 <= m["accuracy"] <= 1.0
+    with pytest.raises(PerceptionError, match=r"has no depth") as e:
+        evaluate(det, CornellDataset(root), measure_latency=False)
+    assert "\n" not in str(e.value)
+    with pytest.raises(PerceptionError, match=r"model.input: rgbd\) but sample '01/pcd0100r.png' has no depth"):
+        train(cfg, CornellDataset(root), None, tmp_path / "nodepth", progress=False)
