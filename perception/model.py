@@ -523,11 +523,13 @@ class AttentionGraspNet(nn.Module):
             if not classes:
                 results.append([])
                 continue
-            # log p(class) = logit - logsumexp over classes, pixel by pixel; averaged over each object's mask.
-            log_norm = torch.logsumexp(seg_logits[b].float(), dim=0)  # (H, W)
-            presence = {
-                c: float((seg_logits[b, c].float() - log_norm)[labels == c].exp().mean()) for c in classes
-            }
+            # p(class) = 1 / sum_k exp(logit_k - logit_class), averaged over the object's own pixels only:
+            # objects cover a few per cent of the image, and a softmax over all of it cost ~10 ms on the CPU.
+            presence = {}
+            for c in classes:
+                rows, cols = (labels == c).nonzero(as_tuple=True)
+                on = seg_logits[b][:, rows, cols].float()  # (K, n)
+                presence[c] = float((1.0 / torch.exp(on - on[c]).sum(0)).mean())
             if min_presence is not None:
                 classes = [c for c in classes if presence[c] >= min_presence]
                 if not classes:
