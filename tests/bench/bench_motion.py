@@ -5,6 +5,10 @@
 Prints a table of medians; the baseline measured in the same run is one bare Pinocchio forward
 kinematics call (the unit every IK iteration and collision check pays), so ratios are comparable
 across machines.
+
+The collision check is timed twice: on uniformly random configurations, most of which collide and
+return at the first colliding pair, and on collision-free ones, where every pair is tested -- the cost
+the planner pays on every sample of a path it accepts.
 """
 
 from __future__ import annotations
@@ -57,11 +61,13 @@ def main() -> int:
         fk_t.append(time.perf_counter() - t0)
 
     # IK over random reachable (in-limit, collision-free) TCP poses, from home.
-    goals = []
+    goals, free_q, drawn = [], [], 0
     while len(goals) < args.poses:
         q = rng.uniform(model.lower_rad, model.upper_rad)
+        drawn += 1
         if not model.in_collision(q):
             goals.append(model.fk(q))
+            free_q.append(q)
     ik_t, ok = [], 0
     for T in goals:
         t0 = time.perf_counter()
@@ -73,10 +79,18 @@ def main() -> int:
         ik_t.append(time.perf_counter() - t0)
         ok += good
 
-    col_t = []
+    col_t, col_hits = [], 0
     for _ in range(2000):
         q = rng.uniform(model.lower_rad, model.upper_rad)
-        col_t.append(_timed(model.in_collision, q)[0])
+        dt, hit = _timed(model.in_collision, q)
+        col_t.append(dt)
+        col_hits += hit
+    # The full check: collision-free configurations (the IK goals' own), each pair tested.
+    free_t = []
+    for q in free_q * max(1, 2000 // len(free_q)):
+        dt, hit = _timed(model.in_collision, q)
+        assert not hit
+        free_t.append(dt)
 
     seg_t = []
     for _ in range(500):
@@ -111,6 +125,10 @@ def main() -> int:
         "ik_success_rate": ok / len(goals),
         "ik_poses": len(goals),
         "collision_check_median_us": statistics.median(col_t) * us,
+        "collision_check_random_colliding_fraction": col_hits / len(col_t),
+        "collision_check_free_median_us": statistics.median(free_t) * us,
+        "collision_check_free_p95_us": float(np.percentile(free_t, 95)) * us,
+        "collision_free_fraction_of_random_q": len(free_q) / drawn,
         "collision_pairs": model.n_collision_pairs,
         "ruckig_segment_median_us": statistics.median(seg_t) * us,
         "grasp_plan_median_ms": statistics.median(plan_t) * ms if plan_t else float("nan"),
@@ -125,8 +143,10 @@ def main() -> int:
         ("forward kinematics (baseline)", res["fk_median_us"], "us", 1.0),
         ("IK solve, median", res["ik_median_ms"] * 1e3, "us", res["ik_median_ms"] * 1e3 / res["fk_median_us"]),
         ("IK solve, p95", res["ik_p95_ms"] * 1e3, "us", res["ik_p95_ms"] * 1e3 / res["fk_median_us"]),
-        ("collision check", res["collision_check_median_us"], "us",
+        ("collision check, random q", res["collision_check_median_us"], "us",
          res["collision_check_median_us"] / res["fk_median_us"]),
+        ("collision check, free q (full)", res["collision_check_free_median_us"], "us",
+         res["collision_check_free_median_us"] / res["fk_median_us"]),
         ("ruckig segment", res["ruckig_segment_median_us"], "us",
          res["ruckig_segment_median_us"] / res["fk_median_us"]),
         ("grasp plan, median", res["grasp_plan_median_ms"] * 1e3, "us",
@@ -137,7 +157,10 @@ def main() -> int:
         print(f"{name:<32} {v:>12.1f} {unit:>5} {ratio:>10.1f}")
     print(f"IK success rate {res['ik_success_rate']:.4f} over {res['ik_poses']} poses; "
           f"{res['grasp_plans']} grasp plans timed, {res['grasp_plans_refused']} refused (unreachable/colliding); "
-          f"{res['collision_pairs']} collision pairs")
+          f"{res['collision_pairs']} collision pairs; "
+          f"{100 * res['collision_check_random_colliding_fraction']:.0f}% of the random q collide (their check "
+          f"stops at the first hit), the free q are the IK goals ({len(free_q)}, each timed "
+          f"{len(free_t) // len(free_q)}x)")
     return 0
 
 
