@@ -16,56 +16,77 @@ labelled ones because they fell between two of them.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from cell.core.errors import ConfigError
+from drivers.sim.textures import Texture
 
 __all__ = [
+    "ALONG_X",
+    "ALONG_Y",
+    "LABEL_ANGLE_STEP_DEG",
+    "LABEL_SPACING_M",
+    "LOW_TCP_Z_M",
+    "MAX_GRASP_WIDTH_M",
+    "MAX_OBJECT_TEXTURES",
     "OBJECTS",
     "OBJECT_CLASSES",
     "OBJECT_NAMES",
     "GraspLabel",
     "ObjectModel",
     "Part",
+    "angle_count",
+    "closing_angles",
     "flipped",
     "object_model",
+    "positions_along",
+    "quat_about",
+    "ring_parts",
+    "rod_part",
+    "top_down_grasp",
     "world_grasps",
+    "z_onto",
 ]
 
 # Grasp heights assume the default gripper: the TCP sits this far back from the fingertips, and the
 # fingertips stay this far above the table so that a top-down grasp never pushes into it.
 _TCP_INSET_M = 0.012
 _TIP_CLEARANCE_M = 0.004
-_LOW_TCP_Z_M = _TCP_INSET_M + _TIP_CLEARANCE_M
+LOW_TCP_Z_M = _TCP_INSET_M + _TIP_CLEARANCE_M
 
 _IDENTITY_QUAT = (1.0, 0.0, 0.0, 0.0)
 
+# Grasps wider than this are not labelled: the default gripper's 0.085 m stroke less 5 mm a side.
+MAX_GRASP_WIDTH_M = 0.075
+MAX_OBJECT_TEXTURES = 2
 LABEL_SPACING_M = 0.01  # between neighbouring labels of a family of grasps along a line
 LABEL_ANGLE_STEP_DEG = 15.0  # between neighbouring labels of a family of grasps about an axis
 
 
-def _quat_about(axis: tuple[float, float, float], angle_rad: float) -> tuple[float, float, float, float]:
+def quat_about(axis: tuple[float, float, float], angle_rad: float) -> tuple[float, float, float, float]:
     a = np.asarray(axis, float)
     a /= np.linalg.norm(a)
     s = math.sin(angle_rad / 2)
     return (math.cos(angle_rad / 2), float(a[0] * s), float(a[1] * s), float(a[2] * s))
 
 
-_ALONG_X = _quat_about((0, 1, 0), math.pi / 2)  # a cylinder's / capsule's axis (local z) laid along x
-_ALONG_Y = _quat_about((1, 0, 0), -math.pi / 2)  # ... laid along y
+ALONG_X = quat_about((0, 1, 0), math.pi / 2)  # a cylinder's / capsule's axis (local z) laid along x
+ALONG_Y = quat_about((1, 0, 0), -math.pi / 2)  # ... laid along y
 
 
-def _z_onto(direction: np.ndarray) -> tuple[float, float, float, float]:
+def z_onto(direction: np.ndarray) -> tuple[float, float, float, float]:
     """The quaternion turning the local z axis onto `direction`."""
     d = np.asarray(direction, float) / np.linalg.norm(direction)
     axis = np.cross((0.0, 0.0, 1.0), d)
     s = float(np.linalg.norm(axis))
     if s < 1e-12:
         return _IDENTITY_QUAT if d[2] > 0 else (0.0, 1.0, 0.0, 0.0)
-    return _quat_about(tuple(axis / s), math.atan2(s, float(d[2])))
+    return quat_about(tuple(axis / s), math.atan2(s, float(d[2])))
 
 
 @dataclass(frozen=True)
@@ -86,7 +107,18 @@ class Part:
     quat: tuple[float, float, float, float] = _IDENTITY_QUAT  # (w, x, y, z)
     rgba: tuple[float, float, float, float] = (0.5, 0.5, 0.5, 1.0)
     contact: str = "all"
-    texture: str | None = None  # a texture of the world's asset list ("grain"), tinted by rgba
+    # A texture tinted by rgba: "grain" (the world's shared matte grain) or "@0", "@1" (the object's own
+    # `ObjectModel.textures`, in that order).
+    texture: str | None = None
+    # Material: specular and shininess in [0, 1] (None: the default material, or 0.2 with a texture);
+    # texrepeat: the texture's repeats per metre (None: twice across each face).
+    specular: float | None = None
+    shininess: float | None = None
+    texrepeat: float | None = None
+
+    @property
+    def has_material(self) -> bool:
+        return self.texture is not None or self.specular is not None or self.shininess is not None
 
     @property
     def has_mass(self) -> bool:
@@ -155,9 +187,29 @@ class ObjectModel:
     grasps: tuple[GraspLabel, ...] = field(default=())
     # 4: sliding and torsional friction; 6 adds rolling friction, for round things lying on their side.
     condim: int = 4
+    # The object's own textures (`Part.texture` "@0" is the first); at most `MAX_OBJECT_TEXTURES`.
+    textures: tuple[Texture, ...] = ()
+    # A family instance's seed (None: the fixed Table V model) and its shape variant in words.
+    seed: int | None = None
+    variant: str = ""
+    # What makes two models the same body in a world (equal keys: equal geometry and looks).
+    key: str = ""
+    # A family instance's drawn parameters, as (name, value) pairs (the family's `RANGES` keys, variant).
+    params: tuple[tuple[str, float | str], ...] = ()
+
+    @property
+    def identity(self) -> str:
+        """The object's identity for object-wise splits: its name, or name#seed for a family instance."""
+        return self.name if self.seed is None else f"{self.name}#{self.seed}"
 
     def bounds_m(self) -> tuple[np.ndarray, np.ndarray]:
         """Axis-aligned bounds of the whole object in its own frame: (lower (3,), upper (3,))."""
+        lo, hi = self._bounds
+        return lo.copy(), hi.copy()
+
+    @functools.cached_property
+    def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        # Scene sampling asks for the footprint at every placement try: computed once per model.
         boxes = [p.aabb_m() for p in self.parts]
         return np.min([b[0] for b in boxes], axis=0), np.max([b[1] for b in boxes], axis=0)
 
@@ -172,7 +224,7 @@ class ObjectModel:
         return float(self.bounds_m()[1][2])
 
 
-def _top_down(x_m: float, y_m: float, tcp_z_m: float, closing_angle_rad: float, width_m: float) -> GraspLabel:
+def top_down_grasp(x_m: float, y_m: float, tcp_z_m: float, closing_angle_rad: float, width_m: float) -> GraspLabel:
     """A vertical grasp from above: approach = -z of the object, closing direction at
     `closing_angle_rad` from the object's x axis in its xy plane."""
     c, s = math.cos(closing_angle_rad), math.sin(closing_angle_rad)
@@ -195,7 +247,7 @@ def world_grasps(model: ObjectModel, T_world_object: np.ndarray) -> list[tuple[n
     return [(T_world_object @ g.T_object_grasp, g.width_m) for g in model.grasps]
 
 
-def _ring(
+def ring_parts(
     r_out_m: float,
     r_in_m: float,
     z0_m: float,
@@ -204,6 +256,7 @@ def _ring(
     rgba: tuple[float, ...],
     contact: str = "all",
     texture: str | None = None,
+    **material: float | None,
 ) -> tuple[Part, ...]:
     """A hollow cylinder (cup wall, tape roll) as `n` boxes whose outer faces form a regular n-gon.
 
@@ -222,16 +275,17 @@ def _ring(
                 "box",
                 (half_t, half_len, half_h),
                 (r_mid * math.cos(th), r_mid * math.sin(th), z0_m + half_h),
-                _quat_about((0, 0, 1), th),
+                quat_about((0, 0, 1), th),
                 rgba,
                 contact,
                 texture,
+                **material,
             )
         )
     return tuple(parts)
 
 
-def _angles(n: int, skip_deg: tuple[float, ...] = (), skip_within_deg: float = 0.0) -> list[float]:
+def closing_angles(n: int, skip_deg: tuple[float, ...] = (), skip_within_deg: float = 0.0) -> list[float]:
     """n closing angles evenly over [-90, 90) deg, minus those within `skip_within_deg` of `skip_deg`."""
     out = []
     for k in range(n):
@@ -242,20 +296,23 @@ def _angles(n: int, skip_deg: tuple[float, ...] = (), skip_within_deg: float = 0
     return out
 
 
-def _along(x0_m: float, x1_m: float) -> list[float]:
+def positions_along(x0_m: float, x1_m: float) -> list[float]:
     """Positions from x0 to x1 (both included) at most `LABEL_SPACING_M` apart, evenly spaced."""
     n = max(1, math.ceil(round((x1_m - x0_m) / LABEL_SPACING_M, 9)))
     return [x0_m + (x1_m - x0_m) * k / n for k in range(n + 1)]
 
 
-def _n_angles(span_deg: float = 180.0) -> int:
+def angle_count(span_deg: float = 180.0) -> int:
     return round(span_deg / LABEL_ANGLE_STEP_DEG)
 
 
-def _rod(p0_m, p1_m, radius_m: float, rgba: tuple[float, ...]) -> Part:
-    """A capsule from `p0_m` to `p1_m` (segment end points, object frame)."""
+def rod_part(p0_m, p1_m, radius_m: float, rgba: tuple[float, ...], **look) -> Part:
+    """A capsule from `p0_m` to `p1_m` (segment end points, object frame); `look`: Part's texture and
+    material fields."""
     a, b = np.asarray(p0_m, float), np.asarray(p1_m, float)
-    return Part("capsule", (radius_m, float(np.linalg.norm(b - a)) / 2), tuple((a + b) / 2), _z_onto(b - a), rgba)
+    return Part(
+        "capsule", (radius_m, float(np.linalg.norm(b - a)) / 2), tuple((a + b) / 2), z_onto(b - a), rgba, **look
+    )
 
 
 def _stapler(cid: int) -> ObjectModel:
@@ -266,7 +323,7 @@ def _stapler(cid: int) -> ObjectModel:
         Part("box", (0.015, 0.017, 0.012), (-0.06, 0.0, 0.024), rgba=black),  # hinge block
         Part("box", (0.008, 0.016, 0.004), (0.06, 0.0, 0.016), rgba=black),  # anvil nose
     )
-    grasps = tuple(_top_down(x, 0.0, _LOW_TCP_Z_M, math.pi / 2, 0.036) for x in _along(-0.03, 0.045))
+    grasps = tuple(top_down_grasp(x, 0.0, LOW_TCP_Z_M, math.pi / 2, 0.036) for x in positions_along(-0.03, 0.045))
     return ObjectModel("stapler", cid, 0.25, 0.7, parts, grasps)
 
 
@@ -275,18 +332,21 @@ def _cup(cid: int) -> ObjectModel:
     handle_r, handle_x = 0.005, 0.056
     parts = (
         Part("cylinder", (r_out, bottom / 2), (0.0, 0.0, bottom / 2), rgba=blue),
-        *_ring(r_out, r_in, bottom, h, 16, blue),
+        *ring_parts(r_out, r_in, bottom, h, 16, blue),
         # Handle on +x: two horizontal bars and an upright.
-        _rod((r_out - 0.002, 0.0, 0.072), (handle_x, 0.0, 0.072), handle_r, blue),
-        _rod((r_out - 0.002, 0.0, 0.028), (handle_x, 0.0, 0.028), handle_r, blue),
-        _rod((handle_x, 0.0, 0.028), (handle_x, 0.0, 0.072), handle_r, blue),
+        rod_part((r_out - 0.002, 0.0, 0.072), (handle_x, 0.0, 0.072), handle_r, blue),
+        rod_part((r_out - 0.002, 0.0, 0.028), (handle_x, 0.0, 0.028), handle_r, blue),
+        rod_part((handle_x, 0.0, 0.028), (handle_x, 0.0, 0.072), handle_r, blue),
     )
     diameter = [
-        _top_down(0.0, 0.0, h - 0.03, a, 2 * r_out) for a in _angles(_n_angles(), skip_deg=(0.0,), skip_within_deg=35)
+        top_down_grasp(0.0, 0.0, h - 0.03, a, 2 * r_out)
+        for a in closing_angles(angle_count(), skip_deg=(0.0,), skip_within_deg=35)
     ]
     # Rim grasps (one finger inside) all round but the handle's side.
     rim = [
-        _top_down((r_out + r_in) / 2 * math.cos(th), (r_out + r_in) / 2 * math.sin(th), h - 0.008, th, r_out - r_in)
+        top_down_grasp(
+            (r_out + r_in) / 2 * math.cos(th), (r_out + r_in) / 2 * math.sin(th), h - 0.008, th, r_out - r_in
+        )
         for th in (math.radians(d) for d in range(60, 301, 30))
     ]
     return ObjectModel("cup", cid, 0.2, 0.6, parts, (*diameter, *rim))
@@ -298,12 +358,12 @@ def _mouse(cid: int) -> ObjectModel:
         # A flat sole hidden inside the shell: the mouse rests flat instead of rocking on a point.
         Part("box", (0.033, 0.018, 0.006), (0.0, 0.0, 0.006), rgba=grey),
         Part("ellipsoid", (0.052, 0.029, 0.02), (0.0, 0.0, 0.02), rgba=grey, texture="grain"),
-        Part("cylinder", (0.005, 0.003), (0.03, 0.0, 0.0335), _ALONG_Y, dark, contact="none"),  # wheel
+        Part("cylinder", (0.005, 0.003), (0.03, 0.0, 0.0335), ALONG_Y, dark, contact="none"),  # wheel
     )
     # Across the shell, the opening following the ellipse's width at x.
     grasps = tuple(
-        _top_down(x, 0.0, _LOW_TCP_Z_M, math.pi / 2, 2 * 0.029 * math.sqrt(1 - (x / 0.052) ** 2))
-        for x in _along(-0.02, 0.02)
+        top_down_grasp(x, 0.0, LOW_TCP_Z_M, math.pi / 2, 2 * 0.029 * math.sqrt(1 - (x / 0.052) ** 2))
+        for x in positions_along(-0.02, 0.02)
     )
     return ObjectModel("mouse", cid, 0.09, 0.5, parts, grasps)
 
@@ -315,7 +375,7 @@ def _ring_pull_can(cid: int) -> ObjectModel:
         Part("cylinder", (r - 0.003, 0.003), (0.0, 0.0, h - 0.003), rgba=silver),  # lid
         Part("box", (0.012, 0.006, 0.0008), (0.008, 0.0, h + 0.0008), rgba=silver, contact="none"),  # ring pull
     )
-    grasps = tuple(_top_down(0.0, 0.0, h - 0.03, a, 2 * r) for a in _angles(_n_angles()))
+    grasps = tuple(top_down_grasp(0.0, 0.0, h - 0.03, a, 2 * r) for a in closing_angles(angle_count()))
     return ObjectModel("ring-pull-can", cid, 0.35, 0.5, parts, grasps)
 
 
@@ -327,7 +387,7 @@ def _toothbrush(cid: int) -> ObjectModel:
         Part("box", (0.016, 0.006, 0.004), (0.084, 0.0, 0.004), rgba=cyan),  # head
         Part("box", (0.013, 0.0055, 0.006), (0.084, 0.0, 0.014), rgba=white),  # bristles
     )
-    grasps = tuple(_top_down(x, 0.0, _LOW_TCP_Z_M, math.pi / 2, 0.014) for x in _along(-0.075, 0.015))
+    grasps = tuple(top_down_grasp(x, 0.0, LOW_TCP_Z_M, math.pi / 2, 0.014) for x in positions_along(-0.075, 0.015))
     return ObjectModel("toothbrush", cid, 0.02, 0.5, parts, grasps)
 
 
@@ -336,12 +396,13 @@ def _corkscrew(cid: int) -> ObjectModel:
     r = 0.012
     # T-handle lying on the table; the worm slopes down to rest its tip on the table.
     parts = (
-        Part("capsule", (r, 0.045), (0.0, 0.0, r), _ALONG_X, wood),
-        _rod((0.0, 0.01, r), (0.0, 0.075, 0.0045), 0.0045, steel),
+        Part("capsule", (r, 0.045), (0.0, 0.0, r), ALONG_X, wood),
+        rod_part((0.0, 0.01, r), (0.0, 0.075, 0.0045), 0.0045, steel),
     )
     # Either side of the worm (a pad over it would land on the steel).
     grasps = tuple(
-        _top_down(x, 0.0, _LOW_TCP_Z_M, math.pi / 2, 2 * r) for x in (*_along(-0.04, -0.02), *_along(0.02, 0.04))
+        top_down_grasp(x, 0.0, LOW_TCP_Z_M, math.pi / 2, 2 * r)
+        for x in (*positions_along(-0.04, -0.02), *positions_along(0.02, 0.04))
     )
     return ObjectModel("corkscrew", cid, 0.07, 0.6, parts, grasps, condim=6)
 
@@ -349,20 +410,20 @@ def _corkscrew(cid: int) -> ObjectModel:
 def _lipstick(cid: int) -> ObjectModel:
     gold, black, r = (0.85, 0.68, 0.25, 1.0), (0.12, 0.05, 0.08, 1.0), 0.011
     parts = (
-        Part("cylinder", (r, 0.025), (-0.0125, 0.0, r), _ALONG_X, gold),  # case
-        Part("cylinder", (r, 0.0125), (0.025, 0.0, r), _ALONG_X, black),  # cap
+        Part("cylinder", (r, 0.025), (-0.0125, 0.0, r), ALONG_X, gold),  # case
+        Part("cylinder", (r, 0.0125), (0.025, 0.0, r), ALONG_X, black),  # cap
     )
-    grasps = tuple(_top_down(x, 0.0, _LOW_TCP_Z_M, math.pi / 2, 2 * r) for x in _along(-0.025, 0.025))
+    grasps = tuple(top_down_grasp(x, 0.0, LOW_TCP_Z_M, math.pi / 2, 2 * r) for x in positions_along(-0.025, 0.025))
     return ObjectModel("lipstick", cid, 0.03, 0.5, parts, grasps, condim=6)
 
 
 def _screwdriver(cid: int) -> ObjectModel:
     yellow, steel, r = (0.95, 0.8, 0.1, 1.0), (0.7, 0.7, 0.72, 1.0), 0.015
     parts = (
-        Part("capsule", (r, 0.035), (-0.04, 0.0, r), _ALONG_X, yellow),  # handle
-        Part("capsule", (0.003, 0.05), (0.05, 0.0, r), _ALONG_X, steel),  # shaft
+        Part("capsule", (r, 0.035), (-0.04, 0.0, r), ALONG_X, yellow),  # handle
+        Part("capsule", (0.003, 0.05), (0.05, 0.0, r), ALONG_X, steel),  # shaft
     )
-    grasps = tuple(_top_down(x, 0.0, _LOW_TCP_Z_M, math.pi / 2, 2 * r) for x in _along(-0.065, -0.015))
+    grasps = tuple(top_down_grasp(x, 0.0, LOW_TCP_Z_M, math.pi / 2, 2 * r) for x in positions_along(-0.065, -0.015))
     return ObjectModel("screwdriver", cid, 0.1, 0.6, parts, grasps, condim=6)
 
 
@@ -371,14 +432,14 @@ def _tape(cid: int) -> ObjectModel:
     # The ring's boxes touch everything but the table; it rests on two thin unseen discs (one per
     # face, should it land upside down), 4 contacts instead of 80.
     parts = (
-        *_ring(r_out, r_in, 0.0, h, 20, orange, contact="not_table", texture="grain"),
+        *ring_parts(r_out, r_in, 0.0, h, 20, orange, contact="not_table", texture="grain"),
         Part("cylinder", (r_out, 0.0005), (0.0, 0.0, 0.0005), rgba=(0, 0, 0, 0), contact="table_only"),
         Part("cylinder", (r_out, 0.0005), (0.0, 0.0, h - 0.0005), rgba=(0, 0, 0, 0), contact="table_only"),
     )
-    diameter = [_top_down(0.0, 0.0, _LOW_TCP_Z_M, a, 2 * r_out) for a in _angles(_n_angles())]
+    diameter = [top_down_grasp(0.0, 0.0, LOW_TCP_Z_M, a, 2 * r_out) for a in closing_angles(angle_count())]
     r_mid = (r_out + r_in) / 2
     rim = [
-        _top_down(r_mid * math.cos(th), r_mid * math.sin(th), _LOW_TCP_Z_M, th, r_out - r_in)
+        top_down_grasp(r_mid * math.cos(th), r_mid * math.sin(th), LOW_TCP_Z_M, th, r_out - r_in)
         for th in (math.radians(d) for d in range(0, 360, 30))
     ]
     return ObjectModel("tape", cid, 0.06, 0.8, parts, (*diameter, *rim))
@@ -392,7 +453,7 @@ def _spectacle_case(cid: int) -> ObjectModel:
         Part("cylinder", (half_w, half_h), (-0.0625, 0.0, half_h), rgba=purple, texture="grain"),
         Part("cylinder", (half_w, half_h), (0.0625, 0.0, half_h), rgba=purple, texture="grain"),
     )
-    grasps = tuple(_top_down(x, 0.0, 0.02, math.pi / 2, 2 * half_w) for x in _along(-0.06, 0.06))
+    grasps = tuple(top_down_grasp(x, 0.0, 0.02, math.pi / 2, 2 * half_w) for x in positions_along(-0.06, 0.06))
     return ObjectModel("spectacle-case", cid, 0.12, 0.6, parts, grasps)
 
 
@@ -412,7 +473,7 @@ _BUILDERS = (
 OBJECTS: dict[str, ObjectModel] = {}
 for _i, _build in enumerate(_BUILDERS, start=1):
     _m = _build(_i)
-    OBJECTS[_m.name] = _m
+    OBJECTS[_m.name] = dataclasses.replace(_m, key=_m.name)
 
 OBJECT_NAMES: tuple[str, ...] = tuple(OBJECTS)
 # Class ids of segmentation masks: 0 = background (table, robot, fixtures), then Table V's order.
