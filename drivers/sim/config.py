@@ -19,9 +19,11 @@ from cell.core.validate import ConfigSection, FieldError
 from cell.robot.config import BoxConfig
 
 __all__ = [
+    "MAX_CLUTTER",
     "SimArmConfig",
     "SimCameraConfig",
     "SimGripperConfig",
+    "SimRandomisation",
     "SimWorldSpec",
     "camera_pose",
     "depression_angle_deg",
@@ -56,6 +58,68 @@ def tray_fixtures(
         BoxConfig("tray_wall_e", (inner_m, wall_m, height_m), (cx, cy + half, height_m / 2)),
         BoxConfig("tray_wall_w", (inner_m, wall_m, height_m), (cx, cy - half, height_m / 2)),
     )
+
+
+_ALL_HUES = (0.0, 360.0)
+# The texture kinds of drivers.sim.textures (TABLE_TEXTURES, OBJECT_TEXTURES; "image": a procedural
+# picture, a background that is no table).
+_TABLE_TEXTURES = ("plain", "wood", "checks", "noise", "cloth", "image")
+_OBJECT_TEXTURES = ("plain", "stripes", "checks", "noise", "gradient")
+MAX_CLUTTER = 8  # texture slots are made for this many clutter bodies
+
+
+@dataclass(frozen=True)
+class SimRandomisation(ConfigSection):
+    """Domain randomisation of the simulated scenes (the `sim.randomise:` section), drawn per scene from
+    its seed. All off by default, so `cell run --sim` sees the cell as configured; `cell dataset synth
+    --randomise` turns them on for training data.
+
+    `hue_range_deg` (wrapping at 360, e.g. [300, 60]) bounds the hues of sampled objects, clutter and
+    the table; `table_textures` and `object_textures` the texture kinds drawn: leave some out of a
+    training set to test on unseen looks.
+    """
+
+    SECTION: ClassVar[str] = "sim.randomise"
+
+    table: bool = False  # the table's colour and texture
+    lights: bool = False  # number of lights, direction, intensity, colour temperature, shadows on/off
+    camera_pose: bool = False  # tripod height, depression, yaw and roll jitter (bounds below)
+    intrinsics: bool = False  # focal length and principal point jitter (bounds below)
+    clutter: tuple[int, int] = field(default=(0, 0), metadata={"min": 0, "max": MAX_CLUTTER, "length": 2})
+    hue_range_deg: tuple[float, float] = field(default=_ALL_HUES, metadata={"min": 0.0, "max": 360.0, "length": 2})
+    table_textures: tuple[str, ...] = _TABLE_TEXTURES
+    object_textures: tuple[str, ...] = _OBJECT_TEXTURES
+    camera_height_m: float = field(default=0.05, metadata={"min": 0.0, "max": 0.3})  # +- this
+    camera_depression_deg: float = field(default=5.0, metadata={"min": 0.0, "max": 20.0})
+    camera_yaw_deg: float = field(default=3.0, metadata={"min": 0.0, "max": 30.0})
+    camera_roll_deg: float = field(default=3.0, metadata={"min": 0.0, "max": 30.0})
+    focal_fraction: float = field(default=0.04, metadata={"min": 0.0, "max": 0.3})  # +- this share of f
+    principal_fraction: float = field(default=0.01, metadata={"min": 0.0, "max": 0.1})  # +- of the image size
+
+    def validate(self) -> None:
+        lo, hi = self.clutter
+        if lo > hi:
+            raise FieldError("clutter", f"expected [min, max] with min <= max, found {list(self.clutter)}")
+        if self.hue_range_deg[0] == self.hue_range_deg[1]:
+            raise FieldError("hue_range_deg", f"expected two different hues, found {list(self.hue_range_deg)}")
+        for key, kinds, allowed in (
+            ("table_textures", self.table_textures, _TABLE_TEXTURES),
+            ("object_textures", self.object_textures, _OBJECT_TEXTURES),
+        ):
+            bad = [k for k in kinds if k not in allowed]
+            if not kinds or bad:
+                raise FieldError(key, f"expected some of {', '.join(allowed)}, found {list(kinds)}")
+
+    @property
+    def any(self) -> bool:
+        """Whether anything about a scene's looks is randomised."""
+        return self.table or self.lights or self.camera_pose or self.intrinsics or self.clutter[1] > 0
+
+    @staticmethod
+    def everything(**changes) -> SimRandomisation:
+        """All randomisations on (with up to four clutter objects), then `changes`."""
+        base = {"table": True, "lights": True, "camera_pose": True, "intrinsics": True, "clutter": (0, 4)}
+        return SimRandomisation(**{**base, **changes})
 
 
 @dataclass(frozen=True)
@@ -104,8 +168,18 @@ class SimWorldSpec(ConfigSection):
     noslip_iterations: int = field(default=4, metadata={"min": 0, "max": 50})
     solver_iterations: int = field(default=50, metadata={"min": 1, "max": 1000})
     settle_s: float = field(default=0.3, metadata={"min": 0.0, "max": 5.0})  # physics run after reset()
+    # Which objects scenes hold: the ten fixed Table V models ("fixed", what the shipped checkpoint was
+    # trained on) or instances of the object families drawn per scene ("sampled"), their seeds from
+    # [instance_seeds[0], instance_seeds[1]) (keep a training set's and a test set's ranges apart).
+    objects: str = field(default="fixed", metadata={"choices": ("fixed", "sampled")})
+    instance_seeds: tuple[int, int] = field(default=(0, 100_000), metadata={"min": 0, "length": 2})
+    randomise: SimRandomisation = field(default_factory=SimRandomisation)
 
     def validate(self) -> None:
+        if self.instance_seeds[0] >= self.instance_seeds[1]:
+            raise FieldError(
+                "instance_seeds", f"expected [first, end) with first < end, found {list(self.instance_seeds)}"
+            )
         x0, y0, x1, y1 = self.scene_region_m
         if not (x0 < x1 and y0 < y1):
             raise FieldError(

@@ -1,9 +1,12 @@
 """The MJCF text of the simulated cell: the table, the robot built from its description (with the
 calibration board on the flange while calibrating), the tripod camera and the Table V objects.
 
-Every object class has one body in the model; objects a scene does not use are parked far away (see
-`PARK_ORIGIN_M`), so a new scene needs no recompilation. The names below are how `SimWorld` finds the
-bodies, joints and actuators again in the compiled model.
+Every object class has one body in the model (the fixed model, or the family instance a scene uses);
+objects a scene does not use are parked far away (see `PARK_ORIGIN_M`), so a new scene of the same
+models needs no recompilation. Clutter bodies follow the objects. The layout of textures is the same
+whatever the objects: two texture slots per class and per possible clutter body, and the table's, whose
+pixels `SimWorld` writes after compiling; so a recompiled model renders in the same OpenGL context.
+The names below are how `SimWorld` finds the bodies, joints and actuators again in the compiled model.
 """
 
 from __future__ import annotations
@@ -17,26 +20,33 @@ import numpy as np
 from cell.core.errors import ConfigError
 from cell.core.geometry import rpy_matrix
 from drivers.sim._mujoco import load_mujoco
-from drivers.sim.config import SimArmConfig, SimCameraConfig, SimWorldSpec, camera_pose
-from drivers.sim.objects import OBJECTS, ObjectModel
+from drivers.sim.config import MAX_CLUTTER, SimArmConfig, SimCameraConfig, SimWorldSpec, camera_pose
+from drivers.sim.looks import LIGHT_SLOTS
+from drivers.sim.objects import MAX_OBJECT_TEXTURES, OBJECT_NAMES, OBJECTS, ObjectModel
 
 if TYPE_CHECKING:
+    from collections.abc import Mapping, Sequence
+
     from cell.robot.description import RobotDescription
 
 __all__ = [
     "CAMERA_NAME",
+    "CLUTTER_PREFIX",
     "GRIPPER_ACTUATOR",
     "GRIPPER_TENDON",
     "HIDDEN_GROUP",
     "OBJECT_PREFIX",
+    "OBJECT_TEXTURE_PX",
     "PAD_LEFT",
     "PAD_RIGHT",
     "PARK_ORIGIN_M",
     "PARK_SPACING_M",
+    "TABLE_TEXTURE_PX",
     "TCP_SITE",
     "FlangeBoard",
     "build_mjcf",
     "quat_from_matrix",
+    "texture_name",
 ]
 
 CAMERA_NAME = "tripod"
@@ -45,6 +55,9 @@ GRIPPER_ACTUATOR = "gripper"
 PAD_LEFT, PAD_RIGHT = "pad_left", "pad_right"
 TCP_SITE = "tcp"
 OBJECT_PREFIX = "obj_"
+CLUTTER_PREFIX = "clutter_"
+OBJECT_TEXTURE_PX = 128  # side of each object texture slot
+TABLE_TEXTURE_PX = 512
 # Parked objects wait here, outside every camera's view, without contacts and with gravity compensated.
 PARK_ORIGIN_M = np.array([8.0, 8.0, 2.0])
 PARK_SPACING_M = 0.5
@@ -231,14 +244,54 @@ def _contact_attrs(bits: tuple[int, int]) -> str:
     return f'contype="{bits[0]}" conaffinity="{bits[1]}"'
 
 
-def _object_body(obj: ObjectModel, park_m: np.ndarray) -> list[str]:
+def texture_name(owner: str, slot: int) -> str:
+    """The MJCF name of texture slot `slot` of object or clutter `owner` (its model's name)."""
+    return f"{owner}/tex{slot}"
+
+
+def _materials(obj: ObjectModel) -> list[str]:
+    """The materials of an object's parts that have one (a texture, or their own specular/shininess)."""
+    out = []
+    for k, p in enumerate(obj.parts):
+        if not p.has_material:
+            continue
+        tex = ""
+        if p.texture == "grain":
+            tex = 'texture="grain" '
+        elif p.texture is not None:
+            tex = f'texture="{texture_name(obj.name, int(p.texture[1:]))}" '
+        repeat = (
+            'texrepeat="2 2"'
+            if p.texrepeat is None
+            else f'texrepeat="{_f(p.texrepeat)} {_f(p.texrepeat)}" texuniform="true"'
+        )
+        spec = 0.2 if p.specular is None else p.specular
+        shine = 0.2 if p.shininess is None else p.shininess
+        out.append(
+            f'<material name="{obj.name}/{k}" {tex}rgba="{_v(p.rgba)}" {repeat} specular="{_f(spec)}" '
+            f'shininess="{_f(shine)}"/>'
+        )
+    return out
+
+
+def _texture_slots(owner: str) -> list[str]:
+    # Pixels are written after compilation (SimWorld); until then a slot is plain white.
+    return [
+        f'<texture name="{texture_name(owner, i)}" type="2d" builtin="flat" width="{OBJECT_TEXTURE_PX}" '
+        f'height="{OBJECT_TEXTURE_PX}" rgb1="1 1 1"/>'
+        for i in range(MAX_OBJECT_TEXTURES)
+    ]
+
+
+def _object_body(obj: ObjectModel, park_m: np.ndarray, body_name: str | None = None) -> list[str]:
     total = sum(p.volume_m3 for p in obj.parts if p.has_mass)
+    body_name = body_name or OBJECT_PREFIX + obj.name
     lines = [
-        f'<body name="{OBJECT_PREFIX}{obj.name}" pos="{_v(park_m)}">',
-        f'<freejoint name="{OBJECT_PREFIX}{obj.name}"/>',
+        f'<body name="{body_name}" pos="{_v(park_m)}">',
+        f'<freejoint name="{body_name}"/>',
     ]
     for k, p in enumerate(obj.parts):
-        look = f'material="{obj.name}/{k}"' if p.texture else f'rgba="{_v(p.rgba)}"'
+        look = f'material="{obj.name}/{k}"' if p.has_material else f'rgba="{_v(p.rgba)}"'
         common = (
             f'name="{obj.name}/{k}" type="{p.shape}" size="{_v(p.size_m)}" pos="{_v(p.pos_m)}" '
             f'quat="{_v(p.quat)}" {look}'
@@ -277,10 +330,20 @@ def _tripod(spec: SimWorldSpec, R_world_cv: np.ndarray) -> list[str]:
 
 
 def build_mjcf(
-    desc: RobotDescription, spec: SimWorldSpec, arm: SimArmConfig | None = None, board: FlangeBoard | None = None
+    desc: RobotDescription,
+    spec: SimWorldSpec,
+    arm: SimArmConfig | None = None,
+    board: FlangeBoard | None = None,
+    objects: Mapping[str, ObjectModel] | None = None,
+    clutter: Sequence[ObjectModel] = (),
 ) -> str:
-    """The MJCF text of the whole cell for robot `desc` in world `spec` (with `board` on the flange)."""
+    """The MJCF text of the whole cell for robot `desc` in world `spec` (with `board` on the flange),
+    one body per object class (`objects` by class name, the fixed models where it names none) and one
+    per `clutter` object."""
     arm = arm or SimArmConfig()
+    if len(clutter) > MAX_CLUTTER:
+        raise ConfigError(f"at most {MAX_CLUTTER} clutter objects, got {len(clutter)}")
+    models = [(objects or {}).get(name, OBJECTS[name]) for name in OBJECT_NAMES]
     prismatic = [j for j in desc.joints if j.type == "prismatic"]
     if len(prismatic) != 2:
         raise ConfigError(f"the sim gripper needs exactly two prismatic finger joints, found {len(prismatic)}")
@@ -319,13 +382,9 @@ def build_mjcf(
         # Fine grain for matte surfaces (leather, paper, plastic), tinted by each part's colour.
         '<texture name="grain" type="2d" builtin="flat" rgb1="1 1 1" rgb2="1 1 1" mark="random" random="0.2" '
         'markrgb="0.8 0.8 0.8" width="128" height="128"/>',
-        *(
-            f'<material name="{obj.name}/{k}" texture="{p.texture}" rgba="{_v(p.rgba)}" texrepeat="2 2" '
-            'specular="0.2" shininess="0.2"/>'
-            for obj in OBJECTS.values()
-            for k, p in enumerate(obj.parts)
-            if p.texture
-        ),
+        *(line for obj in (*models, *clutter) for line in _materials(obj)),
+        *(line for name in OBJECT_NAMES for line in _texture_slots(name)),
+        *(line for k in range(MAX_CLUTTER) for line in _texture_slots(f"clutter-{k}")),
         *(_board_assets(board) if board is not None else ()),
         "</asset>",
         "<worldbody>",
@@ -333,6 +392,11 @@ def build_mjcf(
         f'dir="{_v((-0.25, -0.35, -1.6))}" diffuse="0.5 0.5 0.5" specular="0.1 0.1 0.1" castshadow="true"/>',
         f'<light name="fill" pos="{_v(light_target + (-0.6, -0.5, 1.2))}" dir="{_v((0.6, 0.5, -1.2))}" '
         'diffuse="0.2 0.2 0.2" specular="0 0 0" castshadow="false"/>',
+        # Two more lights, off unless a randomised scene switches them on.
+        f'<light name="{LIGHT_SLOTS[2]}" type="directional" pos="{_v(light_target + (0.4, -0.4, 1.4))}" '
+        'dir="-0.4 0.4 -1.4" diffuse="0.2 0.2 0.2" specular="0 0 0" castshadow="false" active="false"/>',
+        f'<light name="{LIGHT_SLOTS[3]}" pos="{_v(light_target + (-0.4, 0.4, 1.4))}" dir="0.4 -0.4 -1.4" '
+        'diffuse="0.2 0.2 0.2" specular="0 0 0" castshadow="false" active="false"/>',
         # The table top is a plane (its collision is infinite: nothing goes below the table anywhere);
         # the slab below is only for looks.
         f'<geom name="table_top" type="plane" pos="{_f(tx)} {_f(ty)} {_f(top)}" size="{_f(sx / 2)} {_f(sy / 2)} '
@@ -358,8 +422,10 @@ def build_mjcf(
     base += _robot_body(desc, roots[0], None, arm, pads, board)
     base.append("</body>")
     lines += base
-    for k, obj in enumerate(OBJECTS.values()):
+    for k, obj in enumerate(models):
         lines += _object_body(obj, PARK_ORIGIN_M + (k * PARK_SPACING_M, 0.0, 0.0))
+    for k, obj in enumerate(clutter):
+        lines += _object_body(obj, PARK_ORIGIN_M + (k * PARK_SPACING_M, PARK_SPACING_M, 0.0), f"{CLUTTER_PREFIX}{k}")
     lines.append("</worldbody>")
     lines += [
         "<tendon>",

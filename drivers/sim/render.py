@@ -28,6 +28,8 @@ __all__ = ["OffscreenRenderer", "RenderOutput", "SceneMasks", "intrinsics_from_f
 
 log = logging.getLogger(__name__)
 
+_MAX_GEOMS = 2000  # of one abstract scene: the cell with a crowded table stays well below
+
 
 @dataclass(frozen=True)
 class SceneMasks:
@@ -85,15 +87,20 @@ class OffscreenRenderer:
     """RGB and depth from one pass, segmentation from a second; usable from any thread (the caller
     holds the world's lock, and the GL context is made current only for the duration of a call)."""
 
-    def __init__(self, model: mujoco.MjModel, width_px: int, height_px: int, camera_id: int) -> None:
+    def __init__(
+        self, model: mujoco.MjModel, width_px: int, height_px: int, camera_id: int,
+        texture_keys: dict[int, Any] | None = None,
+    ) -> None:
+        """`texture_keys`: what each texture of `model` holds (see `sync`); the context starts with them."""
         mujoco = load_mujoco()
+        self.texture_keys: dict[int, Any] = dict(texture_keys or {})
         self.width_px, self.height_px = width_px, height_px
         self._gl = _gl_context(width_px, height_px)
         with self._current():
             self._con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
             mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._con)
             self._con.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
-        self._scene = mujoco.MjvScene(model, maxgeom=2000)
+        self._scene = mujoco.MjvScene(model, maxgeom=_MAX_GEOMS)
         self._opt = mujoco.MjvOption()
         self._opt.geomgroup[HIDDEN_GROUP] = 0
         self._cam = mujoco.MjvCamera()
@@ -111,6 +118,30 @@ class OffscreenRenderer:
         self._rgb = np.empty((height_px, width_px, 3), np.uint8)
         self._depth = np.empty((height_px, width_px), np.float32)
         self._seg = np.empty((height_px, width_px, 3), np.uint8)
+
+    def rebind(self, model: mujoco.MjModel, texture_keys: dict[int, Any]) -> None:
+        """Render `model` (a recompiled cell with the same texture and mesh layout) from now on: a new
+        abstract scene, the context's copy of the materials refreshed, the textures synced; the OpenGL
+        context and its buffers are kept (making them again is the slow part)."""
+        mujoco = load_mujoco()
+        self._scene = mujoco.MjvScene(model, maxgeom=_MAX_GEOMS)
+        self.sync(model, texture_keys)
+
+    def sync(self, model: mujoco.MjModel, texture_keys: dict[int, Any]) -> None:
+        """Bring the context up to `model`'s materials and textures: `texture_keys` names what each
+        texture of `model.tex_data` holds; those this context holds otherwise are uploaded."""
+        mujoco = load_mujoco()
+        n = model.nmat
+        con = self._con
+        con.mat_texid[: n * model.mat_texid.shape[1]] = model.mat_texid.reshape(-1)
+        con.mat_texuniform[:n] = model.mat_texuniform
+        con.mat_texrepeat[: 2 * n] = model.mat_texrepeat.reshape(-1)
+        stale = [t for t, key in texture_keys.items() if self.texture_keys.get(t) != key]
+        if stale:
+            with self._current():
+                for t in stale:
+                    mujoco.mjr_uploadTexture(model, con, int(t))
+                    self.texture_keys[t] = texture_keys[t]
 
     def _current(self) -> Any:
         if hasattr(self._gl, "as_current"):
