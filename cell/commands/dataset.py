@@ -16,6 +16,8 @@ if TYPE_CHECKING:
 HELP = "render synthetic grasp datasets in the simulated cell, or validate and count a dataset"
 EXAMPLE = (
     "cell dataset synth --out data/synth-train --images 3000 --scene multi --seed 1\n"
+    "cell dataset synth --out data/fam-train --images 3000 --scene multi --seed 1 --objects sampled "
+    "--instance-seeds 0:100000 --randomise --hue-range 0:300 --empty-fraction 0.05\n"
     "cell dataset inspect data/synth-train --json"
 )
 
@@ -38,6 +40,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                      help="colour variants objects may wear, e.g. 0,1,3,4 (default all five); a training set "
                           "without one leaves every instance in that tint unseen, for object-wise figures")
     syn.add_argument("--no-splits", action="store_true", help="do not write the image/object split lists")
+    fam = syn.add_argument_group(
+        "object families and randomisation",
+        "(defaults: the config's sim section, which ships fixed models and no randomisation)",
+    )
+    fam.add_argument("--objects", choices=("fixed", "sampled"),
+                     help="the ten fixed models, or instances of the object families drawn per scene")
+    fam.add_argument("--instance-seeds", metavar="FIRST:END",
+                     help="family instances come from seeds in [FIRST, END): keep a test set's range apart from "
+                          "training's for novel instances (default 0:100000)")
+    fam.add_argument("--randomise", action="store_true",
+                     help="randomise the table, lights, camera pose and intrinsics, with 0-4 clutter objects")
+    fam.add_argument("--clutter", metavar="MIN:MAX", help="non-class clutter objects per scene, e.g. 0:4 (background)")
+    fam.add_argument("--hue-range", metavar="LO:HI",
+                     help="hues (deg, wrapping at 360) of sampled objects, clutter and the table, e.g. 0:300 for "
+                          "training and 300:360 for a novel-appearance set")
+    fam.add_argument("--table-textures", metavar="KIND,...",
+                     help="table textures drawn with --randomise: plain, wood, checks, noise, cloth, image")
+    fam.add_argument("--object-textures", metavar="KIND,...",
+                     help="textures of sampled objects: plain, stripes, checks, noise, gradient")
+    fam.add_argument("--empty-fraction", type=float, default=0.0, metavar="F",
+                     help="share of images holding none of the ten classes (everything background)")
     ins = sub.add_parser("inspect", help="validate a dataset folder and print its counts",
                          description="validate a dataset folder and print its counts")
     ins.add_argument("root", help="dataset folder")
@@ -54,6 +77,11 @@ def main(args: argparse.Namespace) -> int:
     options = SynthOptions(
         out=args.out, images=args.images, scene=args.scene, seed=args.seed, width_px=args.width,
         height_px=args.height, variants=_variants(args.variants), splits=not args.no_splits,
+        objects=args.objects, instance_seeds=_pair(args.instance_seeds, "--instance-seeds", int),
+        randomise=args.randomise, clutter=_pair(args.clutter, "--clutter", int),
+        hue_range_deg=_pair(args.hue_range, "--hue-range", float),
+        table_textures=_names(args.table_textures), object_textures=_names(args.object_textures),
+        empty_fraction=args.empty_fraction,
     )
     return run(cfg, options, command=command_line(args))
 
@@ -70,10 +98,61 @@ class SynthOptions(ConfigSection):
     height_px: int = 480
     variants: tuple[int, ...] | None = None  # colour variants objects may wear (None: all)
     splits: bool = True  # write the image-/object-wise split lists
+    # Object families and randomisation (None: the config's sim section).
+    objects: Literal["fixed", "sampled"] | None = None
+    instance_seeds: tuple[int, int] | None = None
+    randomise: bool = False  # everything in sim.randomise on (SimRandomisation.everything)
+    clutter: tuple[int, int] | None = None
+    hue_range_deg: tuple[float, float] | None = None
+    table_textures: tuple[str, ...] | None = None
+    object_textures: tuple[str, ...] | None = None
+    empty_fraction: float = 0.0
 
     def validate(self) -> None:
         if not (32 <= self.width_px <= 4096 and 32 <= self.height_px <= 4096):
             raise ConfigError(f"--width/--height must be within 32..4096 px, got {self.width_px}x{self.height_px}")
+
+
+def _pair(text: str | None, option: str, kind: type) -> tuple | None:
+    """'A:B' -> (A, B) of `kind`; None stays None."""
+    if text is None:
+        return None
+    parts = text.split(":")
+    try:
+        if len(parts) != 2:
+            raise ValueError(text)
+        return (kind(parts[0]), kind(parts[1]))
+    except ValueError:
+        raise ConfigError(f"{option} expects two numbers as A:B, such as 0:300, got {text!r}") from None
+
+
+def _names(text: str | None) -> tuple[str, ...] | None:
+    return None if text is None else tuple(t.strip() for t in text.split(",") if t.strip())
+
+
+def synth_world_spec(spec, options: SynthOptions):
+    """The world spec `spec` with the families and randomisation `options` asks for (a bad value is one
+    ConfigError naming the option)."""
+    import dataclasses
+
+    from cell.core.validate import FieldError
+    from drivers.sim.config import SimRandomisation
+
+    o = options
+    r = SimRandomisation.everything() if o.randomise else spec.randomise
+    changes = {
+        "clutter": o.clutter, "hue_range_deg": o.hue_range_deg, "table_textures": o.table_textures,
+        "object_textures": o.object_textures,
+    }
+    options_of = {"clutter": "--clutter", "hue_range_deg": "--hue-range", "table_textures": "--table-textures",
+                  "object_textures": "--object-textures", "objects": "--objects", "instance_seeds": "--instance-seeds"}
+    try:
+        r = dataclasses.replace(r, **{k: v for k, v in changes.items() if v is not None})
+        top = {"objects": o.objects, "instance_seeds": o.instance_seeds}
+        return dataclasses.replace(spec, randomise=r, **{k: v for k, v in top.items() if v is not None})
+    except FieldError as e:
+        key = e.key.split(".")[-1].split("[")[0]
+        raise ConfigError(f"{options_of.get(key, key)}: {e.detail}") from None
 
 
 def _variants(text: str | None) -> tuple[int, ...] | None:
@@ -95,12 +174,12 @@ def run(cfg: CellConfig, options: SynthOptions, command: str = "") -> int:
     o = options
     if not cfg.is_sim:
         raise ConfigError(f"{cfg.source}: has no sim section; `cell dataset synth` renders in the simulated cell")
-    world = SimWorld(description_of(cfg), sim_world_spec(cfg))
+    world = SimWorld(description_of(cfg), synth_world_spec(sim_world_spec(cfg), o))
     try:
         stats = write_synthetic(
             world, o.out, n_images=o.images, scene_mode=o.scene, seed=o.seed,
             width_px=o.width_px, height_px=o.height_px, max_opening_m=cfg.robot.gripper.stroke_m,
-            arm_q_rad=cfg.robot.home_rad, command=command, variants=o.variants,
+            arm_q_rad=cfg.robot.home_rad, command=command, variants=o.variants, empty_fraction=o.empty_fraction,
         )
     finally:
         world.close()

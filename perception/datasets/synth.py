@@ -218,10 +218,10 @@ class LabelledView:
 def render_labelled(world: Any, width_px: int, height_px: int, max_opening_m: float) -> LabelledView:
     """Render the current state of `world` (a `drivers.sim.SimWorld`, reset to a scene) and label the grasp
     frames of every object in it (`label_grasps`)."""
-    from drivers.sim import OBJECT_CLASSES, object_model  # rendering only (see DESIGN)
+    from drivers.sim import OBJECT_CLASSES  # rendering only (see DESIGN)
 
     T_world_camera = world.camera_pose()
-    K = camera_matrix(world.camera_fovy_deg(), width_px, height_px)
+    K = world.intrinsics(width_px, height_px).K  # the scene's intrinsics jitter included
     r = world.render(width_px, height_px, rgb=True, depth=True, masks=True)
     inst = r.masks.instance_id
     pad_px = PAD_THICKNESS_M * K[0, 0] / max(float(np.nanmedian(r.depth_m)), 0.1)
@@ -232,7 +232,8 @@ def render_labelled(world: Any, width_px: int, height_px: int, max_opening_m: fl
     occluded = tilted = 0
     for k, (name, T_world_object) in enumerate(world.object_poses().items(), start=1):
         own = r.masks.instance_names.index(name) if name in r.masks.instance_names else k
-        frames = [(T_world_object @ g.T_object_grasp, g.width_m) for g in object_model(name).grasps]
+        # The world's model of the object: a family instance's own grasp frames, or the fixed model's.
+        frames = [(T_world_object @ g.T_object_grasp, g.width_m) for g in world.object_model(name).grasps]
         labels = label_grasps(frames, inst, own, T_world_camera, K, max_opening_m=max_opening_m, pad_px=pad_px)
         pos += labels.positives
         neg += labels.negatives
@@ -253,6 +254,19 @@ def _write_rects(path: Path, rects: list[GraspRect]) -> None:
     path.write_text("\n".join(lines) + ("\n" if lines else ""))
 
 
+def _spec_lines(spec: Any) -> str:
+    """synth.txt lines saying which objects and randomisation the world's scenes drew from."""
+    r = getattr(spec, "randomise", None)
+    if r is None:
+        return ""
+    return (
+        f"objects: {spec.objects}\ninstance_seeds: {spec.instance_seeds[0]}:{spec.instance_seeds[1]}\n"
+        f"randomise: table={r.table} lights={r.lights} camera_pose={r.camera_pose} intrinsics={r.intrinsics} "
+        f"clutter={r.clutter[0]}:{r.clutter[1]}\nhue_range_deg: {r.hue_range_deg[0]:g}:{r.hue_range_deg[1]:g}\n"
+        f"table_textures: {','.join(r.table_textures)}\nobject_textures: {','.join(r.object_textures)}\n"
+    )
+
+
 def write_synthetic(
     world: Any,
     out: str | Path,
@@ -267,6 +281,7 @@ def write_synthetic(
     progress: bool = True,
     command: str = "",
     variants: Sequence[int] | None = None,
+    empty_fraction: float = 0.0,
 ) -> SynthStats:
     """Render `n_images` scenes from `world` (a `drivers.sim.SimWorld`) into `out` in the Cornell layout.
 
@@ -275,6 +290,11 @@ def write_synthetic(
     `synth.txt` (how it was made). Deterministic by `seed`. ``variants``: the indices into
     `COLOUR_VARIANTS` that objects may wear (default all); leaving one out of a training set makes
     every instance in that tint unseen, for an object-wise figure on a test set that has it.
+
+    Scenes come from `world.spec`: with `sim.objects: sampled` each object is a family instance (its
+    identity in `objects.txt` is name#instance-seed, and it wears no tint), and `sim.randomise` adds
+    clutter and randomised looks. ``empty_fraction``: the share of images holding none of the classes
+    (their objects.txt entry is "none").
     """
     from drivers.sim import OBJECT_CLASSES, sample_scene  # rendering only (see DESIGN)
 
@@ -287,6 +307,9 @@ def write_synthetic(
         )
     if scene_mode not in ("single", "multi"):
         raise PerceptionError(f"--scene must be single or multi, got {scene_mode!r}")
+    if not 0.0 <= empty_fraction <= 1.0:
+        raise PerceptionError(f"--empty-fraction must be within 0..1, got {empty_fraction}")
+    sampled = getattr(world.spec, "objects", "fixed") == "sampled"
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if any(out.glob("[0-9][0-9]/pcd*r.png")):
@@ -306,8 +329,9 @@ def write_synthetic(
             stem = f"pcd{folder * 100 + i % 100:04d}"
             d = out / f"{folder:02d}"
             d.mkdir(exist_ok=True)
-            scene = sample_scene(world.spec, mode=scene_mode, seed=int(rng.integers(2**31)))
-            tints = {p.name: allowed[int(rng.integers(len(allowed)))] for p in scene.objects}
+            mode = "empty" if empty_fraction > 0 and rng.random() < empty_fraction else scene_mode
+            scene = sample_scene(world.spec, mode=mode, seed=int(rng.integers(2**31)))
+            tints = {p.name: 0 if sampled else allowed[int(rng.integers(len(allowed)))] for p in scene.objects}
             for name, v in tints.items():
                 world.set_object_tint(name, COLOUR_VARIANTS[v])
             world.reset(scene, arm_q_rad=arm_q_rad)
@@ -317,8 +341,12 @@ def write_synthetic(
             cv2.imwrite(str(d / f"{stem}mask.png"), view.class_id.astype(np.uint8))
             _write_rects(d / f"{stem}cpos.txt", view.positives)
             _write_rects(d / f"{stem}cneg.txt", view.negatives)
-            target = scene.objects[0].name
-            objects_lines.append(f"{stem} {target}#{tints[target]}")
+            if not scene.objects:
+                objects_lines.append(f"{stem} none")
+            else:
+                target = scene.objects[0].name
+                ident = world.object_model(target).identity if sampled else f"{target}#{tints[target]}"
+                objects_lines.append(f"{stem} {ident}")
             stats.images += 1
             stats.positives += len(view.positives)
             stats.negatives += len(view.negatives)
@@ -335,6 +363,7 @@ def write_synthetic(
     (out / "synth.txt").write_text(
         f"command: {command}\nimages: {n_images}\nscene: {scene_mode}\nseed: {seed}\n"
         f"variants: {' '.join(map(str, allowed))}\n"
+        f"{_spec_lines(world.spec)}empty_fraction: {empty_fraction}\n"
         f"positives: {stats.positives}\nnegatives: {stats.negatives}\n"
         # How the corner files read: p0-p1 the closing direction, p1-p2 a jaw plate (the readers' default).
         f"plate_edge: {DEFAULT_PLATE_EDGE}\n"
