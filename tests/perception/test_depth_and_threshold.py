@@ -204,3 +204,19 @@ def test_detector_drops_detections_below_the_stored_threshold(tmp_path) -> None:
     assert [d.class_name for d in strict.without_threshold().detect(rgb)] == ["mouse"]
     store_detection(path, {"presence_threshold": 0.7})
     assert [d.class_name for d in GraspDetector.from_checkpoint(path).detect(rgb)] == ["mouse"]
+
+
+def test_a_checkpoint_from_before_the_input_key_stays_compatible(tmp_path) -> None:
+    """A checkpoint whose model config predates `input` loads as an RGB model and passes the architecture check
+    that resuming and --init make against a config that now says input: rgb."""
+    from perception.checkpoint import check_compatible
+
+    model = _tiny("mobilenet_v2", input="rgb")
+    path = save_checkpoint(tmp_path / "old.pt", model=model, class_names=CLASSES)
+    ck = load_checkpoint(path)
+    del ck["model_config"]["input"]
+    torch.save(ck, path)
+    check_compatible(load_checkpoint(path), expected_config=model.config)
+    assert not GraspDetector.from_checkpoint(path).needs_depth
+    with pytest.raises(PerceptionError, match=r"input: checkpoint 'rgb' vs expected 'rgbd'"):
+        check_compatible(load_checkpoint(path), expected_config={**model.config, "input": "rgbd"})
