@@ -217,7 +217,13 @@ def test_ctrl_c_during_motion_records_an_aborted_trial_and_exits_130(tmp_path, m
     monkeypatch.setattr(SimArm, "execute", execute)
     monkeypatch.setattr(SimArm, "stop", stop)
     monkeypatch.chdir(tmp_path)
-    rc = main(["run", "--sim", "--target", "cup", "--trials", "3"])
+    # As in a fresh `cell` process: Ctrl-C raises KeyboardInterrupt (an earlier test in this process,
+    # e.g. one driving a browser, may have left its own handler behind).
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        rc = main(["run", "--sim", "--target", "cup", "--trials", "3"])
+    finally:
+        signal.signal(signal.SIGINT, previous)
     err = capsys.readouterr().err
     assert rc == 130 and "interrupted" in err
     files = sorted((tmp_path / "logs").glob("run-*/trial-*.rrd"))
