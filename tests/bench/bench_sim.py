@@ -4,7 +4,9 @@
 
 Prints a table of medians. Baselines measured in the same run: a bare `mujoco.mj_step` loop on the
 same model and scene (no servo interpolation, no Python per step), and a plain RGB render, so the
-ratios say what the driver layer costs on top of MuJoCo itself. The AUBO driver's round trip
+ratios say what the driver layer costs on top of MuJoCo itself; the camera's capture (lens warp, colour
+noise, depth model) is compared with the same capture through ideal sensors (a pinhole lens, no colour
+noise). The AUBO driver's round trip
 (`AuboArm.joint_positions()` against the fake controller on 127.0.0.1) is compared the same way with
 the identical JSON-RPC exchange written and read on a bare socket.
 """
@@ -117,6 +119,10 @@ def main() -> int:
     rgb_only = _timed(lambda: world.render(w, h, rgb=True, depth=False), args.repeats)
     rgbd_seg = _timed(lambda: world.render(w, h, rgb=True, depth=True, masks=True), args.repeats)
     capture = _timed(camera.capture, args.repeats)
+    # The same capture with ideal sensors (a pinhole lens, no colour noise): what the realism costs.
+    ideal = SimCamera(SimCameraConfig(distortion=(0.0,) * 5, rgb_read_noise_dn=0.0, rgb_shot_noise_gain_dn=0.0), world)
+    ideal.connect()
+    ideal_capture = _timed(ideal.capture, args.repeats)
     masks = _timed(lambda: world.render_masks(w, h), args.repeats)
 
     # Physics while the arm plays a trajectory through the scene's airspace (objects resting below).
@@ -150,6 +156,7 @@ def main() -> int:
         "render_rgb_median_ms": _ms(rgb_only),
         "render_masks_median_ms": _ms(masks),
         "camera_capture_median_ms": _ms(capture),
+        "camera_capture_ideal_sensors_median_ms": _ms(ideal_capture),
         "physics_realtime_factor": statistics.median(exec_rtf),
         "bare_mj_step_realtime_factor": statistics.median(bare_rtf),
         "gripper_close_open_median_ms": _ms(grip_t),
@@ -173,7 +180,10 @@ def main() -> int:
          f"{result['render_rgbd_seg_median_ms'] / result['render_rgb_median_ms']:.2f}x RGB alone"),
         ("render RGB alone (baseline)", f"{result['render_rgb_median_ms']:.1f} ms", "1.00x"),
         ("render masks alone", f"{result['render_masks_median_ms']:.1f} ms", ""),
-        ("camera capture (RGB-D + depth model)", f"{result['camera_capture_median_ms']:.1f} ms", ""),
+        ("camera capture (lens, colour noise, depth model)", f"{result['camera_capture_median_ms']:.1f} ms",
+         f"{result['camera_capture_median_ms'] / result['camera_capture_ideal_sensors_median_ms']:.2f}x ideal"),
+        ("camera capture, ideal sensors (baseline)", f"{result['camera_capture_ideal_sensors_median_ms']:.1f} ms",
+         "1.00x"),
         ("physics while executing (x real time)", f"{result['physics_realtime_factor']:.1f}",
          f"{result['physics_realtime_factor'] / result['bare_mj_step_realtime_factor']:.2f}x bare"),
         ("bare mj_step (x real time, baseline)", f"{result['bare_mj_step_realtime_factor']:.1f}", "1.00x"),
