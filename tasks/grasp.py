@@ -33,7 +33,7 @@ from cell.robot.motion import MotionPlanner
 from cell.robot.trajectory import JointTrajectory
 from drivers.base import Arm, Camera, Frame, Gripper, GripperState
 from tasks.config import TaskConfig
-from tasks.grasp_pose import GraspPose, grasp_pose, obstacles_from_depth, points_in_base
+from tasks.grasp_pose import GraspPose, grasp_pose, heights_in_base, obstacles_from_depth, points_in_base
 from tasks.machine import Reason, StepTask, TaskFailedError
 
 __all__ = ["REASONS", "GraspTrial", "GroundTruth", "TrialDevices", "TrialOutcome", "TrialRecorder"]
@@ -380,7 +380,7 @@ class GraspTrial(StepTask):
         # in place where the heights on its old mask agree with those before the lift.
         old = self.target_det.mask.astype(bool)
         before = self.points_m[..., 2]
-        after = self._timed_compute(points_in_base, frame.depth_m, frame.intrinsics, self.dev.T_base_camera)[..., 2]
+        after = self._timed_compute(heights_in_base, frame.depth_m, frame.intrinsics, self.dev.T_base_camera)
         # A pixel with no reading now (the gripper too close above it, say) does not show the target either.
         valid = old & np.isfinite(before)
         if valid.sum() < 5:

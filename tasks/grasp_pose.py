@@ -32,7 +32,9 @@ from cell.core.validate import ConfigSection
 from cell.robot.model import HeightMap
 from drivers.base import Intrinsics
 
-__all__ = ["GraspGeometryConfig", "GraspPose", "grasp_pose", "obstacles_from_depth", "points_in_base"]
+__all__ = [
+    "GraspGeometryConfig", "GraspPose", "grasp_pose", "heights_in_base", "obstacles_from_depth", "points_in_base",
+]
 
 
 @dataclass(frozen=True)
@@ -95,8 +97,7 @@ def _rays_base(u: np.ndarray, v: np.ndarray, K: Intrinsics, T_base_camera: np.nd
 _RAYS: dict[tuple, np.ndarray] = {}
 
 
-def points_in_base(depth_m: np.ndarray, K: Intrinsics, T_base_camera: np.ndarray) -> np.ndarray:
-    """Every pixel's 3D point in the base frame (NaN where depth is missing). # (H, W, 3)"""
+def _rays(depth_m: np.ndarray, K: Intrinsics, T_base_camera: np.ndarray) -> np.ndarray:
     h, w = depth_m.shape
     # The camera stands still between captures: its rays are computed once per intrinsics and pose.
     key = (h, w, K.fx_px, K.fy_px, K.cx_px, K.cy_px, tuple(K.distortion), np.asarray(T_base_camera, float).tobytes())
@@ -106,7 +107,19 @@ def points_in_base(depth_m: np.ndarray, K: Intrinsics, T_base_camera: np.ndarray
         rays = _rays_base(u, v, K, T_base_camera).astype(np.float32)  # (H, W, 3)
         _RAYS.clear()
         _RAYS[key] = rays
+    return rays
+
+
+def points_in_base(depth_m: np.ndarray, K: Intrinsics, T_base_camera: np.ndarray) -> np.ndarray:
+    """Every pixel's 3D point in the base frame (NaN where depth is missing). # (H, W, 3)"""
+    rays = _rays(depth_m, K, T_base_camera)
     return rays * depth_m[..., None].astype(np.float32) + T_base_camera[:3, 3].astype(np.float32)
+
+
+def heights_in_base(depth_m: np.ndarray, K: Intrinsics, T_base_camera: np.ndarray) -> np.ndarray:
+    """Every pixel's height (base z) alone, a third of `points_in_base`'s work. # (H, W)"""
+    rays = _rays(depth_m, K, T_base_camera)
+    return rays[..., 2] * depth_m.astype(np.float32) + np.float32(T_base_camera[2, 3])
 
 
 def _on_plane(u: float, v: float, z_m: float, K: Intrinsics, T_base_camera: np.ndarray) -> np.ndarray:
