@@ -71,7 +71,7 @@ def apply_rgb_noise(rgb: np.ndarray, cfg: SimCameraConfig, rng: np.random.Genera
     noise = np.empty(rgb.shape, np.float32)
     cv2.setRNGSeed(int(rng.integers(2**31 - 1)))
     cv2.randn(noise, (0.0,) * 4, (1.0,) * 4)
-    cv2.multiply(noise, sigma_of_level[rgb], dst=noise)
+    cv2.multiply(noise, cv2.LUT(rgb, sigma_of_level), dst=noise)  # sigma of each pixel's own level
     return cv2.add(rgb, noise, dtype=cv2.CV_8U)
 
 

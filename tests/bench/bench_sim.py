@@ -55,6 +55,20 @@ def _timed(fn, repeats: int) -> list[float]:
     return out
 
 
+def _interleaved(fns, repeats: int) -> list[list[float]]:
+    """`_timed` for several functions taking turns, so that a measurement and its baseline see the same
+    machine load (other jobs come and go within a run)."""
+    for fn in fns:
+        fn()
+    out: list[list[float]] = [[] for _ in fns]
+    for _ in range(repeats):
+        for samples, fn in zip(out, fns, strict=True):
+            t0 = time.perf_counter()
+            fn()
+            samples.append(time.perf_counter() - t0)
+    return out
+
+
 def _back_and_forth(q0: np.ndarray, q1: np.ndarray, duration_s: float) -> JointTrajectory:
     """q0 -> q1 -> q0 with a cosine profile, sampled at the controller period."""
     t = np.arange(0.0, duration_s + 1e-9, PERIOD_S)
@@ -116,13 +130,12 @@ def main() -> int:
     world.reset(scene)
     w, h = cam_cfg.width_px, cam_cfg.height_px
 
-    rgb_only = _timed(lambda: world.render(w, h, rgb=True, depth=False), args.repeats)
-    rgbd_seg = _timed(lambda: world.render(w, h, rgb=True, depth=True, masks=True), args.repeats)
-    capture = _timed(camera.capture, args.repeats)
+    rgb_only, rgbd_seg = _interleaved([lambda: world.render(w, h, rgb=True, depth=False),
+                                       lambda: world.render(w, h, rgb=True, depth=True, masks=True)], args.repeats)
     # The same capture with ideal sensors (a pinhole lens, no colour noise): what the realism costs.
     ideal = SimCamera(SimCameraConfig(distortion=(0.0,) * 5, rgb_read_noise_dn=0.0, rgb_shot_noise_gain_dn=0.0), world)
     ideal.connect()
-    ideal_capture = _timed(ideal.capture, args.repeats)
+    capture, ideal_capture = _interleaved([camera.capture, ideal.capture], args.repeats)
     masks = _timed(lambda: world.render_masks(w, h), args.repeats)
 
     # Physics while the arm plays a trajectory through the scene's airspace (objects resting below).
