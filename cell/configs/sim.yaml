@@ -39,6 +39,10 @@ safety:
   tcp_max_m: [0.90, 0.80, 1.10]
   max_step_rad: 0.05
 
+# The simulated sensors are not ideal by default: the camera has a small lens distortion and colour noise,
+# the arm's encoders read with noise and zero offsets (drivers/sim/config.py). Ideal ones, for comparison:
+#   camera: {type: sim, distortion: [0, 0, 0, 0, 0], rgb_read_noise_dn: 0, rgb_shot_noise_gain_dn: 0}
+#   arm: {type: sim, encoder_noise_std_rad: 0, joint_zero_offset_rad: [0, 0, 0, 0, 0, 0]}
 devices:
   arm: {type: sim}
   gripper: {type: sim}
