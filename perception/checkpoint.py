@@ -127,7 +127,13 @@ def store_detection(path: str | Path, detection: dict[str, Any]) -> Path:
     keeping everything else in it; written atomically. Returns the path."""
     ckpt = load_checkpoint(path)
     ckpt["detection"] = _plain(detection)
-    _write(path, ckpt)
+    try:
+        _write(path, ckpt)
+    except OSError as exc:
+        raise PerceptionError(
+            f"cannot write the threshold into {str(path)!r} ({exc.strerror or exc}); copy the checkpoint somewhere "
+            "writable and pass that copy as --checkpoint"
+        ) from exc
     log.info("stored the presence threshold in %s", path)
     return Path(path)
 

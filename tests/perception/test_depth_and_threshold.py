@@ -220,3 +220,21 @@ def test_a_checkpoint_from_before_the_input_key_stays_compatible(tmp_path) -> No
     assert not GraspDetector.from_checkpoint(path).needs_depth
     with pytest.raises(PerceptionError, match=r"input: checkpoint 'rgb' vs expected 'rgbd'"):
         check_compatible(load_checkpoint(path), expected_config={**model.config, "input": "rgbd"})
+
+
+
+def test_storing_a_threshold_in_an_unwritable_place_is_one_line(tmp_path, monkeypatch) -> None:
+    """A checkpoint whose folder cannot be written (an installed package) gives one PerceptionError line saying
+    to copy it, and the file is left as it was."""
+    import tempfile
+
+    path = save_checkpoint(tmp_path / "c.pt", model=_tiny("mobilenet_v2", input="rgb"), class_names=CLASSES)
+    before = path.read_bytes()
+
+    def refuse(*args, **kwargs):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(tempfile, "mkstemp", refuse)
+    with pytest.raises(PerceptionError, match="Permission denied\\); copy the checkpoint somewhere writable") as e:
+        store_detection(path, {"presence_threshold": 0.8})
+    assert "\n" not in str(e.value) and path.read_bytes() == before
