@@ -76,9 +76,12 @@ def run(
     out = Path(out)
     wanted = set(variants or [r[0] for r in ROWS])
     device = resolve_device(device)
-    test_set = open_dataset(test, "all")
+    from perception.model import resolve_config
+
+    rgbd = resolve_config({"n_classes": 2, **cfg.model})["input"] == "rgbd"
+    test_set = open_dataset(test, "all", load_depth=rgbd)
     # Every row trains and validates on the same lists: the data is read once.
-    sets = open_training_data(data, "image", val_max_images=cfg.val_max_images, seed=cfg.seed)
+    sets = open_training_data(data, "image", val_max_images=cfg.val_max_images, seed=cfg.seed, load_depth=rgbd)
     table = []
     for variant, label, paper in ROWS:
         if variant not in wanted:
