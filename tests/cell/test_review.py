@@ -159,9 +159,12 @@ def _start_web(run_dir: Path, cwd: Path, port: int) -> tuple[subprocess.Popen, s
     """`cell review RUN --trial 1 --web --port P` in its own process; it and the address it printed."""
     # TMPDIR: the temporary blueprint of a review killed with -9 (no clean-up possible) stays in the test's folder
     env = {**os.environ, "PYTHONPATH": str(ROOT), "TMPDIR": str(cwd)}
+    # Ctrl-C as in a terminal: whatever a test left the suite's own SIGINT at, the child starts with the
+    # default disposition (an inherited "ignore" would keep Python from raising KeyboardInterrupt).
     proc = subprocess.Popen([sys.executable, "-m", "cell.cli", "review", str(run_dir), "--trial", "1", "--web",
                              "--port", str(port)], cwd=cwd, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.DEVNULL, text=True)
+                            stderr=subprocess.DEVNULL, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     line = _readline(proc, 60.0)
     return proc, line
 
