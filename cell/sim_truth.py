@@ -8,7 +8,6 @@ are the target's grasp frames seen from the true camera, filtered as the synthet
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
@@ -36,7 +35,6 @@ class SimTruth:
         return self._masks.class_id
 
     def true_grasps(self, target: str) -> list:
-        from drivers.sim import object_model
         from perception.datasets.synth import MAX_APPROACH_TILT_DEG, PAD_THICKNESS_M, _pads_free, project_grasp
 
         masks = self._masks or self.world.render_masks(self.width_px, self.height_px)
@@ -44,15 +42,15 @@ class SimTruth:
         if target not in poses:
             return []
         T_world_camera = self.world.camera_pose()
-        fovy = math.radians(self.world.camera_fovy_deg())
-        f = self.height_px / 2 / math.tan(fovy / 2)
-        K = np.array([[f, 0, (self.width_px - 1) / 2], [0, f, (self.height_px - 1) / 2], [0, 0, 1.0]])
+        # The scene's own camera (jittered when randomised) and its own instance of the target.
+        K = self.world.intrinsics(self.width_px, self.height_px).K
+        f = float(K[1, 1])
         inst = masks.instance_id
         own = masks.instance_names.index(target) if target in masks.instance_names else -1
         dist = float(np.linalg.norm(poses[target][:3, 3] - T_world_camera[:3, 3]))
         pad_px = PAD_THICKNESS_M * f / max(dist, 0.1)
         rects = []
-        for g in object_model(target).grasps:
+        for g in self.world.object_model(target).grasps:
             rect, tilt = project_grasp(poses[target] @ g.T_object_grasp, g.width_m, T_world_camera, K,
                                        self.max_opening_m)
             u, v = round(rect.x), round(rect.y)
