@@ -149,23 +149,19 @@ def _convert(tp: Any, value: Any) -> Any:
             raise FieldError("", f"expected {_type_name(tp)}, found {value!r}")
         args = get_args(tp)
         if not args:
-            items = list(value)
+            types_ = [Any] * len(value)
         elif origin is list or (len(args) == 2 and args[1] is Ellipsis):
-            items = []
-            for i, v in enumerate(value):
-                try:
-                    items.append(_convert(args[0], v))
-                except FieldError as e:
-                    raise FieldError(f"[{i}]{'.' + e.key if e.key else ''}", e.detail) from None
+            types_ = [args[0]] * len(value)
+        elif len(value) != len(args):
+            raise FieldError("", f"expected {_type_name(tp)}, found {list(value)!r}")
         else:
-            if len(value) != len(args):
-                raise FieldError("", f"expected {_type_name(tp)}, found {list(value)!r}")
-            items = []
-            for i, (a, v) in enumerate(zip(args, value, strict=True)):
-                try:
-                    items.append(_convert(a, v))
-                except FieldError as e:
-                    raise FieldError(f"[{i}]", e.detail) from None
+            types_ = list(args)
+        items = []
+        for i, (a, v) in enumerate(zip(types_, value, strict=True)):
+            try:
+                items.append(_convert(a, v))
+            except FieldError as e:
+                raise FieldError(f"[{i}]{'.' + e.key if e.key else ''}", e.detail) from None
         return tuple(items) if (origin is tuple or tp is tuple) else items
     if origin is dict or tp is dict:
         if not isinstance(value, dict):
