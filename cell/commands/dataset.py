@@ -55,6 +55,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     fam.add_argument("--hue-range", metavar="LO:HI",
                      help="hues (deg, wrapping at 360) of sampled objects, clutter and the table, e.g. 0:300 for "
                           "training and 300:360 for a novel-appearance set")
+    fam.add_argument("--light-kelvin", metavar="LO:HI",
+                     help="colour temperature of the lights with --randomise (default 2700:7500), e.g. 3500:7500 "
+                          "for training and 2700:3500 for a warm-light test set")
     fam.add_argument("--table-textures", metavar="KIND,...",
                      help="table textures drawn with --randomise: plain, wood, checks, noise, cloth, image")
     fam.add_argument("--object-textures", metavar="KIND,...",
@@ -80,6 +83,7 @@ def main(args: argparse.Namespace) -> int:
         objects=args.objects, instance_seeds=_pair(args.instance_seeds, "--instance-seeds", int),
         randomise=args.randomise, clutter=_pair(args.clutter, "--clutter", int),
         hue_range_deg=_pair(args.hue_range, "--hue-range", float),
+        light_kelvin=_pair(args.light_kelvin, "--light-kelvin", float),
         table_textures=_names(args.table_textures), object_textures=_names(args.object_textures),
         empty_fraction=args.empty_fraction,
     )
@@ -104,6 +108,7 @@ class SynthOptions(ConfigSection):
     randomise: bool = False  # everything in sim.randomise on (SimRandomisation.everything)
     clutter: tuple[int, int] | None = None
     hue_range_deg: tuple[float, float] | None = None
+    light_kelvin: tuple[float, float] | None = None
     table_textures: tuple[str, ...] | None = None
     object_textures: tuple[str, ...] | None = None
     empty_fraction: float = 0.0
@@ -142,9 +147,10 @@ def synth_world_spec(spec, options: SynthOptions):
     r = SimRandomisation.everything() if o.randomise else spec.randomise
     changes = {
         "clutter": o.clutter, "hue_range_deg": o.hue_range_deg, "table_textures": o.table_textures,
-        "object_textures": o.object_textures,
+        "object_textures": o.object_textures, "light_kelvin": o.light_kelvin,
     }
     options_of = {"clutter": "--clutter", "hue_range_deg": "--hue-range", "table_textures": "--table-textures",
+                  "light_kelvin": "--light-kelvin",
                   "object_textures": "--object-textures", "objects": "--objects", "instance_seeds": "--instance-seeds"}
     try:
         r = dataclasses.replace(r, **{k: v for k, v in changes.items() if v is not None})

@@ -75,8 +75,8 @@ class SimRandomisation(ConfigSection):
     --randomise` turns them on for training data.
 
     `hue_range_deg` (wrapping at 360, e.g. [300, 60]) bounds the hues of sampled objects, clutter and
-    the table; `table_textures` and `object_textures` the texture kinds drawn: leave some out of a
-    training set to test on unseen looks.
+    the table; `table_textures` and `object_textures` the texture kinds drawn, `light_kelvin` the
+    lights' colour temperature: leave some out of a training set to test on unseen looks.
     """
 
     SECTION: ClassVar[str] = "sim.randomise"
@@ -87,6 +87,11 @@ class SimRandomisation(ConfigSection):
     intrinsics: bool = False  # focal length and principal point jitter (bounds below)
     clutter: tuple[int, int] = field(default=(0, 0), metadata={"min": 0, "max": MAX_CLUTTER, "length": 2})
     hue_range_deg: tuple[float, float] = field(default=_ALL_HUES, metadata={"min": 0.0, "max": 360.0, "length": 2})
+    # Colour temperature of the scene's lights (K), drawn in [low, high]: keep a range out of training
+    # (e.g. 3500:7500 there, 2700:3500 for a warm-light test set) to test on unseen lighting.
+    light_kelvin: tuple[float, float] = field(
+        default=(2700.0, 7500.0), metadata={"min": 1500.0, "max": 12000.0, "length": 2}
+    )
     table_textures: tuple[str, ...] = _TABLE_TEXTURES
     object_textures: tuple[str, ...] = _OBJECT_TEXTURES
     camera_height_m: float = field(default=0.05, metadata={"min": 0.0, "max": 0.3})  # +- this
@@ -100,6 +105,8 @@ class SimRandomisation(ConfigSection):
         lo, hi = self.clutter
         if lo > hi:
             raise FieldError("clutter", f"expected [min, max] with min <= max, found {list(self.clutter)}")
+        if self.light_kelvin[0] >= self.light_kelvin[1]:
+            raise FieldError("light_kelvin", f"expected [low, high] with low < high, found {list(self.light_kelvin)}")
         if self.hue_range_deg[0] == self.hue_range_deg[1]:
             raise FieldError("hue_range_deg", f"expected two different hues, found {list(self.hue_range_deg)}")
         for key, kinds, allowed in (

@@ -88,12 +88,16 @@ def _direction(rng: np.random.Generator, elevation_deg: tuple[float, float]) -> 
     return -np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
 
 
-def _lights(rng: np.random.Generator, target_m: np.ndarray) -> tuple[tuple[LightLook, ...], tuple[float, ...]]:
+def _lights(
+    rng: np.random.Generator, target_m: np.ndarray, kelvin_range: tuple[float, float]
+) -> tuple[tuple[LightLook, ...], tuple[float, ...]]:
     n = int(rng.choice([1, 2, 3, 4], p=[0.25, 0.35, 0.25, 0.15]))
-    kelvin = float(rng.uniform(2700.0, 7500.0))
+    lo, hi = kelvin_range
+    kelvin = float(rng.uniform(lo, hi))
     out = []
     for k in range(len(LIGHT_SLOTS)):
-        tint = np.array(colour_temperature_rgb(kelvin + rng.normal(0.0, 300.0)))
+        # Each light strays a little from the scene's temperature, never out of the range.
+        tint = np.array(colour_temperature_rgb(float(np.clip(kelvin + rng.normal(0.0, 300.0), lo, hi))))
         d = _direction(rng, (35.0, 90.0) if k == 0 else (20.0, 80.0))
         strength = rng.uniform(0.35, 0.9) if k == 0 else rng.uniform(0.05, 0.4)
         pos = target_m - d * float(rng.uniform(0.8, 1.8))
@@ -119,7 +123,7 @@ def sample_looks(r: SimRandomisation, rng: np.random.Generator, target_m: tuple[
         table, tile = _table(r, rng)
     lights = ambient = None
     if r.lights:
-        lights, ambient = _lights(rng, np.asarray(target_m, float))
+        lights, ambient = _lights(rng, np.asarray(target_m, float), r.light_kelvin)
     jitter = None
     if r.camera_pose:
         jitter = (

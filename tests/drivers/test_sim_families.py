@@ -308,7 +308,24 @@ _BAD = [
     ({"randomise": {"table_textures": ["marble"]}}, "sim.randomise.table_textures: expected some of plain"),
     ({"randomise": {"hue_range_deg": [20, 20]}}, "sim.randomise.hue_range_deg: expected two different hues"),
     ({"randomise": {"lightz": True}}, "sim.randomise.lightz: unknown key (did you mean 'lights'?)"),
+    ({"randomise": {"light_kelvin": [6000, 3000]}}, "sim.randomise.light_kelvin: expected [low, high] with low < high"),
 ]
+
+
+def test_light_temperature_stays_in_its_range() -> None:
+    """`light_kelvin` bounds every light's colour temperature, so a warm-light test set holds lights that a
+    training set drawn above it never saw: the warm lights are redder than any of the training ones."""
+    from drivers.sim.looks import sample_looks
+
+    def red_over_blue(kelvin: tuple[float, float], seed: int) -> list[float]:
+        r = SimRandomisation(lights=True, light_kelvin=kelvin)
+        looks = sample_looks(r, np.random.default_rng(seed), (0.6, 0.0, 0.0))
+        return [lt.diffuse[0] / lt.diffuse[2] for lt in looks.lights]
+
+    warm = [v for s in range(40) for v in red_over_blue((2700.0, 3500.0), s)]
+    cool = [v for s in range(40) for v in red_over_blue((3500.0, 7500.0), s)]
+    assert min(warm) >= max(cool) - 1e-9  # they meet only at 3500 K itself
+    assert np.mean(warm) > 1.3 * np.mean(cool)
 
 
 @pytest.mark.parametrize(("data", "message"), _BAD)
