@@ -26,9 +26,11 @@ __all__ = [
     "color_jitter",
     "crop",
     "crop_origin",
+    "depth_effects",
     "random_augment",
     "rotate",
     "rotation_matrix",
+    "sensor_effects",
 ]
 
 CROP_POSITIONS = ("center", "left", "right")
@@ -166,6 +168,62 @@ def color_jitter(image: np.ndarray, rng: np.random.Generator, strength: float = 
     return out
 
 
+def sensor_effects(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """What another camera does to the same scene, on uint8 RGB: white balance (per-channel gains
+    0.85-1.15), exposure (x0.6-1.5 in linear light), then each with its own chance defocus or motion
+    blur, read and shot noise, and JPEG compression (quality 30-90). Geometry is untouched."""
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise PerceptionError(f"sensor_effects needs (H, W, 3) uint8 RGB, got {image.shape} {image.dtype}")
+    gains = rng.uniform(0.85, 1.15, size=3) * rng.uniform(0.6, 1.5)
+    # One table per channel: to linear light, the gain, back to display values.
+    linear = (np.arange(256, dtype=np.float64) / 255.0) ** 2.2
+    tables = [np.clip(np.clip(linear * g, 0.0, 1.0) ** (1.0 / 2.2) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+              for g in gains]
+    out = np.stack([tables[c][image[..., c]] for c in range(3)], axis=-1).astype(np.float32)
+    if rng.random() < 0.3:
+        sigma = float(rng.uniform(0.3, 1.2))
+        if rng.random() < 0.7:
+            out = cv2.GaussianBlur(out, (0, 0), sigma)
+        else:  # a short motion streak in a random direction
+            n = 2 * round(sigma * 2) + 1
+            kernel = np.zeros((n, n), np.float32)
+            kernel[n // 2, :] = 1.0 / n
+            turn = cv2.getRotationMatrix2D(((n - 1) / 2, (n - 1) / 2), float(rng.uniform(0, 180)), 1.0)
+            kernel = cv2.warpAffine(kernel, turn, (n, n))
+            out = cv2.filter2D(out, -1, kernel / max(float(kernel.sum()), 1e-6))
+    if rng.random() < 0.5:
+        read = float(rng.uniform(0.5, 4.0))
+        shot = float(rng.uniform(0.0, 0.4))  # DN of std per sqrt(DN)
+        std = np.sqrt(read**2 + shot**2 * np.maximum(out, 0.0))
+        out = out + rng.standard_normal(out.shape).astype(np.float32) * std
+    out = np.clip(out + 0.5, 0, 255).astype(np.uint8)
+    if rng.random() < 0.3:
+        ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(30, 91))])
+        if ok:
+            out = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+    return out
+
+
+def depth_effects(depth_m: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """What a real depth sensor adds to clean depth (metres, NaN unknown): holes in blobs, more of them
+    where the depth jumps (object edges), and noise growing with the square of the range."""
+    d = np.array(depth_m, dtype=np.float32, copy=True)
+    h, w = d.shape
+    if rng.random() < 0.6:  # blobs of missing depth, from a coarse random field
+        coarse = rng.random((max(1, h // 16), max(1, w // 16))).astype(np.float32)
+        field = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC)
+        d[field < rng.uniform(0.0, 0.08)] = np.nan
+    if rng.random() < 0.6:  # edge holes where the depth jumps by more than 2 cm
+        filled = np.nan_to_num(d, nan=0.0)
+        jump = np.zeros(d.shape, bool)
+        jump[:, 1:] |= np.abs(np.diff(filled, axis=1)) > 0.02
+        jump[1:, :] |= np.abs(np.diff(filled, axis=0)) > 0.02
+        drop = cv2.dilate(jump.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        d[drop & (rng.random(d.shape) < rng.uniform(0.2, 0.8))] = np.nan
+    scale = float(rng.uniform(0.0, 0.003))  # std at 1 m
+    return d + rng.standard_normal(d.shape).astype(np.float32) * scale * d**2
+
+
 def _view(sample: Sample, size: int | Sequence[int], where: str, angle_deg: float, rotated: Sample) -> Sample:
     out = crop(rotated, size, where)
     return out.replace(key=f"{sample.key}#{where}@{angle_deg:g}")
@@ -195,12 +253,18 @@ def random_augment(
     rotations_deg: Sequence[float] = ROTATIONS_DEG,
     positions: Sequence[str] = CROP_POSITIONS,
     jitter: bool = True,
+    sensor: bool = False,
 ) -> Sample:
-    """One random training view: a rotation and crop position from the paper's grid, then colour jitter."""
+    """One random training view: a rotation and crop position from the paper's grid, then colour jitter;
+    with `sensor`, another camera's effects too (`sensor_effects`, `depth_effects` on a sample's depth)."""
     angle = float(rotations_deg[int(rng.integers(len(rotations_deg)))])
     where = positions[int(rng.integers(len(positions)))]
     rotated = rotate(sample, angle) if angle % 360 else sample
     out = _view(sample, size, where, angle, rotated)
     if jitter:
         out = out.replace(image=color_jitter(out.image, rng))
+    if sensor:
+        out = out.replace(image=sensor_effects(out.image, rng))
+        if out.depth_m is not None:
+            out = out.replace(depth_m=depth_effects(out.depth_m, rng))
     return out

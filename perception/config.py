@@ -37,6 +37,9 @@ class TrainConfig(ConfigSection):
     seed: int = 0
     input_size: int = field(default=480, metadata={"min": 32, "max": 4096})
     augment: bool = True
+    # With augment: another camera's effects on each view (white balance, exposure, blur, noise, JPEG;
+    # holes and noise in depth), see perception.augment.sensor_effects.
+    sensor_effects: bool = False
     num_workers: int = field(default=0, metadata={"min": 0, "max": 64})
     val_max_images: int = field(default=500, metadata={"min": 1})
     # Score loss: average the negatives on the target object apart from those off it (perception.loss).

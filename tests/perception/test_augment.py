@@ -15,8 +15,10 @@ from perception.augment import (
     color_jitter,
     crop,
     crop_origin,
+    depth_effects,
     random_augment,
     rotate,
+    sensor_effects,
 )
 from perception.datasets.common import Sample
 from perception.grasp import GraspRect
@@ -138,3 +140,48 @@ def test_random_augment():
     assert a.key == b.key and a.grasps == b.grasps
     np.testing.assert_array_equal(a.image, b.image)
     assert all(-0.5 <= g.x < 99.5 and -0.5 <= g.y < 99.5 for g in a.grasps)
+
+
+def test_sensor_effects_change_pixels_not_geometry() -> None:
+    """Another camera's effects: deterministic by seed, the image's size and type kept, its look changed
+    (white balance, exposure, noise, blur, JPEG), and the rectangles and mask untouched by random_augment."""
+    rng = np.random.default_rng(1)
+    img = (rng.random((64, 80, 3)) * 200 + 20).astype(np.uint8)
+    a = sensor_effects(img, np.random.default_rng(7))
+    assert a.shape == img.shape and a.dtype == np.uint8
+    assert np.array_equal(a, sensor_effects(img, np.random.default_rng(7)))
+    changed = [np.abs(sensor_effects(img, np.random.default_rng(s)).astype(int) - img).mean() for s in range(20)]
+    assert min(changed) > 0.5
+    # Channel gains differ: a grey image does not stay grey.
+    grey = np.full((32, 32, 3), 128, np.uint8)
+    tints = [sensor_effects(grey, np.random.default_rng(s)).reshape(-1, 3).mean(0) for s in range(10)]
+    assert max(float(np.ptp(t)) for t in tints) > 5.0
+    with pytest.raises(PerceptionError, match="uint8 RGB"):
+        sensor_effects(img.astype(np.float32), rng)
+
+    s = _sample()
+    plain = random_augment(s, 64, np.random.default_rng(3))
+    real = random_augment(s, 64, np.random.default_rng(3), sensor=True)
+    assert np.array_equal(plain.mask, real.mask) and plain.grasps == real.grasps
+    assert not np.array_equal(plain.image, real.image)
+
+
+def test_depth_effects_leave_holes_at_edges_and_noise() -> None:
+    """Depth holes come in blobs and where the depth jumps (more there than elsewhere); noise grows with
+    range; what is left stays near the true depth."""
+    d = np.full((96, 96), 0.7, np.float32)
+    d[30:60, 30:60] = 0.62  # an 8 cm tall box
+    edge = np.zeros(d.shape, bool)
+    edge[28:62, 28:62] = True
+    edge[32:58, 32:58] = False
+    at_edge, elsewhere = [], []
+    for seed in range(30):
+        out = depth_effects(d, np.random.default_rng(seed))
+        assert out.shape == d.shape and out.dtype == np.float32
+        holes = np.isnan(out)
+        at_edge.append(holes[edge].mean())
+        elsewhere.append(holes[~edge].mean())
+        assert np.nanmax(np.abs(out - d)) < 0.02
+    assert np.mean(at_edge) > 3 * np.mean(elsewhere) > 0
+    assert np.array_equal(depth_effects(d, np.random.default_rng(4)), depth_effects(d, np.random.default_rng(4)),
+                          equal_nan=True)
