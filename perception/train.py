@@ -49,7 +49,14 @@ from cell.core.errors import PerceptionError
 from cell.core.provenance import versions
 from cell.core.validate import to_data
 from perception.augment import crop, random_augment
-from perception.checkpoint import load_checkpoint, load_state, model_from_checkpoint, save_checkpoint, store_detection
+from perception.checkpoint import (
+    check_compatible,
+    load_checkpoint,
+    load_state,
+    model_from_checkpoint,
+    save_checkpoint,
+    store_detection,
+)
 from perception.config import TrainConfig
 from perception.evaluate import evaluate
 from perception.loss import IGNORE_INDEX, grasp_net_loss
@@ -86,6 +93,7 @@ class GraspTrainingSet(Dataset):
         input_size: int,
         model_config: dict[str, Any],
         augment: bool = True,
+        sensor_effects: bool = False,
         seed: int = 0,
     ) -> None:
         cfg = resolve_config(model_config)
@@ -98,6 +106,7 @@ class GraspTrainingSet(Dataset):
         self.n_angle_classes = cfg["n_angle_classes"]
         self.needs_depth = cfg["input"] == "rgbd"
         self.augment = augment
+        self.sensor_effects = bool(sensor_effects)
         self.seed = int(seed)
         self.epoch = 0
 
@@ -111,7 +120,11 @@ class GraspTrainingSet(Dataset):
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         rng = np.random.default_rng([self.seed, self.epoch, int(i)])
         s = self.samples[i]
-        s = random_augment(s, self.input_size, rng) if self.augment else crop(s, self.input_size, "center")
+        s = (
+            random_augment(s, self.input_size, rng, sensor=self.sensor_effects)
+            if self.augment
+            else crop(s, self.input_size, "center")
+        )
         by_class = class_grasps(s, self.n_classes)
         mask = s.mask.astype(np.int64)
         if int(mask.max(initial=0)) >= self.n_classes:
@@ -425,12 +438,44 @@ def _resume(run: _Run, opt: _Optimisation) -> _Progress:
 
 
 def _start_from(run: _Run, opt: _Optimisation, init_checkpoint: str | Path) -> None:
-    """Load another run's weights (same architecture and classes) into the fresh model."""
-    init = load_checkpoint(
-        init_checkpoint, expected_config=run.model_cfg, expected_class_names=run.class_names, map_location=run.device
-    )
-    load_state(opt.net, init["state_dict"], where=str(init_checkpoint))
+    """Load another run's weights (same architecture and classes) into the fresh model.
+
+    An RGB checkpoint may start an RGB-D model of the same architecture: the first convolution keeps
+    its colour filters and its depth inputs start at zero, so the model begins as the RGB one and learns
+    what depth adds."""
+    init = load_checkpoint(init_checkpoint, expected_class_names=run.class_names, map_location=run.device)
+    stored = resolve_config(init["model_config"])
+    state = init["state_dict"]
+    if stored.get("input") == "rgb" and run.model_cfg.get("input") == "rgbd":
+        check_compatible(init, expected_config={**run.model_cfg, "input": "rgb"}, where=str(init_checkpoint))
+        state = inflate_input_channels(state, getattr(opt.net, "module", opt.net).state_dict())
+        log.info("RGB weights of %s start this RGB-D model (depth filters at zero)", init_checkpoint)
+    else:
+        check_compatible(init, expected_config=run.model_cfg, where=str(init_checkpoint))
+    load_state(opt.net, state, where=str(init_checkpoint))
     log.info("starting from the weights of %s (epoch %s)", init_checkpoint, init["epoch"])
+
+
+def inflate_input_channels(
+    state: dict[str, torch.Tensor], target: dict[str, torch.Tensor]
+) -> dict[str, torch.Tensor]:
+    """`state` with each convolution weight that has fewer input channels than `target`'s widened:
+    the stored channels first, the added ones at zero. Other tensors are left as they are."""
+    out = dict(state)
+    for key, want in target.items():
+        have = state.get(key)
+        if (
+            have is not None
+            and have.ndim == 4
+            and want.ndim == 4
+            and have.shape[0] == want.shape[0]
+            and have.shape[2:] == want.shape[2:]
+            and have.shape[1] < want.shape[1]
+        ):
+            wide = torch.zeros(want.shape, dtype=have.dtype, device=have.device)
+            wide[:, : have.shape[1]] = have
+            out[key] = wide
+    return out
 
 
 def _write_run_info(run: _Run, train_set: Any, val_set: Any, start_epoch: int) -> None:
@@ -469,7 +514,8 @@ def _training_views(run: _Run, train_set: Any) -> tuple[GraspTrainingSet, Distri
     """The augmented training views of `train_set`, and under torchrun the sampler that shards them."""
     cfg = run.cfg
     views = GraspTrainingSet(
-        train_set, input_size=cfg.input_size, model_config=run.model_cfg, augment=cfg.augment, seed=cfg.seed
+        train_set, input_size=cfg.input_size, model_config=run.model_cfg, augment=cfg.augment,
+        sensor_effects=cfg.sensor_effects, seed=cfg.seed
     )
     sampler = (
         DistributedSampler(views, num_replicas=run.world, rank=run.rank, shuffle=True, seed=cfg.seed)

@@ -303,3 +303,42 @@ def test_rgbd_model_trains_on_cornell_depth_and_evaluates(tmp_path: Path) -> Non
     assert "\n" not in str(e.value)
     with pytest.raises(PerceptionError, match=r"model.input: rgbd\) but sample '01/pcd0100r.png' has no depth"):
         train(cfg, CornellDataset(root), None, tmp_path / "nodepth", progress=False)
+
+
+def test_rgb_checkpoint_starts_an_rgbd_model_with_depth_filters_at_zero(tmp_path: Path) -> None:
+    """`cell train --init` of an RGB checkpoint into the same architecture with input: rgbd keeps the colour
+    filters and starts the depth inputs at zero, so the RGB-D model's first output equals the RGB one's;
+    any other architecture difference is still refused, naming the key."""
+    root = write_cornell(tmp_path / "cornell", n_images=2, size=(72, 96), seed=4, depth="tiff", depth_unit="m")
+    data = CornellDataset(root, load_depth=True)
+    kw = {"epochs": 1, "lr": 1e-3, "batch_size": 2, "input_size": 48, "augment": False}
+    rgb = train(TrainConfig(model=TINY_CFG, **kw), data, None, tmp_path / "rgb", progress=False)
+    rgb_ckpt = load_checkpoint(rgb["best_path"])
+
+    fresh = build_model({"n_classes": 4, **TINY_CFG, "input": "rgbd"}).state_dict()
+    wide = train_mod.inflate_input_channels(rgb_ckpt["state_dict"], fresh)
+    widened = [k for k in wide if wide[k].shape != rgb_ckpt["state_dict"][k].shape]
+    assert len(widened) == 1 and wide[widened[0]].shape[1] == 5
+    assert torch.equal(wide[widened[0]][:, :3], rgb_ckpt["state_dict"][widened[0]])
+    assert not wide[widened[0]][:, 3:].any()
+
+    a = model_from_checkpoint(rgb["best_path"])[0].eval()
+    b = build_model({"n_classes": 4, **TINY_CFG, "input": "rgbd"})
+    b.load_state_dict(wide)
+    img = torch.rand(1, 3, 48, 48)
+    depth = torch.rand(1, 48, 48) * 0.1 + 0.6
+    with torch.no_grad():
+        out_a, out_b = a(img), b.eval()(img, depth_m=depth)
+    assert torch.allclose(out_a["seg_logits"], out_b["seg_logits"], atol=1e-4)
+
+    # Through `cell train --init`: at a vanishing learning rate the run's colour filters stay the RGB ones.
+    still = {**kw, "lr": 1e-12}
+    rgbd = train(TrainConfig(model={**TINY_CFG, "input": "rgbd"}, **still), data, None, tmp_path / "rgbd",
+                 init_checkpoint=rgb["best_path"], progress=False)
+    first = load_checkpoint(rgbd["best_path"])["state_dict"][widened[0]]
+    assert torch.allclose(first[:, :3], rgb_ckpt["state_dict"][widened[0]], atol=1e-6)
+    assert float(first[:, 3:].abs().max()) < 1e-6
+
+    with pytest.raises(PerceptionError, match="another architecture: attention: checkpoint True"):
+        other = TrainConfig(model={**TINY_CFG, "variant": "fusion_c3", "input": "rgbd"}, **kw)
+        train(other, data, None, tmp_path / "other", init_checkpoint=rgb["best_path"], progress=False)
