@@ -264,6 +264,7 @@ def _spec_lines(spec: Any) -> str:
         f"randomise: table={r.table} lights={r.lights} camera_pose={r.camera_pose} intrinsics={r.intrinsics} "
         f"clutter={r.clutter[0]}:{r.clutter[1]}\nhue_range_deg: {r.hue_range_deg[0]:g}:{r.hue_range_deg[1]:g}\n"
         f"table_textures: {','.join(r.table_textures)}\nobject_textures: {','.join(r.object_textures)}\n"
+        f"light_kelvin: {r.light_kelvin[0]:g}:{r.light_kelvin[1]:g}\n"
     )
 
 
