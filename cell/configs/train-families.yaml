@@ -6,7 +6,7 @@ model:
   width: 0.5
   variant: both_c3
   input: rgb
-epochs: 8
+epochs: 10
 lr: 5.0e-4
 lr_decay_per_epoch: 0.3
 batch_size: 8
