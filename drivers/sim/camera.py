@@ -107,22 +107,24 @@ def _undistort(xd: np.ndarray, yd: np.ndarray, k: tuple[float, ...], iterations:
 
 @dataclass(frozen=True)
 class LensWarp:
-    """How a distorted image is made from an ideal render: render `render_size_px` at `render_fovy_deg`
-    (the same focal length as the camera, `pad_px` more pixels on each side, so the lens never looks
-    outside the render), then `cv2.remap` with these maps (output pixel -> render pixel)."""
+    """How a distorted image is made from an ideal render: render `render_size_px` through the pinhole
+    `render_intrinsics` (the camera's focal lengths, `pad_px` more pixels on each side, so the lens never
+    looks outside the render), then `cv2.remap` with these maps (output pixel -> render pixel)."""
 
     render_size_px: tuple[int, int]  # (width, height)
-    render_fovy_deg: float
+    render_intrinsics: Intrinsics
     pad_px: tuple[int, int]  # (x, y)
     map_u: np.ndarray  # (H, W) float32
     map_v: np.ndarray  # (H, W) float32
 
 
 @functools.lru_cache(maxsize=8)
-def lens_warp(width_px: int, height_px: int, fovy_deg: float, distortion: tuple[float, ...]) -> LensWarp:
-    """The warp of a `width_px` x `height_px` camera of vertical field `fovy_deg` with Brown-Conrady
-    `distortion` (k1, k2, p1, p2, k3). Cached: cameras of one configuration share it."""
-    K = intrinsics_from_fovy(width_px, height_px, fovy_deg)
+def lens_warp(pinhole: Intrinsics, distortion: tuple[float, ...]) -> LensWarp:
+    """The warp of a camera with the `pinhole` intrinsics (its distortion ignored) and Brown-Conrady
+    `distortion` (k1, k2, p1, p2, k3). Cached: cameras of one configuration share it, and a scene's
+    intrinsics jitter is one new warp per scene."""
+    K = pinhole
+    width_px, height_px = K.width_px, K.height_px
     v, u = np.mgrid[0:height_px, 0:width_px].astype(np.float64)
     x, y, residual = _undistort((u - K.cx_px) / K.fx_px, (v - K.cy_px) / K.fy_px, tuple(distortion))
     if not residual < 1e-9:
@@ -134,9 +136,9 @@ def lens_warp(width_px: int, height_px: int, fovy_deg: float, distortion: tuple[
     # Margins so that every source pixel, and its bilinear neighbour, lies inside the render.
     pad_x = max(0, math.ceil(max(-src_u.min(), src_u.max() - (width_px - 1)))) + 1
     pad_y = max(0, math.ceil(max(-src_v.min(), src_v.max() - (height_px - 1)))) + 1
-    render_h = height_px + 2 * pad_y
-    fovy = math.degrees(2.0 * math.atan((render_h / 2.0) / K.fy_px))
-    return LensWarp((width_px + 2 * pad_x, render_h), fovy, (pad_x, pad_y),
+    size = (width_px + 2 * pad_x, height_px + 2 * pad_y)
+    render = Intrinsics(size[0], size[1], K.fx_px, K.fy_px, K.cx_px + pad_x, K.cy_px + pad_y)
+    return LensWarp(size, render, (pad_x, pad_y),
                     (src_u + pad_x).astype(np.float32), (src_v + pad_y).astype(np.float32))
 
 
@@ -154,11 +156,10 @@ class SimCamera(Camera):
         self._rng = np.random.default_rng(config.seed)
         # Colour noise draws from its own stream, so the depth noise of a seed does not depend on it.
         self._rgb_rng = np.random.default_rng([config.seed, 1])
-        pinhole = intrinsics_from_fovy(config.width_px, config.height_px, config.fovy_deg)
-        self._intrinsics = dataclasses.replace(pinhole, distortion=tuple(float(c) for c in config.distortion))
-        self._warp: LensWarp | None = None
-        if any(config.distortion):
-            self._warp = lens_warp(config.width_px, config.height_px, config.fovy_deg, tuple(config.distortion))
+        self._distortion = tuple(float(c) for c in config.distortion)
+        # Fails here, not at the first capture, when the lens cannot be inverted.
+        if any(self._distortion):
+            lens_warp(intrinsics_from_fovy(config.width_px, config.height_px, config.fovy_deg), self._distortion)
         world.set_camera_fovy(config.fovy_deg)
         world.set_render_quality(config.shadows, config.antialias_samples)
 
@@ -178,8 +179,14 @@ class SimCamera(Camera):
 
     @property
     def intrinsics(self) -> Intrinsics:
+        """The intrinsics of the current scene (the world's intrinsics jitter, when it has one) with the
+        lens's distortion: what each frame reports."""
         self._require_connected()
-        return self._intrinsics
+        return self._current_intrinsics()
+
+    def _current_intrinsics(self) -> Intrinsics:
+        pinhole = self.world.intrinsics(self.config.width_px, self.config.height_px)
+        return dataclasses.replace(pinhole, distortion=self._distortion)
 
     @property
     def T_world_camera(self) -> np.ndarray:
@@ -200,25 +207,24 @@ class SimCamera(Camera):
                 f"sim camera: frame {index} dropped "
                 f"(fault injected by devices.camera.drop_every = {self.config.drop_every})"
             )
-        rgb, depth_m, timestamp_s = self._render()
+        with self.world.lock:  # the scene, its intrinsics and its render together
+            K = self._current_intrinsics()
+            rgb, depth_m, timestamp_s = self._render(K)
         depth = apply_depth_model(depth_m, self.config, self._rng)
         rgb = apply_rgb_noise(rgb, self.config, self._rgb_rng)
-        return Frame(rgb, depth, self._intrinsics, timestamp_s)
+        return Frame(rgb, depth, K, timestamp_s)
 
-    def _render(self) -> tuple[np.ndarray, np.ndarray, float]:
-        """The clean colour (H, W, 3) and depth (H, W) images through the lens, and the sim time."""
-        cfg, warp = self.config, self._warp
+    def _render(self, K: Intrinsics) -> tuple[np.ndarray, np.ndarray, float]:
+        """The clean colour (H, W, 3) and depth (H, W) images through the lens of intrinsics `K`, and
+        the sim time."""
+        cfg = self.config
+        warp = lens_warp(dataclasses.replace(K, distortion=(0.0,) * 5), self._distortion) if any(
+            self._distortion) else None
         if warp is None:
             out = self.world.render(cfg.width_px, cfg.height_px, rgb=True, depth=True)
         else:
-            # The padded render has the camera's focal length: a wider field for the same pixels. The
-            # world's camera is set back at once, under the lock, so other renders never see it.
-            with self.world.lock:
-                self.world.set_camera_fovy(warp.render_fovy_deg)
-                try:
-                    out = self.world.render(*warp.render_size_px, rgb=True, depth=True)
-                finally:
-                    self.world.set_camera_fovy(cfg.fovy_deg)
+            # The padded render has the camera's focal lengths: a wider field for the same pixels.
+            out = self.world.render(*warp.render_size_px, rgb=True, depth=True, intrinsics=warp.render_intrinsics)
         if out.rgb is None or out.depth_m is None:
             raise DeviceError("sim camera: the renderer returned no colour or depth image")
         if warp is None:

@@ -665,14 +665,16 @@ class SimWorld:
                 base.cy_px + dy * height_px,
             )
 
-    def _set_sensor(self, width_px: int, height_px: int) -> None:
-        """Make MuJoCo's camera render `intrinsics(width_px, height_px)`: its sensor model, in units of
-        the image height (zero sensor size = the plain field-of-view camera)."""
+    def _set_sensor(self, width_px: int, height_px: int, k: Intrinsics | None = None) -> None:
+        """Make MuJoCo's camera render through the pinhole intrinsics `k`, or without them
+        `intrinsics(width_px, height_px)`: its sensor model, in units of the image height (zero sensor
+        size = the plain field-of-view camera)."""
         m, c = self.model, self._camera_id
-        if self._intrinsics_jitter is None:
-            m.cam_sensorsize[c] = (0.0, 0.0)
-            return
-        k = self.intrinsics(width_px, height_px)
+        if k is None:
+            if self._intrinsics_jitter is None:
+                m.cam_sensorsize[c] = (0.0, 0.0)
+                return
+            k = self.intrinsics(width_px, height_px)
         h = float(height_px)
         m.cam_sensorsize[c] = (width_px / h, 1.0)
         # MuJoCo's principal point is an offset from the centre whose positive values move the image
@@ -696,12 +698,21 @@ class SimWorld:
         return r
 
     def render(
-        self, width_px: int = 640, height_px: int = 480, *, rgb: bool = True, depth: bool = True, masks: bool = False
+        self,
+        width_px: int = 640,
+        height_px: int = 480,
+        *,
+        rgb: bool = True,
+        depth: bool = True,
+        masks: bool = False,
+        intrinsics: Intrinsics | None = None,
     ) -> RenderOutput:
-        """Render the tripod camera's view of the current state (no physics step)."""
+        """Render the tripod camera's view of the current state (no physics step): through the scene's
+        intrinsics (`intrinsics(width_px, height_px)`), or exactly through the pinhole `intrinsics`
+        given (a camera with a lens renders a wider ideal image so, then warps it)."""
         with self.lock:
             r = self._renderer(width_px, height_px)
-            self._set_sensor(width_px, height_px)
+            self._set_sensor(width_px, height_px, intrinsics)
             out_rgb, out_depth, geom = r.render(self.model, self.data, rgb, depth, masks)
             scene_masks = None
             if geom is not None:

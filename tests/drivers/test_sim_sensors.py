@@ -3,6 +3,7 @@ zero offsets in the arm, each as configured, consistently (what is reported matc
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import tempfile
 
@@ -24,7 +25,7 @@ from cell.robot.urdf import to_urdf  # noqa: E402
 from drivers.base import Intrinsics  # noqa: E402
 from drivers.sim import Scene, SimArmConfig, SimCameraConfig, SimWorld, SimWorldSpec, sample_scene  # noqa: E402
 from drivers.sim.arm import SimArm  # noqa: E402
-from drivers.sim.camera import SimCamera, apply_rgb_noise, lens_warp  # noqa: E402
+from drivers.sim.camera import SimCamera, apply_rgb_noise, intrinsics_from_fovy, lens_warp  # noqa: E402
 from tasks.grasp_pose import points_in_base  # noqa: E402
 
 DESC = aubo_i5()
@@ -120,7 +121,7 @@ def test_default_lens_is_reported_in_the_intrinsics(world: SimWorld):
     cfg = SimCameraConfig()
     frame = _capture(world)
     assert frame.intrinsics.distortion == cfg.distortion and any(cfg.distortion)
-    warp = lens_warp(cfg.width_px, cfg.height_px, cfg.fovy_deg, cfg.distortion)
+    warp = lens_warp(intrinsics_from_fovy(cfg.width_px, cfg.height_px, cfg.fovy_deg), cfg.distortion)
     h, w = cfg.height_px, cfg.width_px
     v, u = np.mgrid[0:h, 0:w]
     shift = np.hypot(warp.map_u - warp.pad_px[0] - u, warp.map_v - warp.pad_px[1] - v)  # (H, W) px
@@ -188,6 +189,38 @@ def test_grasp_geometry_deprojects_through_the_lens(world: SimWorld):
                                                                   "cx_px", "cy_px")])
     z_wrong = points_in_base(frame.depth_m, pinhole, world.camera_pose())[..., 2]
     assert np.nanmax(np.abs(z_wrong[table])) * 1000 > 0.8
+
+
+def test_a_scenes_intrinsics_jitter_reaches_the_frames_through_the_lens():
+    """With sim.randomise.intrinsics, each frame reports the scene's jittered focal lengths and principal
+    point with the lens's distortion, and the image follows them: the bare table deprojects flat within
+    0.3 mm through the reported intrinsics (before this, frames reported the nominal ones), while the
+    nominal ones put it more than a millimetre off."""
+    from drivers.sim.config import SimRandomisation
+
+    spec = SimWorldSpec(randomise=SimRandomisation(intrinsics=True, principal_fraction=0.03))
+    w = SimWorld(DESC, spec)
+    try:
+        nominal = intrinsics_from_fovy(640, 480, SimCameraConfig().fovy_deg)
+        for seed in (1, 2):
+            scene = sample_scene(spec, "single", seed=seed)
+            w.reset(Scene((), looks=scene.looks), arm_q_rad=spec.initial_arm_q_rad)
+            frame = _capture(w, **EXACT_DEPTH)
+            k = frame.intrinsics
+            fx, fy, px, py = scene.looks.intrinsics_jitter
+            assert k.fx_px == pytest.approx(nominal.fx_px * fx) and k.fy_px == pytest.approx(nominal.fy_px * fy)
+            assert k.cx_px == pytest.approx(nominal.cx_px + px * 640)
+            assert k.cy_px == pytest.approx(nominal.cy_px + py * 480)
+            assert k.distortion == SimCameraConfig().distortion
+            assert abs(k.cx_px - nominal.cx_px) + abs(k.fx_px - nominal.fx_px) > 1.0, seed
+            # The 99th percentile: the wider view of a shorter focal length takes in a fixture's edge.
+            right = np.abs(_table_height_error_mm(frame, w.camera_pose(), k.distortion))
+            assert right.size > 0.8 * frame.depth_m.size and np.percentile(right, 99) < 0.3, np.percentile(right, 99)
+            stale = dataclasses.replace(frame, intrinsics=dataclasses.replace(nominal, distortion=k.distortion))
+            wrong = np.abs(_table_height_error_mm(stale, w.camera_pose(), k.distortion))
+            assert np.percentile(wrong, 99) > 1.0, (seed, np.percentile(wrong, 99))
+    finally:
+        w.close()
 
 
 def test_a_lens_that_folds_the_image_is_refused():
