@@ -1,13 +1,18 @@
 """Grasp-trial benchmark: the paper's Table V on the simulated cell, per-state medians, compute vs motion.
 
     python tests/bench/bench_trial.py [--trials-per-object N] [--objects cup,mouse] [--scenes single,multi]
-                                      [--variants 2] [--json]
+                                      [--variants 2] [--sampled] [--randomise] [--checkpoint CKPT] [--json]
 
 Runs `cell run`'s trial loop (`cell.commands.run.execute`) for every object and scene kind with the
 shipped checkpoint and calibration, recordings into a temporary folder. Prints the success table (detected
 and physical success per object, single and multi, with the paper's figures beside the averages), the
 failures by reason, per-state median times, and the compute-to-motion ratio: seconds of perception,
 grasp pose, planning and recording per second of (simulated) motion, measured in the same trials.
+
+`--sampled` rehearses on family instances from seeds kept out of every training set here
+(`sim.objects: sampled`, instance seeds 1000000-1100000: the novel-instance range of the README's
+held-out sets); `--randomise` also randomises the table, lights, camera pose and intrinsics and adds 0-4
+clutter objects; `--checkpoint` runs another checkpoint than the shipped one.
 """
 
 from __future__ import annotations
@@ -42,6 +47,9 @@ def main() -> int:
     ap.add_argument("--scenes", default="single,multi")
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--variants", default="", help="sim colour variants the objects wear (e.g. 2: the unseen tint)")
+    ap.add_argument("--sampled", action="store_true", help="family instances from held-out seeds")
+    ap.add_argument("--randomise", action="store_true", help="randomised tables, lights, camera and clutter")
+    ap.add_argument("--checkpoint", help="a checkpoint other than the shipped one")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     objects = [o for o in args.objects.split(",") if o]
@@ -49,6 +57,13 @@ def main() -> int:
     overrides = []
     if args.variants:
         overrides.append(f"task.sim_colour_variants=[{args.variants}]")
+    if args.sampled:
+        overrides += ["sim.objects=sampled", "sim.instance_seeds=[1000000,1100000]"]
+    if args.randomise:
+        overrides += [f"sim.randomise.{k}=true" for k in ("table", "lights", "camera_pose", "intrinsics")]
+        overrides.append("sim.randomise.clutter=[0,4]")
+    if args.checkpoint:
+        overrides.append(f"paths.checkpoint={Path(args.checkpoint).resolve()}")
     rows: dict[str, dict[str, list]] = {o: {s: [] for s in scenes} for o in objects}
     outcomes = []
     t_start = time.perf_counter()
