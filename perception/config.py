@@ -44,6 +44,8 @@ class TrainConfig(ConfigSection):
     val_max_images: int = field(default=500, metadata={"min": 1})
     # Score loss: average the negatives on the target object apart from those off it (perception.loss).
     split_negatives: bool = False
+    # Segmentation loss: an object pixel counts this many background pixels (perception.loss).
+    seg_object_weight: float = field(default=1.0, metadata={"gt": 0.0, "max": 100.0})
 
     def validate(self) -> None:
         # The model's rules (known keys, variants, backbones) are the model's own; checking them here

@@ -1,6 +1,9 @@
 """The paper's loss: L = L_seg + 0.5 * (L_reg + L_angle + L_score).
 
-* ``L_seg``: pixel-wise cross-entropy of the segmentation logits (ignore label 255).
+* ``L_seg``: pixel-wise cross-entropy of the segmentation logits (ignore label 255). With
+  ``seg_object_weight`` w > 1 a pixel of an object counts w times a background pixel (the weighted
+  mean): objects cover a few percent of a table-top image, and at w = 1 the loss is mostly the
+  background's, so that on varied scenes the object classes are learnt slowly.
 * ``L_reg``: smooth-L1 on the four regression channels (dx, dy, log opening, log jaw), mean over
   positive cells.
 * ``L_angle``: cross-entropy on the 19 angle classes, mean over positive cells. Classes 0 (-90 deg)
@@ -62,6 +65,7 @@ def grasp_net_loss(
     *,
     grasp_weight: float = GRASP_WEIGHT,
     split_negatives: bool = False,
+    seg_object_weight: float = 1.0,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """Total loss and its parts (as floats, for logging).
 
@@ -72,7 +76,14 @@ def grasp_net_loss(
     ``attention_mask`` (B, H, W) {0, 1} (a cell is on the object when any of its pixels is).
     """
     seg_target = targets["mask"].long()
-    if bool((seg_target != IGNORE_INDEX).any()):
+    known = seg_target != IGNORE_INDEX
+    if bool(known.any()) and seg_object_weight != 1.0:
+        per_pixel = nnf.cross_entropy(
+            outputs["seg_logits"].float(), seg_target, ignore_index=IGNORE_INDEX, reduction="none"
+        )
+        weight = torch.where(seg_target > 0, float(seg_object_weight), 1.0) * known
+        l_seg = (per_pixel * weight).sum() / weight.sum()
+    elif bool(known.any()):
         l_seg = nnf.cross_entropy(outputs["seg_logits"].float(), seg_target, ignore_index=IGNORE_INDEX)
     else:
         l_seg = outputs["seg_logits"].sum() * 0.0

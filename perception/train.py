@@ -261,7 +261,10 @@ def train(
         cfg=cfg, model_cfg=model_cfg, class_names=class_names, out_dir=Path(out_dir), device=device,
         distributed=distributed, rank=rank, world=world, command=command, progress=progress,
         preprocess=preprocess, training_objects=training_objects,
-        loss_options={"split_negatives": bool(cfg.split_negatives and model_cfg["attention"])},
+        loss_options={
+            "split_negatives": bool(cfg.split_negatives and model_cfg["attention"]),
+            "seg_object_weight": cfg.seg_object_weight,
+        },
     )
     try:
         return _train(run, train_set, val_set, resume=resume, init_checkpoint=init_checkpoint)

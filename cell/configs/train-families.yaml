@@ -16,3 +16,4 @@ augment: true
 sensor_effects: true
 val_max_images: 300
 split_negatives: true
+seg_object_weight: 5.0

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as nnf
 
 from cell.core.errors import PerceptionError
 from perception.detector import GraspDetector
@@ -271,6 +272,28 @@ def test_split_negatives_weigh_the_object_apart_from_the_background() -> None:
     del targets["attention_mask"]
     with pytest.raises(PerceptionError, match="attention_mask"):
         grasp_net_loss(outputs, targets, split_negatives=True)
+
+
+def test_seg_object_weight_counts_object_pixels_more() -> None:
+    """seg_object_weight w: the weighted mean of the pixels' cross-entropy with object pixels counted w
+    times; an object missed on 1 pixel in 64 then costs about w times more; w = 1 is the plain loss."""
+    n = 64
+    logits = torch.zeros(1, 2, 1, n)
+    logits[0, 0] = 4.0  # every pixel called background, confidently
+    mask = torch.zeros(1, 1, n, dtype=torch.long)
+    mask[0, 0, 0] = 1  # one object pixel, missed
+    mask[0, 0, 1] = 255  # one unknown pixel: no loss at all
+    outputs = {"seg_logits": logits, "grasp_offsets": torch.zeros(1, 4, 1, 8),
+               "angle_logits": torch.zeros(1, 19, 1, 8), "score_logits": torch.zeros(1, 1, 1, 8)}
+    targets = {"mask": mask, "score": torch.zeros(1, 1, 8), "offsets": torch.zeros(1, 4, 1, 8),
+               "angle": torch.zeros(1, 1, 8, dtype=torch.long)}
+    miss, hit = float(nnf.softplus(torch.tensor(4.0))), float(nnf.softplus(torch.tensor(-4.0)))
+    _, plain = grasp_net_loss(outputs, targets)
+    _, same = grasp_net_loss(outputs, targets, seg_object_weight=1.0)
+    _, weighted = grasp_net_loss(outputs, targets, seg_object_weight=5.0)
+    assert plain["seg"] == pytest.approx((miss + 62 * hit) / 63, rel=1e-5) and same["seg"] == plain["seg"]
+    assert weighted["seg"] == pytest.approx((5 * miss + 62 * hit) / 67, rel=1e-5)
+    assert weighted["seg"] > 3 * plain["seg"]
 
 
 def _background_only(model: AttentionGraspNet) -> AttentionGraspNet:
