@@ -166,8 +166,8 @@ def _train_step_time(cfg: dict[str, Any], lr: float, batch: int, size_px: int, r
     return _timed(step, runs, warmup)
 
 
-def _rendered_frame() -> np.ndarray:
-    """A 640x480 RGB frame of a multi-object scene, rendered by the simulated cell."""
+def _rendered_frame() -> tuple[np.ndarray, np.ndarray]:
+    """A 640x480 RGB frame of a multi-object scene and its depth (m), rendered by the simulated cell."""
     from cell.wiring import build_sim_world
     from drivers.sim import sample_scene
 
@@ -177,7 +177,8 @@ def _rendered_frame() -> np.ndarray:
         scene = sample_scene(world.spec, mode="multi", target=TARGET, seed=SCENE_SEED)
         world.reset(scene, arm_q_rad=cfg.robot.home_rad)
         w, h = DETECT_SIZE_PX
-        return world.render(w, h, rgb=True, depth=False).rgb
+        out = world.render(w, h, rgb=True, depth=True)
+        return out.rgb, out.depth_m
     finally:
         world.close()
 
@@ -215,13 +216,18 @@ def main() -> int:
 
     detector = GraspDetector.from_checkpoint(shipped_checkpoint_path())
     r["shipped_input_width_px"] = detector.input_width_px
-    rgb = _rendered_frame()
-    crop = rgb[:, (rgb.shape[1] - LATENCY_SIZE_PX) // 2 :][:, :LATENCY_SIZE_PX]  # (480, 480, 3)
-    r["shipped_detect_median_ms"] = _ms(_timed(lambda: detector.detect_with_labels(rgb, None, TOP_K), runs, warmup))
-    r["shipped_detect_target_median_ms"] = _ms(_timed(lambda: detector.detect(rgb, target=TARGET), runs, warmup))
-    r["shipped_detect_480_median_ms"] = _ms(_timed(lambda: detector.detect_with_labels(crop, None, TOP_K), runs,
-                                                   warmup))
-    r["shipped_detections"] = sorted(d.class_name for d in detector.detect(rgb))
+    r["shipped_input"] = "rgbd" if detector.needs_depth else "rgb"
+    rgb, depth = _rendered_frame()  # the depth goes in as the trial passes it (an RGB checkpoint ignores it)
+    left = (rgb.shape[1] - LATENCY_SIZE_PX) // 2
+    crop = rgb[:, left : left + LATENCY_SIZE_PX]  # (480, 480, 3)
+    crop_depth = depth[:, left : left + LATENCY_SIZE_PX]
+    r["shipped_detect_median_ms"] = _ms(_timed(lambda: detector.detect_with_labels(rgb, None, TOP_K, depth_m=depth),
+                                               runs, warmup))
+    r["shipped_detect_target_median_ms"] = _ms(_timed(lambda: detector.detect(rgb, depth, target=TARGET), runs,
+                                                      warmup))
+    r["shipped_detect_480_median_ms"] = _ms(_timed(
+        lambda: detector.detect_with_labels(crop, None, TOP_K, depth_m=crop_depth), runs, warmup))
+    r["shipped_detections"] = sorted(d.class_name for d in detector.detect(rgb, depth))
 
     r["light_train_step_b1_480_median_ms"] = _ms(_train_step_time(configs["light"], light_train.lr, 1, 480,
                                                                    train_runs, warmup))
@@ -287,7 +293,7 @@ def main() -> int:
     w, h = DETECT_SIZE_PX
     rows += [
         row(f"shipped detector, rendered {w}x{h} frame, all classes, top {TOP_K}", "shipped_detect_median_ms",
-            f"finds {seen}; net at {r['shipped_input_width_px']} px wide"),
+            f"finds {seen}; net at {r['shipped_input_width_px']} px wide, {r['shipped_input']} input"),
         row(f"shipped detector, rendered {w}x{h} frame, target {TARGET}", "shipped_detect_target_median_ms"),
         row(f"shipped detector, {LATENCY_SIZE_PX}x{LATENCY_SIZE_PX} crop of it, all classes",
             "shipped_detect_480_median_ms", "budget 100 ms"),

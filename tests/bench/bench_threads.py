@@ -44,17 +44,18 @@ def main() -> int:
     cfg = load_config(shipped_config_path("sim.yaml"))
     world = build_sim_world(cfg)
     world.reset(sample_scene(world.spec, mode="multi", target="cup", seed=5))
-    rgb = world.render(640, 480, rgb=True).rgb
+    out = world.render(640, 480, rgb=True, depth=True)
+    rgb, depth = out.rgb, out.depth_m  # depth as the trial passes it (an RGB checkpoint ignores it)
     world.close()
     det = GraspDetector.from_checkpoint(shipped_checkpoint_path())
 
     def timed(threads: int) -> float:
         torch.set_num_threads(threads)
-        det.detect_with_labels(rgb, None, 5)
+        det.detect_with_labels(rgb, None, 5, depth_m=depth)
         ts = []
         for _ in range(args.repeats):
             t0 = time.perf_counter()
-            det.detect_with_labels(rgb, None, 5)
+            det.detect_with_labels(rgb, None, 5, depth_m=depth)
             ts.append(time.perf_counter() - t0)
         return statistics.median(ts)
 

@@ -37,7 +37,7 @@ def test_shipped_checkpoint_detects_in_a_simulated_frame():
         frame = devices.camera.capture()
         truth = world.render_masks().class_id
     det = GraspDetector.from_checkpoint(shipped_checkpoint_path())
-    found = det.detect(frame.rgb, target="cup")
+    found = det.detect(frame.rgb, frame.depth_m, target="cup")  # the depth as the trial passes it
     assert len(found) == 1 and found[0].class_name == "cup"
     assert found[0].mask.shape == frame.rgb.shape[:2]
     g = found[0].grasp
@@ -68,7 +68,7 @@ def test_shipped_checkpoint_meets_the_rectangle_metric_on_held_out_scenes():
             world.set_object_tint(name, (1.0, 1.0, 1.0))
             view = render_labelled(world, 640, 480, cfg.robot.gripper.stroke_m)
             assert view.positives, name  # the scene has true grasps to match
-            found = [d for d in det.detect(view.rgb) if d.class_name == name]
+            found = [d for d in det.detect(view.rgb, view.depth_m) if d.class_name == name]
             hits.append(bool(found) and rectangle_match(found[0].grasp, view.positives, 0.25, 30.0))
     finally:
         world.close()
