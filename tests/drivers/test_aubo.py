@@ -500,7 +500,8 @@ def test_move_joint_waits_for_exec_id_to_start_and_to_end(password_env: None) ->
 
 def test_move_joint_waits_for_is_steady_after_exec_id(password_env: None) -> None:
     """After getExecId is -1 again, move_joint polls isSteady until the arm has settled."""
-    with FakeAuboController(q0_rad=Q0, settle_s=0.2) as fake, AuboArm(_config(fake.port)) as arm:
+    # 1.5 s: the first isSteady poll must fall inside the settling time even on a loaded machine.
+    with FakeAuboController(q0_rad=Q0, settle_s=1.5) as fake, AuboArm(_config(fake.port)) as arm:
         result = arm.move_joint(Q0 + 0.01, acc_rad_s2=5.0, vel_rad_s=2.0)
         assert result.completed
         steady = [ex.reply["result"] for ex in fake.exchanges if ex.request["method"].endswith("isSteady")]
