@@ -100,3 +100,52 @@ def test_check_sim_is_all_ok(capsys):
     for component in ("config", "robot", "motion", "calibration", "checkpoint", "drivers", "arm", "gripper",
                       "camera"):
         assert any(line.startswith(component) and " ok " in line for line in out.splitlines()), component
+
+
+FAMILIES = "families-rgbd.pt"  # the RGB-D checkpoint trained on object families (see the README)
+
+
+def test_family_checkpoint_is_rgbd_and_says_how_it_was_made():
+    """The family checkpoint beside the default one: RGB-D, started from the default checkpoint's weights,
+    its last phase trained on family instances from the training seed range only (the held-out sets draw
+    theirs from 1000000 up), with a presence threshold chosen on held-out images."""
+    path = shipped_checkpoint_path().with_name(FAMILIES)
+    assert path.stat().st_size <= 30 * 1024 * 1024
+    ck = load_checkpoint(path)
+    assert ck["model_config"]["input"] == "rgbd" and ck["command"].startswith("cell train")
+    seeds = [int(o.rsplit("#", 1)[1]) for o in ck["training_objects"] if o != "none"]  # "none": empty scenes
+    assert len(seeds) > 1000 and max(seeds) < 1_000_000
+    det = GraspDetector.from_checkpoint(path)
+    assert det.needs_depth and det.presence_threshold is not None
+
+
+def test_family_checkpoint_finds_a_novel_instance_in_a_randomised_scene():
+    """On a rendered scene of family instances from held-out seeds, with a randomised table, lights and
+    camera, the family checkpoint finds the target given the frame's depth, with its grasp centre on it;
+    without the depth it says in one line that it needs it."""
+    import dataclasses
+
+    import pytest
+
+    from cell.core.errors import PerceptionError
+    from cell.wiring import build_sim_world
+    from drivers.sim import sample_scene
+    from drivers.sim.config import SimRandomisation
+
+    cfg = load_config(shipped_config_path("sim.yaml"))
+    det = GraspDetector.from_checkpoint(shipped_checkpoint_path().with_name(FAMILIES)).without_threshold()
+    spec = dataclasses.replace(cfg.sim, objects="sampled", instance_seeds=(1_000_000, 1_100_000),
+                               randomise=SimRandomisation.everything(intrinsics=False, clutter=(0, 0)))
+    world = build_sim_world(dataclasses.replace(cfg, sim=spec))
+    try:
+        world.reset(sample_scene(world.spec, mode="single", target="cup", seed=12), arm_q_rad=cfg.robot.home_rad)
+        out = world.render(640, 480, rgb=True, depth=True, masks=True)
+    finally:
+        world.close()
+    found = det.detect(out.rgb, out.depth_m, target="cup")
+    assert len(found) == 1
+    g = found[0].grasp
+    assert out.masks.class_id[round(g.y), round(g.x)] == det.class_names.index("cup")
+    with pytest.raises(PerceptionError, match="depth") as e:
+        det.detect(out.rgb, target="cup")
+    assert "\n" not in str(e.value)
