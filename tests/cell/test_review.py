@@ -202,6 +202,7 @@ def test_web_viewer_renders_the_recording_in_chromium(run_dir, tmp_path):
     """`cell review RUN --web` serves the viewer on 127.0.0.1; headless Chromium loads it and, once it has
     rendered, the screenshot shows the recording's magenta camera image (not only the loading logo, not a
     blank page: nothing but the recording is magenta); Ctrl-C ends the server with exit 0, freeing the port."""
+    from playwright.sync_api import Error as PlaywrightError
     from playwright.sync_api import sync_playwright
 
     port = _free_port()
@@ -217,12 +218,19 @@ def test_web_viewer_renders_the_recording_in_chromium(run_dir, tmp_path):
                 page.goto(address, wait_until="commit", timeout=30_000)
                 # The software rasterizer needs about 10 s on a quiet machine; on a busy one much longer.
                 deadline = time.monotonic() + 120.0
-                shot = page.screenshot(timeout=60_000)
-                magenta, spread = _magenta_pixels(shot)
-                while magenta < 5000 and time.monotonic() < deadline:
+                magenta, spread, shot = 0, 0.0, b""
+                while True:
+                    try:
+                        shot = page.screenshot(timeout=60_000)
+                        magenta, spread = _magenta_pixels(shot)
+                    except PlaywrightError as e:
+                        # A freshly started headless Chromium can refuse a capture while its compositor
+                        # is busy ("Unable to capture screenshot"); the next one succeeds.
+                        if "capture" not in str(e).lower() or time.monotonic() > deadline:
+                            raise
+                    if magenta >= 5000 or time.monotonic() > deadline:
+                        break
                     page.wait_for_timeout(1500)
-                    shot = page.screenshot(timeout=60_000)
-                    magenta, spread = _magenta_pixels(shot)
             finally:
                 browser.close()
         (tmp_path / "viewer.png").write_bytes(shot)
