@@ -185,8 +185,11 @@ class SimCamera(Camera):
         return self._current_intrinsics()
 
     def _current_intrinsics(self) -> Intrinsics:
-        pinhole = self.world.intrinsics(self.config.width_px, self.config.height_px)
-        return dataclasses.replace(pinhole, distortion=self._distortion)
+        return dataclasses.replace(self._pinhole(), distortion=self._distortion)
+
+    def _pinhole(self) -> Intrinsics:
+        """The world's pinhole intrinsics of the current scene at the camera's size (no distortion)."""
+        return self.world.intrinsics(self.config.width_px, self.config.height_px)
 
     @property
     def T_world_camera(self) -> np.ndarray:
@@ -208,18 +211,17 @@ class SimCamera(Camera):
                 f"(fault injected by devices.camera.drop_every = {self.config.drop_every})"
             )
         with self.world.lock:  # the scene, its intrinsics and its render together
-            K = self._current_intrinsics()
-            rgb, depth_m, timestamp_s = self._render(K)
+            pinhole = self._pinhole()
+            rgb, depth_m, timestamp_s = self._render(pinhole)
         depth = apply_depth_model(depth_m, self.config, self._rng)
         rgb = apply_rgb_noise(rgb, self.config, self._rgb_rng)
-        return Frame(rgb, depth, K, timestamp_s)
+        return Frame(rgb, depth, dataclasses.replace(pinhole, distortion=self._distortion), timestamp_s)
 
-    def _render(self, K: Intrinsics) -> tuple[np.ndarray, np.ndarray, float]:
-        """The clean colour (H, W, 3) and depth (H, W) images through the lens of intrinsics `K`, and
-        the sim time."""
+    def _render(self, pinhole: Intrinsics) -> tuple[np.ndarray, np.ndarray, float]:
+        """The clean colour (H, W, 3) and depth (H, W) images through the lens of this camera with the
+        scene's `pinhole` intrinsics, and the sim time."""
         cfg = self.config
-        warp = lens_warp(dataclasses.replace(K, distortion=(0.0,) * 5), self._distortion) if any(
-            self._distortion) else None
+        warp = lens_warp(pinhole, self._distortion) if any(self._distortion) else None
         if warp is None:
             out = self.world.render(cfg.width_px, cfg.height_px, rgb=True, depth=True)
         else:
