@@ -33,6 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from cell.commands.run import execute
 from cell.config import load_config, shipped_config_path
+from drivers.sim.config import SimRandomisation
 
 OBJECTS = ("stapler", "cup", "mouse", "ring-pull-can", "toothbrush", "corkscrew", "lipstick", "screwdriver", "tape",
            "spectacle-case")
@@ -59,9 +60,6 @@ def main() -> int:
         overrides.append(f"task.sim_colour_variants=[{args.variants}]")
     if args.sampled:
         overrides += ["sim.objects=sampled", "sim.instance_seeds=[1000000,1100000]"]
-    if args.randomise:
-        overrides += [f"sim.randomise.{k}=true" for k in ("table", "lights", "camera_pose", "intrinsics")]
-        overrides.append("sim.randomise.clutter=[0,4]")
     if args.checkpoint:
         overrides.append(f"paths.checkpoint={Path(args.checkpoint).resolve()}")
     rows: dict[str, dict[str, list]] = {o: {s: [] for s in scenes} for o in objects}
@@ -69,6 +67,8 @@ def main() -> int:
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory() as logs:
         base = load_config(shipped_config_path("sim.yaml"), [f"paths.logs_dir={logs}", *overrides])
+        if args.randomise:
+            base = dataclasses.replace(base, sim=dataclasses.replace(base.sim, randomise=SimRandomisation.everything()))
         for o in objects:
             for s in scenes:
                 task = dataclasses.replace(base.task, target=o, scene=s, trials=args.trials_per_object,
