@@ -46,6 +46,8 @@ class TrainConfig(ConfigSection):
     split_negatives: bool = False
     # Segmentation loss: an object pixel counts this many background pixels (perception.loss).
     seg_object_weight: float = field(default=1.0, metadata={"gt": 0.0, "max": 100.0})
+    # Segmentation loss: average only the hardest share of the known pixels (bootstrapped cross-entropy).
+    seg_hard_fraction: float = field(default=1.0, metadata={"gt": 0.0, "max": 1.0})
 
     def validate(self) -> None:
         # The model's rules (known keys, variants, backbones) are the model's own; checking them here

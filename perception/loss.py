@@ -3,7 +3,12 @@
 * ``L_seg``: pixel-wise cross-entropy of the segmentation logits (ignore label 255). With
   ``seg_object_weight`` w > 1 a pixel of an object counts w times a background pixel (the weighted
   mean): objects cover a few percent of a table-top image, and at w = 1 the loss is mostly the
-  background's, so that on varied scenes the object classes are learnt slowly.
+  background's, so that on varied scenes the object classes are learnt slowly. With
+  ``seg_hard_fraction`` f < 1 only the hardest f of the known pixels in the batch (those with the
+  largest cross-entropy) are averaged, the bootstrapped cross-entropy: the table's easy pixels drop
+  out, and what is left is the objects and the background that is mistaken for one (clutter, a
+  patterned table), with the same weight each. Unlike an object weight it does not favour calling
+  a pixel an object.
 * ``L_reg``: smooth-L1 on the four regression channels (dx, dy, log opening, log jaw), mean over
   positive cells.
 * ``L_angle``: cross-entropy on the 19 angle classes, mean over positive cells. Classes 0 (-90 deg)
@@ -66,6 +71,7 @@ def grasp_net_loss(
     grasp_weight: float = GRASP_WEIGHT,
     split_negatives: bool = False,
     seg_object_weight: float = 1.0,
+    seg_hard_fraction: float = 1.0,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """Total loss and its parts (as floats, for logging).
 
@@ -75,9 +81,20 @@ def grasp_net_loss(
     (B, 4, h, w) float, ``angle`` (B, h, w) long (-1 off positives); with ``split_negatives`` also
     ``attention_mask`` (B, H, W) {0, 1} (a cell is on the object when any of its pixels is).
     """
+    if not 0.0 < seg_hard_fraction <= 1.0:
+        raise PerceptionError(f"seg_hard_fraction must be in (0, 1], got {seg_hard_fraction}")
     seg_target = targets["mask"].long()
     known = seg_target != IGNORE_INDEX
-    if bool(known.any()) and seg_object_weight != 1.0:
+    if bool(known.any()) and seg_hard_fraction < 1.0:
+        per_pixel = nnf.cross_entropy(
+            outputs["seg_logits"].float(), seg_target, ignore_index=IGNORE_INDEX, reduction="none"
+        )
+        weight = torch.where(seg_target > 0, float(seg_object_weight), 1.0)[known]
+        per_pixel = per_pixel[known]
+        k = max(1, math.ceil(seg_hard_fraction * per_pixel.numel()))
+        hardest = torch.topk(per_pixel.detach(), k, sorted=False).indices
+        l_seg = (per_pixel[hardest] * weight[hardest]).sum() / weight[hardest].sum()
+    elif bool(known.any()) and seg_object_weight != 1.0:
         per_pixel = nnf.cross_entropy(
             outputs["seg_logits"].float(), seg_target, ignore_index=IGNORE_INDEX, reduction="none"
         )

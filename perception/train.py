@@ -264,6 +264,7 @@ def train(
         loss_options={
             "split_negatives": bool(cfg.split_negatives and model_cfg["attention"]),
             "seg_object_weight": cfg.seg_object_weight,
+            "seg_hard_fraction": cfg.seg_hard_fraction,
         },
     )
     try:

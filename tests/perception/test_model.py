@@ -296,6 +296,35 @@ def test_seg_object_weight_counts_object_pixels_more() -> None:
     assert weighted["seg"] > 3 * plain["seg"]
 
 
+def test_seg_hard_fraction_averages_the_hardest_pixels_only() -> None:
+    """seg_hard_fraction f: the mean cross-entropy of the hardest f of the known pixels; a background pixel
+    mistaken for an object then weighs as much as a missed object pixel, and the easy table drops out."""
+    n = 64
+    logits = torch.zeros(1, 2, 1, n)
+    logits[0, 0] = 4.0  # every pixel called background, confidently
+    logits[0, 0, 0, 2] = -4.0  # ... except one table pixel, called an object
+    mask = torch.zeros(1, 1, n, dtype=torch.long)
+    mask[0, 0, 0] = 1  # one object pixel, missed
+    mask[0, 0, 1] = 255  # one unknown pixel: no loss, not counted in the fraction
+    outputs = {"seg_logits": logits, "grasp_offsets": torch.zeros(1, 4, 1, 8),
+               "angle_logits": torch.zeros(1, 19, 1, 8), "score_logits": torch.zeros(1, 1, 1, 8)}
+    targets = {"mask": mask, "score": torch.zeros(1, 1, 8), "offsets": torch.zeros(1, 4, 1, 8),
+               "angle": torch.zeros(1, 1, 8, dtype=torch.long)}
+    miss, hit = float(nnf.softplus(torch.tensor(4.0))), float(nnf.softplus(torch.tensor(-4.0)))
+    _, plain = grasp_net_loss(outputs, targets)
+    _, every = grasp_net_loss(outputs, targets, seg_hard_fraction=1.0)
+    _, hard = grasp_net_loss(outputs, targets, seg_hard_fraction=0.06)  # ceil(0.06 * 63) = 4 of the 63 known pixels
+    assert every["seg"] == plain["seg"] == pytest.approx((2 * miss + 61 * hit) / 63, rel=1e-5)
+    assert hard["seg"] == pytest.approx((2 * miss + 2 * hit) / 4, rel=1e-5)
+    # Gradient reaches only the pixels kept: the two mistakes and two of the easy ones.
+    logits.requires_grad_(True)
+    total, _ = grasp_net_loss({**outputs, "seg_logits": logits}, targets, seg_hard_fraction=0.06)
+    total.backward()
+    assert int((logits.grad.abs().sum(1) > 0).sum()) == 4 and float(logits.grad[0, :, 0, 2].abs().sum()) > 0
+    with pytest.raises(PerceptionError, match="seg_hard_fraction"):
+        grasp_net_loss(outputs, targets, seg_hard_fraction=0.0)
+
+
 def _background_only(model: AttentionGraspNet) -> AttentionGraspNet:
     with torch.no_grad():
         model.seg_head[-1].weight.zero_()
