@@ -1,17 +1,17 @@
 """Perception benchmark: grasp-network latency per backbone, the shipped detector on a rendered frame, and
 training steps.
 
-    python tests/bench/bench_perception.py [--json] [--quick] [--runs N] [--threads N]
+    python tests/bench/bench_perception.py [--json] [--quick] [--runs N] [--threads N] [--checkpoint CKPT]
 
 Architecture rows: models from the shipped training configs (`cell/configs/train-light.yaml`: ResNet-18 at
 width 0.5; `train-vgg16.yaml`: the paper's VGG16) plus MobileNetV2, all with fusion + attention at C3,
 random weights and 11 classes (background + the simulator's 10 objects): forward passes in eval mode at
-480x480. Detector rows: the SHIPPED checkpoint (`cell/checkpoints/light.pt`) through `GraspDetector`, as
-the grasp trial runs it (`detect_with_labels(rgb, None, top_k)`, BatchNorm folded, the 640x480 frame
-resized to the width it was trained at and the results mapped back), on a multi-object scene rendered by
-the simulated cell (`cell.wiring.build_sim_world`, a target among distractors), and on a 480x480 crop of
-it (the latency budget's size). All on the CPU with `torch.set_num_threads(2)`, medians over N runs
-after warm-up.
+480x480. Detector rows: the SHIPPED checkpoint (`cell/checkpoints/light.pt`; another with `--checkpoint`)
+through `GraspDetector`, as the grasp trial runs it (`detect_with_labels(rgb, None, top_k)`, BatchNorm
+folded, the 640x480 frame resized to the width it was trained at and the results mapped back), on a
+multi-object scene rendered by the simulated cell (`cell.wiring.build_sim_world`, a target among
+distractors), and on a 480x480 crop of it (the latency budget's size). All on the CPU with
+`torch.set_num_threads(2)`, medians over N runs after warm-up.
 
 Baseline measured in the same run: a plain VGG16 conv stack (`perception.backbones.build_backbone
 ("vgg16")`, no fusion, no heads) at 480x480, so the ratios compare across machines. `--quick` (fewer
@@ -191,6 +191,9 @@ def main() -> int:
     ap.add_argument("--runs", type=int, default=10, help="timed runs per forward-latency measurement")
     ap.add_argument("--train-runs", type=int, default=5, help="timed training steps per measurement")
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    ap.add_argument("--checkpoint", type=Path,
+                    help="time this checkpoint in the detector rows instead of the shipped one (e.g. "
+                         "cell/checkpoints/families-rgbd.pt)")
     args = ap.parse_args()
     runs, train_runs, warmup = (2, 2, 1) if args.quick else (args.runs, args.train_runs, 2)
     torch.set_num_threads(args.threads)
@@ -214,7 +217,9 @@ def main() -> int:
         r[f"{name}_latency_median_ms"] = _ms(_forward_latency(models[name], LATENCY_SIZE_PX, runs, warmup, cpu, True))
         r[f"{name}_params_m"] = _n_params(models[name]) / 1e6
 
-    detector = GraspDetector.from_checkpoint(shipped_checkpoint_path())
+    ckpt = args.checkpoint or shipped_checkpoint_path()
+    detector = GraspDetector.from_checkpoint(ckpt)
+    r["shipped_checkpoint"] = str(ckpt)
     r["shipped_input_width_px"] = detector.input_width_px
     r["shipped_input"] = "rgbd" if detector.needs_depth else "rgb"
     rgb, depth = _rendered_frame()  # the depth goes in as the trial passes it (an RGB checkpoint ignores it)
@@ -291,11 +296,12 @@ def main() -> int:
                         f"{r['vgg16_params_m']:.2f} M params"))
     seen = ", ".join(r["shipped_detections"]) or "nothing"
     w, h = DETECT_SIZE_PX
+    which = "shipped" if args.checkpoint is None else Path(r["shipped_checkpoint"]).name
     rows += [
-        row(f"shipped detector, rendered {w}x{h} frame, all classes, top {TOP_K}", "shipped_detect_median_ms",
+        row(f"{which} detector, rendered {w}x{h} frame, all classes, top {TOP_K}", "shipped_detect_median_ms",
             f"finds {seen}; net at {r['shipped_input_width_px']} px wide, {r['shipped_input']} input"),
-        row(f"shipped detector, rendered {w}x{h} frame, target {TARGET}", "shipped_detect_target_median_ms"),
-        row(f"shipped detector, {LATENCY_SIZE_PX}x{LATENCY_SIZE_PX} crop of it, all classes",
+        row(f"{which} detector, rendered {w}x{h} frame, target {TARGET}", "shipped_detect_target_median_ms"),
+        row(f"{which} detector, {LATENCY_SIZE_PX}x{LATENCY_SIZE_PX} crop of it, all classes",
             "shipped_detect_480_median_ms", "budget 100 ms"),
         row("light train step, batch 1 at 480x480", "light_train_step_b1_480_median_ms"),
         row("light train step, batch 8 at 240x240", "light_train_step_b8_240_median_ms"),
