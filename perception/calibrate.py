@@ -14,6 +14,12 @@ held-out scenes false detections (mostly an object in an unseen tint labelled as
 grasp scores as high as true ones, so a grasp-score threshold meeting the target kept under 10 % of
 the true objects, while the presence of false detections stayed below that of nearly every true one.
 
+One threshold serves every class. Thresholds per class were tried on the family checkpoint's
+held-out scenes and not kept: chosen on 200 images to the same target (the largest recall for at most
+1 false detection per 100 images), they let 5-6 false detections per 100 images through on 400 other
+images of the same kind (the single threshold: 1-2), because each class's threshold then sits just
+above the few false detections of that class that the choice happened to see.
+
 `cell train` chooses it on its validation split at the end of training and stores it in the best
 checkpoint (``detection``); `cell eval --set-threshold` chooses it on another data set and stores it.
 `GraspDetector` drops detections below it; a checkpoint without one reports every detection.
