@@ -35,7 +35,7 @@ import math
 import os
 import random
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -335,9 +335,12 @@ class _Progress:
 def _train(run: _Run, train_set: Any, val_set: Any, *, resume: bool, init_checkpoint: str | Path | None) -> dict:
     _seed_everything(run.cfg.seed + run.rank)
     opt = _build_optimisation(run)
-    progress = _resume(run, opt) if resume else _Progress()
+    progress, earlier = _resume(run, opt) if resume else (_Progress(), None)
     if init_checkpoint is not None and progress.start_epoch == 0:
-        _start_from(run, opt, init_checkpoint)
+        earlier = _start_from(run, opt, init_checkpoint)
+    if earlier:
+        # The weights have seen the objects of the runs they came from too (the object-wise figure needs them all).
+        run = replace(run, training_objects=sorted({*(run.training_objects or ()), *earlier}))
     if run.rank == 0:
         _write_run_info(run, train_set, val_set, progress.start_epoch)
     model = _distributed(run, opt.net)
@@ -417,11 +420,12 @@ def _build_optimisation(run: _Run) -> _Optimisation:
     return _Optimisation(net, optimizer, scheduler, scaler)
 
 
-def _resume(run: _Run, opt: _Optimisation) -> _Progress:
-    """Weights, optimiser state and history from last.pt, or a fresh start when there is none."""
+def _resume(run: _Run, opt: _Optimisation) -> tuple[_Progress, list[str]]:
+    """Weights, optimiser state and history from last.pt, or a fresh start when there is none; with the
+    training objects last.pt records."""
     if not run.last_path.is_file():
         log.info("resume asked but %s does not exist; starting from scratch", run.last_path)
-        return _Progress()
+        return _Progress(), []
     ckpt = load_checkpoint(
         run.last_path, expected_config=run.model_cfg, expected_class_names=run.class_names, map_location=run.device
     )
@@ -438,11 +442,12 @@ def _resume(run: _Run, opt: _Optimisation) -> _Progress:
         history=list(ckpt["metrics"].get("history", [])),
     )
     log.info("resuming from %s at epoch %d", run.last_path, progress.start_epoch)
-    return progress
+    return progress, list(ckpt.get("training_objects") or [])
 
 
-def _start_from(run: _Run, opt: _Optimisation, init_checkpoint: str | Path) -> None:
-    """Load another run's weights (same architecture and classes) into the fresh model.
+def _start_from(run: _Run, opt: _Optimisation, init_checkpoint: str | Path) -> list[str]:
+    """Load another run's weights (same architecture and classes) into the fresh model; returns the object
+    instances that checkpoint was trained on.
 
     An RGB checkpoint may start an RGB-D model of the same architecture: the first convolution keeps
     its colour filters and its depth inputs start at zero, so the model begins as the RGB one and learns
@@ -458,6 +463,7 @@ def _start_from(run: _Run, opt: _Optimisation, init_checkpoint: str | Path) -> N
         check_compatible(init, expected_config=run.model_cfg, where=str(init_checkpoint))
     load_state(opt.net, state, where=str(init_checkpoint))
     log.info("starting from the weights of %s (epoch %s)", init_checkpoint, init["epoch"])
+    return list(init.get("training_objects") or [])
 
 
 def inflate_input_channels(

@@ -342,3 +342,24 @@ def test_rgb_checkpoint_starts_an_rgbd_model_with_depth_filters_at_zero(tmp_path
     with pytest.raises(PerceptionError, match="another architecture: attention: checkpoint True"):
         other = TrainConfig(model={**TINY_CFG, "variant": "fusion_c3", "input": "rgbd"}, **kw)
         train(other, data, None, tmp_path / "other", init_checkpoint=rgb["best_path"], progress=False)
+
+
+def test_init_and_resume_keep_the_training_objects_of_the_runs_before(tmp_path: Path) -> None:
+    """A checkpoint started from another (`--init`) records the object instances that one was trained on
+    beside its own, and a resumed run keeps them: the object-wise figure counts an instance any of the
+    runs saw as seen."""
+    root = write_cornell(tmp_path / "cornell", n_images=2, size=(72, 96), seed=4)
+    data = CornellDataset(root)
+    kw = {"epochs": 1, "lr": 1e-3, "batch_size": 2, "input_size": 48, "augment": False}
+    first = train(TrainConfig(model=TINY_CFG, **kw), data, None, tmp_path / "a", progress=False,
+                  training_objects=["cup#1", "mouse#2"])
+    assert load_checkpoint(first["best_path"])["training_objects"] == ["cup#1", "mouse#2"]
+    second = train(TrainConfig(model=TINY_CFG, **kw), data, None, tmp_path / "b", progress=False,
+                   init_checkpoint=first["best_path"], training_objects=["cup#1", "tape#3"])
+    assert load_checkpoint(second["best_path"])["training_objects"] == ["cup#1", "mouse#2", "tape#3"]
+    # Resumed for a second epoch with only its own data named: the earlier run's objects stay.
+    more = {**kw, "epochs": 2}
+    train(TrainConfig(model=TINY_CFG, **more), data, None, tmp_path / "b", progress=False, resume=True,
+          training_objects=["tape#3"])
+    last = load_checkpoint(tmp_path / "b" / "last.pt")
+    assert last["epoch"] == 2 and last["training_objects"] == ["cup#1", "mouse#2", "tape#3"]
