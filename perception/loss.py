@@ -5,10 +5,11 @@
   mean): objects cover a few percent of a table-top image, and at w = 1 the loss is mostly the
   background's, so that on varied scenes the object classes are learnt slowly. With
   ``seg_hard_fraction`` f < 1 only the hardest f of the known pixels in the batch (those with the
-  largest cross-entropy) are averaged, the bootstrapped cross-entropy: the table's easy pixels drop
-  out, and what is left is the objects and the background that is mistaken for one (clutter, a
-  patterned table), with the same weight each. Unlike an object weight it does not favour calling
-  a pixel an object.
+  largest cross-entropy, per process under torchrun) are averaged, the bootstrapped cross-entropy:
+  the easy pixels, most of the table and the middle of well-recognised objects, drop out, and the
+  pixels that are mistaken or nearly so (clutter or a patterned table taken for an object, thin
+  objects, edges) make up the loss. Unlike an object weight it does not favour calling a pixel an
+  object. With both, the kept pixels are averaged with the object weight.
 * ``L_reg``: smooth-L1 on the four regression channels (dx, dy, log opening, log jaw), mean over
   positive cells.
 * ``L_angle``: cross-entropy on the 19 angle classes, mean over positive cells. Classes 0 (-90 deg)

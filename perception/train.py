@@ -246,7 +246,8 @@ def train(
     checkpoint's weights (same architecture and classes) with a fresh optimizer, e.g. to fine-tune at a
     lower learning rate; ignored when resuming. ``command``: the command line, recorded in the
     checkpoints and run.json. ``preprocess`` (e.g. ``{"input_width_px": 320}``) and ``training_objects``
-    (the object ids of the training data) are recorded in the checkpoints for the detector and `cell eval`.
+    (the object ids of the training data; with ``init_checkpoint`` or ``resume`` together with those the
+    earlier checkpoint records) are recorded in the checkpoints for the detector and `cell eval`.
     ``cfg.split_negatives`` applies only with attention, where the two kinds of negatives differ.
     Returns ``{"history": [per-epoch dicts], "best": metric, "best_path", "last_path", "epochs_run"}``.
     """
@@ -338,9 +339,8 @@ def _train(run: _Run, train_set: Any, val_set: Any, *, resume: bool, init_checkp
     progress, earlier = _resume(run, opt) if resume else (_Progress(), None)
     if init_checkpoint is not None and progress.start_epoch == 0:
         earlier = _start_from(run, opt, init_checkpoint)
-    if earlier:
-        # The weights have seen the objects of the runs they came from too (the object-wise figure needs them all).
-        run = replace(run, training_objects=sorted({*(run.training_objects or ()), *earlier}))
+    if earlier is not None:
+        run = replace(run, training_objects=_objects_seen(run.training_objects, earlier))
     if run.rank == 0:
         _write_run_info(run, train_set, val_set, progress.start_epoch)
     model = _distributed(run, opt.net)
@@ -420,12 +420,27 @@ def _build_optimisation(run: _Run) -> _Optimisation:
     return _Optimisation(net, optimizer, scheduler, scaler)
 
 
-def _resume(run: _Run, opt: _Optimisation) -> tuple[_Progress, list[str]]:
-    """Weights, optimiser state and history from last.pt, or a fresh start when there is none; with the
-    training objects last.pt records."""
+def _objects_seen(own: Sequence[str] | None, earlier: Sequence[str]) -> list[str]:
+    """The object instances weights continued from an earlier checkpoint have been trained on: this run's
+    and the earlier ones'. An empty list means not known (`cell eval` then gives no object-wise figure), so
+    when either side does not know, neither does the union."""
+    own = list(own or ())
+    if own and earlier:
+        return sorted({*own, *earlier})
+    if own or earlier:
+        log.warning(
+            "the %s records no training objects: this run's checkpoints record none either, and `cell eval` gives "
+            "no object-wise figure for them", "data of this run" if not own else "checkpoint it continues"
+        )
+    return []
+
+
+def _resume(run: _Run, opt: _Optimisation) -> tuple[_Progress, list[str] | None]:
+    """Weights, optimiser state and history from last.pt, or a fresh start when there is none (None for its
+    training objects); with the training objects last.pt records."""
     if not run.last_path.is_file():
         log.info("resume asked but %s does not exist; starting from scratch", run.last_path)
-        return _Progress(), []
+        return _Progress(), None
     ckpt = load_checkpoint(
         run.last_path, expected_config=run.model_cfg, expected_class_names=run.class_names, map_location=run.device
     )

@@ -1,5 +1,6 @@
 # The family RGB-D checkpoint, trained on (`cell train --init cell/checkpoints/families-rgbd.pt`) with the
-# bootstrapped segmentation loss: only the hardest fifth of the pixels of each batch are averaged. At the
+# bootstrapped segmentation loss: only the hardest fifth of the known pixels of each batch (per process under
+# torchrun) are averaged, object and background pixels counting alike (no seg_object_weight). At the
 # plain loss the model reported about 1.5 classes per image that were not there (clutter and patterned
 # tables called thin objects), with presences that overlapped those of the thin objects it did find; those
 # pixels are few, and among the easy table pixels they carried almost no weight.

@@ -296,7 +296,7 @@ def main() -> int:
                         f"{r['vgg16_params_m']:.2f} M params"))
     seen = ", ".join(r["shipped_detections"]) or "nothing"
     w, h = DETECT_SIZE_PX
-    which = "shipped" if args.checkpoint is None else Path(r["shipped_checkpoint"]).name
+    which = "shipped" if args.checkpoint is None else str(args.checkpoint)
     rows += [
         row(f"{which} detector, rendered {w}x{h} frame, all classes, top {TOP_K}", "shipped_detect_median_ms",
             f"finds {seen}; net at {r['shipped_input_width_px']} px wide, {r['shipped_input']} input"),

@@ -312,15 +312,18 @@ def test_seg_hard_fraction_averages_the_hardest_pixels_only() -> None:
                "angle": torch.zeros(1, 1, 8, dtype=torch.long)}
     miss, hit = float(nnf.softplus(torch.tensor(4.0))), float(nnf.softplus(torch.tensor(-4.0)))
     _, plain = grasp_net_loss(outputs, targets)
-    _, every = grasp_net_loss(outputs, targets, seg_hard_fraction=1.0)
-    _, hard = grasp_net_loss(outputs, targets, seg_hard_fraction=0.06)  # ceil(0.06 * 63) = 4 of the 63 known pixels
-    assert every["seg"] == plain["seg"] == pytest.approx((2 * miss + 61 * hit) / 63, rel=1e-5)
-    assert hard["seg"] == pytest.approx((2 * miss + 2 * hit) / 4, rel=1e-5)
-    # Gradient reaches only the pixels kept: the two mistakes and two of the easy ones.
+    # ceil(0.047 * 63) = 3 of the 63 known pixels (4 if the unknown pixel were counted in the fraction).
+    _, hard = grasp_net_loss(outputs, targets, seg_hard_fraction=0.047)
+    assert plain["seg"] == pytest.approx((2 * miss + 61 * hit) / 63, rel=1e-5)
+    assert hard["seg"] == pytest.approx((2 * miss + hit) / 3, rel=1e-5)
+    # With an object weight too, the kept pixels are averaged with it: the missed object pixel counts 5 times.
+    _, both = grasp_net_loss(outputs, targets, seg_hard_fraction=0.047, seg_object_weight=5.0)
+    assert both["seg"] == pytest.approx((5 * miss + miss + hit) / 7, rel=1e-5)
+    # Gradient reaches only the pixels kept: the two mistakes and one of the easy ones.
     logits.requires_grad_(True)
-    total, _ = grasp_net_loss({**outputs, "seg_logits": logits}, targets, seg_hard_fraction=0.06)
+    total, _ = grasp_net_loss({**outputs, "seg_logits": logits}, targets, seg_hard_fraction=0.047)
     total.backward()
-    assert int((logits.grad.abs().sum(1) > 0).sum()) == 4 and float(logits.grad[0, :, 0, 2].abs().sum()) > 0
+    assert int((logits.grad.abs().sum(1) > 0).sum()) == 3 and float(logits.grad[0, :, 0, 2].abs().sum()) > 0
     with pytest.raises(PerceptionError, match="seg_hard_fraction"):
         grasp_net_loss(outputs, targets, seg_hard_fraction=0.0)
 

@@ -363,3 +363,8 @@ def test_init_and_resume_keep_the_training_objects_of_the_runs_before(tmp_path: 
           training_objects=["tape#3"])
     last = load_checkpoint(tmp_path / "b" / "last.pt")
     assert last["epoch"] == 2 and last["training_objects"] == ["cup#1", "mouse#2", "tape#3"]
+    # Data that does not name its objects: the weights have seen instances nobody recorded, so nothing is
+    # recorded (and `cell eval` gives no object-wise figure) rather than the earlier list alone.
+    unnamed = train(TrainConfig(model=TINY_CFG, **kw), data, None, tmp_path / "c", progress=False,
+                    init_checkpoint=first["best_path"])
+    assert load_checkpoint(unnamed["best_path"])["training_objects"] == []
