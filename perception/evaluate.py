@@ -17,8 +17,9 @@ out), ``latency_ms_median`` of `GraspDetector.detect` (None when not measured).
 False detections (``false_detections``): on images with a ground-truth mask, a detection of a class
 the mask does not hold; given per 100 images overall and, per class, per 100 images without that
 class. They are counted after the detector's calibrated presence threshold (`perception.calibrate`);
-with a threshold, ``false_detections_without_threshold`` and ``recall_without_threshold`` give the
-figures had every detection been reported.
+with a threshold, ``false_detections_without_threshold``, ``recall_without_threshold``,
+``accuracy_without_threshold``, ``image_accuracy_without_threshold`` and
+``per_class_accuracy_without_threshold`` give the figures had every detection been reported.
 
 ``baseline``: the same accuracy figures for the no-learning baseline (`perception.baseline`: the
 ground-truth mask's centroid, closing across its short axis) on the same pairs; None without masks.
@@ -223,12 +224,14 @@ def summarise(collected: Collected, threshold: float | None) -> dict[str, Any]:
     pair_classes: list[int] = []
     image_of: list[int] = []
     found = found_raw = 0
+    raw_pairs: list[tuple[GraspRect | None, list[GraspRect]]] = []
     for i, r in enumerate(collected.records):
         chosen = {names.index(d.class_name): d for d in kept(r, threshold)}
-        every = {names.index(d.class_name) for d in r.detections}
+        every = {names.index(d.class_name): d for d in r.detections}
         for c, gts in sorted(r.truths.items()):
             d = chosen.get(c)
             pairs.append((None if d is None else d.grasp, gts))
+            raw_pairs.append((every[c].grasp if c in every else None, gts))
             base_pairs.append((r.baseline.get(c), gts))
             pair_classes.append(c)
             image_of.append(i)
@@ -252,6 +255,11 @@ def summarise(collected: Collected, threshold: float | None) -> dict[str, Any]:
     if threshold is not None:
         result["false_detections_without_threshold"] = false_detections(collected, None)
         result["recall_without_threshold"] = found_raw / len(pairs)
+        raw = _accuracy(raw_pairs, pair_classes, image_of, names)
+        raw.pop("_image_ok")
+        result["accuracy_without_threshold"] = raw["accuracy"]
+        result["image_accuracy_without_threshold"] = raw["image_accuracy"]
+        result["per_class_accuracy_without_threshold"] = raw["per_class_accuracy"]
     if any(r.present is not None for r in collected.records):
         base = _accuracy(base_pairs, pair_classes, image_of, names)
         base.pop("_image_ok")

@@ -88,6 +88,8 @@ def run(
     print(f"checkpoint {ckpt} ({det.describe()})")
     print(f"data       {data} ({split}), {res['n_images']} images, {res['n_pairs']} (image, class) pairs")
     print(f"image-wise accuracy (J 0.25, 30 deg): {res['image_accuracy'] * 100:.2f}%"
+          + (f" ({res['image_accuracy_without_threshold'] * 100:.2f}% without the presence threshold)"
+             if "image_accuracy_without_threshold" in res else "")
           + (f"   (no-learning baseline {base['image_accuracy'] * 100:.2f}%)" if base else ""))
     inst = res.get("by_instance")
     if inst:
@@ -95,8 +97,8 @@ def run(
         print(f"  instances seen in training:   {_pct(seen['image_accuracy'])} of {seen['images']} images")
         print(f"  unseen (object-wise):         {_pct(unseen['image_accuracy'])} of {unseen['images']} images")
     print(f"(image, class) pairs: {res['accuracy'] * 100:.2f}% correct, {res['recall'] * 100:.2f}% detected"
-          + (f" ({res['recall_without_threshold'] * 100:.2f}% without the presence threshold)"
-             if "recall_without_threshold" in res else ""))
+          + (f" ({res['accuracy_without_threshold'] * 100:.2f}% and {res['recall_without_threshold'] * 100:.2f}% "
+             "without the presence threshold)" if "recall_without_threshold" in res else ""))
     for key, label, unit in (("accuracy_jaccard", "accuracy at Jaccard (angle 30 deg):  ", ""),
                              ("accuracy_angle", "accuracy at angle (Jaccard 0.25):    ", " deg")):
         print(label + "  ".join(f"{k}{unit}: {v * 100:.2f}%" for k, v in res[key].items()))

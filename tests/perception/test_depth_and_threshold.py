@@ -179,7 +179,11 @@ def test_summary_counts_false_detections_at_the_threshold() -> None:
     assert raw["count"] == 3 and res["accuracy"] == 1.0 and res["recall"] == 1.0
     assert res["presence_threshold"] == 0.8
     assert "false_detections_without_threshold" not in summarise(_records(falses), None)
-    assert summarise(_records(falses), 0.99)["recall"] == 0.0
+    strict = summarise(_records(falses), 0.99)
+    assert strict["recall"] == 0.0 and strict["accuracy"] == 0.0 and strict["image_accuracy"] == 0.0
+    # ... and the accuracy every detection would have had, beside it.
+    assert strict["accuracy_without_threshold"] == strict["image_accuracy_without_threshold"] == 1.0
+    assert set(strict["per_class_accuracy_without_threshold"].values()) == {1.0}
 
 
 def test_detector_drops_detections_below_the_stored_threshold(tmp_path) -> None:
