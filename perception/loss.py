@@ -86,20 +86,15 @@ def grasp_net_loss(
         raise PerceptionError(f"seg_hard_fraction must be in (0, 1], got {seg_hard_fraction}")
     seg_target = targets["mask"].long()
     known = seg_target != IGNORE_INDEX
-    if bool(known.any()) and seg_hard_fraction < 1.0:
+    if bool(known.any()) and (seg_hard_fraction < 1.0 or seg_object_weight != 1.0):
         per_pixel = nnf.cross_entropy(
             outputs["seg_logits"].float(), seg_target, ignore_index=IGNORE_INDEX, reduction="none"
-        )
+        )[known]
         weight = torch.where(seg_target > 0, float(seg_object_weight), 1.0)[known]
-        per_pixel = per_pixel[known]
-        k = max(1, math.ceil(seg_hard_fraction * per_pixel.numel()))
-        hardest = torch.topk(per_pixel.detach(), k, sorted=False).indices
-        l_seg = (per_pixel[hardest] * weight[hardest]).sum() / weight[hardest].sum()
-    elif bool(known.any()) and seg_object_weight != 1.0:
-        per_pixel = nnf.cross_entropy(
-            outputs["seg_logits"].float(), seg_target, ignore_index=IGNORE_INDEX, reduction="none"
-        )
-        weight = torch.where(seg_target > 0, float(seg_object_weight), 1.0) * known
+        if seg_hard_fraction < 1.0:
+            k = max(1, math.ceil(seg_hard_fraction * per_pixel.numel()))
+            hardest = torch.topk(per_pixel.detach(), k, sorted=False).indices
+            per_pixel, weight = per_pixel[hardest], weight[hardest]
         l_seg = (per_pixel * weight).sum() / weight.sum()
     elif bool(known.any()):
         l_seg = nnf.cross_entropy(outputs["seg_logits"].float(), seg_target, ignore_index=IGNORE_INDEX)
