@@ -274,20 +274,30 @@ def test_split_negatives_weigh_the_object_apart_from_the_background() -> None:
         grasp_net_loss(outputs, targets, split_negatives=True)
 
 
-def test_seg_object_weight_counts_object_pixels_more() -> None:
-    """seg_object_weight w: the weighted mean of the pixels' cross-entropy with object pixels counted w
-    times; an object missed on 1 pixel in 64 then costs about w times more; w = 1 is the plain loss."""
+# Segmentation-loss cases: 64 pixels in a row, every one called background confidently (logit 4 against 0),
+# pixel 0 an object (missed), pixel 1 unknown (255); grasp maps empty.
+SEG_MISS, SEG_HIT = float(nnf.softplus(torch.tensor(4.0))), float(nnf.softplus(torch.tensor(-4.0)))
+
+
+def _seg_case() -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
     n = 64
     logits = torch.zeros(1, 2, 1, n)
-    logits[0, 0] = 4.0  # every pixel called background, confidently
+    logits[0, 0] = 4.0
     mask = torch.zeros(1, 1, n, dtype=torch.long)
-    mask[0, 0, 0] = 1  # one object pixel, missed
-    mask[0, 0, 1] = 255  # one unknown pixel: no loss at all
+    mask[0, 0, 0] = 1
+    mask[0, 0, 1] = 255
     outputs = {"seg_logits": logits, "grasp_offsets": torch.zeros(1, 4, 1, 8),
                "angle_logits": torch.zeros(1, 19, 1, 8), "score_logits": torch.zeros(1, 1, 1, 8)}
     targets = {"mask": mask, "score": torch.zeros(1, 1, 8), "offsets": torch.zeros(1, 4, 1, 8),
                "angle": torch.zeros(1, 1, 8, dtype=torch.long)}
-    miss, hit = float(nnf.softplus(torch.tensor(4.0))), float(nnf.softplus(torch.tensor(-4.0)))
+    return outputs, targets
+
+
+def test_seg_object_weight_counts_object_pixels_more() -> None:
+    """seg_object_weight w: the weighted mean of the pixels' cross-entropy with object pixels counted w
+    times; an object missed on 1 pixel in 64 then costs about w times more; w = 1 is the plain loss."""
+    outputs, targets = _seg_case()  # one object pixel missed, one unknown pixel (no loss at all)
+    miss, hit = SEG_MISS, SEG_HIT
     _, plain = grasp_net_loss(outputs, targets)
     _, same = grasp_net_loss(outputs, targets, seg_object_weight=1.0)
     _, weighted = grasp_net_loss(outputs, targets, seg_object_weight=5.0)
@@ -299,18 +309,10 @@ def test_seg_object_weight_counts_object_pixels_more() -> None:
 def test_seg_hard_fraction_averages_the_hardest_pixels_only() -> None:
     """seg_hard_fraction f: the mean cross-entropy of the hardest f of the known pixels; a background pixel
     mistaken for an object then weighs as much as a missed object pixel, and the easy table drops out."""
-    n = 64
-    logits = torch.zeros(1, 2, 1, n)
-    logits[0, 0] = 4.0  # every pixel called background, confidently
-    logits[0, 0, 0, 2] = -4.0  # ... except one table pixel, called an object
-    mask = torch.zeros(1, 1, n, dtype=torch.long)
-    mask[0, 0, 0] = 1  # one object pixel, missed
-    mask[0, 0, 1] = 255  # one unknown pixel: no loss, not counted in the fraction
-    outputs = {"seg_logits": logits, "grasp_offsets": torch.zeros(1, 4, 1, 8),
-               "angle_logits": torch.zeros(1, 19, 1, 8), "score_logits": torch.zeros(1, 1, 1, 8)}
-    targets = {"mask": mask, "score": torch.zeros(1, 1, 8), "offsets": torch.zeros(1, 4, 1, 8),
-               "angle": torch.zeros(1, 1, 8, dtype=torch.long)}
-    miss, hit = float(nnf.softplus(torch.tensor(4.0))), float(nnf.softplus(torch.tensor(-4.0)))
+    outputs, targets = _seg_case()  # one object pixel missed; the unknown pixel is not counted in the fraction
+    logits = outputs["seg_logits"]
+    logits[0, 0, 0, 2] = -4.0  # ... and one table pixel called an object
+    miss, hit = SEG_MISS, SEG_HIT
     _, plain = grasp_net_loss(outputs, targets)
     # ceil(0.047 * 63) = 3 of the 63 known pixels (4 if the unknown pixel were counted in the fraction).
     _, hard = grasp_net_loss(outputs, targets, seg_hard_fraction=0.047)
