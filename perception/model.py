@@ -40,6 +40,7 @@ from perception.grasp import N_ANGLE_CLASSES, GraspRect
 from perception.targets import decode_grasp_maps, ranked_grasps_on_class
 
 __all__ = [
+    "BACKBONE_KEYS",
     "DEFAULT_BACKBONE",
     "DEPTH_SCALE_M",
     "GRASP_LEVELS",
@@ -93,6 +94,8 @@ DEFAULT_BACKBONE = "resnet18"  # the light CPU model; "vgg16" is the paper's bac
 _PAD_MULTIPLE = 32  # five down-samplings
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
 _IMAGENET_STD = (0.229, 0.224, 0.225)
+# The config keys that shape the backbone: the same in every Table I row, so one backbone can start them all.
+BACKBONE_KEYS = ("backbone", "width", "batch_norm", "input")
 INPUTS = {"rgb": 3, "rgbd": 5}  # model.input -> input channels (rgbd: colour, depth, depth validity)
 # Depth enters in units of this many metres about the image's median: a fixed scale keeps heights metric
 # (a 2 cm lipstick and a 9 cm cup stay apart, which dividing by each image's spread would blur).

@@ -60,7 +60,7 @@ from perception.checkpoint import (
 from perception.config import TrainConfig
 from perception.evaluate import evaluate
 from perception.loss import IGNORE_INDEX, grasp_net_loss
-from perception.model import AttentionGraspNet, build_model, resolve_config
+from perception.model import BACKBONE_KEYS, AttentionGraspNet, build_model, resolve_config
 from perception.targets import class_grasps, encode_grasps
 
 __all__ = ["GraspTrainingSet", "compute_loss", "lr_factor", "train"]
@@ -228,6 +228,7 @@ def train(
     *,
     resume: bool = False,
     init_checkpoint: str | Path | None = None,
+    init_backbone_only: bool = False,
     device: str | torch.device = "cpu",
     command: str = "",
     progress: bool = True,
@@ -244,7 +245,9 @@ def train(
     DistributedDataParallel; rank 0 validates and writes. AMP (float16) is used on CUDA.
     ``resume``: continue from out_dir/last.pt when it exists. ``init_checkpoint``: start from that
     checkpoint's weights (same architecture and classes) with a fresh optimizer, e.g. to fine-tune at a
-    lower learning rate; ignored when resuming. ``command``: the command line, recorded in the
+    lower learning rate; ignored when resuming. ``init_backbone_only``: take only the backbone's weights
+    from it (same backbone, width, normalisation and input; the fusion, attention and heads start fresh),
+    as the paper starts every Table I row from one pretrained backbone. ``command``: the command line, recorded in the
     checkpoints and run.json. ``preprocess`` (e.g. ``{"input_width_px": 320}``) and ``training_objects``
     (the object ids of the training data; with ``init_checkpoint`` or ``resume`` together with those the
     earlier checkpoint records) are recorded in the checkpoints for the detector and `cell eval`.
@@ -269,7 +272,10 @@ def train(
         },
     )
     try:
-        return _train(run, train_set, val_set, resume=resume, init_checkpoint=init_checkpoint)
+        return _train(
+            run, train_set, val_set, resume=resume, init_checkpoint=init_checkpoint,
+            init_backbone_only=init_backbone_only,
+        )
     finally:
         if distributed and dist.is_initialized():
             dist.destroy_process_group()
@@ -333,12 +339,15 @@ class _Progress:
     history: list[dict[str, Any]] = field(default_factory=list)
 
 
-def _train(run: _Run, train_set: Any, val_set: Any, *, resume: bool, init_checkpoint: str | Path | None) -> dict:
+def _train(
+    run: _Run, train_set: Any, val_set: Any, *, resume: bool, init_checkpoint: str | Path | None,
+    init_backbone_only: bool,
+) -> dict:
     _seed_everything(run.cfg.seed + run.rank)
     opt = _build_optimisation(run)
     progress, earlier = _resume(run, opt) if resume else (_Progress(), None)
     if init_checkpoint is not None and progress.start_epoch == 0:
-        earlier = _start_from(run, opt, init_checkpoint)
+        earlier = _start_from(run, opt, init_checkpoint, backbone_only=init_backbone_only)
     if earlier is not None:
         run = replace(run, training_objects=_objects_seen(run.training_objects, earlier))
     if run.rank == 0:
@@ -460,24 +469,37 @@ def _resume(run: _Run, opt: _Optimisation) -> tuple[_Progress, list[str] | None]
     return progress, list(ckpt.get("training_objects") or [])
 
 
-def _start_from(run: _Run, opt: _Optimisation, init_checkpoint: str | Path) -> list[str]:
+def _start_from(
+    run: _Run, opt: _Optimisation, init_checkpoint: str | Path, *, backbone_only: bool = False
+) -> list[str]:
     """Load another run's weights (same architecture and classes) into the fresh model; returns the object
     instances that checkpoint was trained on.
 
     An RGB checkpoint may start an RGB-D model of the same architecture: the first convolution keeps
     its colour filters and its depth inputs start at zero, so the model begins as the RGB one and learns
-    what depth adds."""
+    what depth adds. With `backbone_only` only the backbone must match (and only it is loaded); its
+    training objects still count as seen, since the backbone's features were learnt on them."""
     init = load_checkpoint(init_checkpoint, expected_class_names=run.class_names, map_location=run.device)
     stored = resolve_config(init["model_config"])
     state = init["state_dict"]
+    net = getattr(opt.net, "module", opt.net)
+    expected = dict(run.model_cfg)
+    if backbone_only:  # the other keys (variant, fusion, heads) read as the checkpoint's own
+        expected = {**stored, **{k: run.model_cfg[k] for k in BACKBONE_KEYS}}
     if stored.get("input") == "rgb" and run.model_cfg.get("input") == "rgbd":
-        check_compatible(init, expected_config={**run.model_cfg, "input": "rgb"}, where=str(init_checkpoint))
-        state = inflate_input_channels(state, getattr(opt.net, "module", opt.net).state_dict())
+        check_compatible(init, expected_config={**expected, "input": "rgb"}, where=str(init_checkpoint))
+        state = inflate_input_channels(state, net.state_dict())
         log.info("RGB weights of %s start this RGB-D model (depth filters at zero)", init_checkpoint)
     else:
-        check_compatible(init, expected_config=run.model_cfg, where=str(init_checkpoint))
-    load_state(opt.net, state, where=str(init_checkpoint))
-    log.info("starting from the weights of %s (epoch %s)", init_checkpoint, init["epoch"])
+        check_compatible(init, expected_config=expected, where=str(init_checkpoint))
+    if backbone_only:
+        prefix = "backbone."
+        load_state(net.backbone, {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)},
+                   where=f"{init_checkpoint} (backbone)")
+        log.info("starting the backbone from %s (epoch %s); the rest starts fresh", init_checkpoint, init["epoch"])
+    else:
+        load_state(opt.net, state, where=str(init_checkpoint))
+        log.info("starting from the weights of %s (epoch %s)", init_checkpoint, init["epoch"])
     return list(init.get("training_objects") or [])
 
 

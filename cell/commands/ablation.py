@@ -31,12 +31,18 @@ ROWS = (
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", required=True, metavar="FILE", help="training config YAML shared by every variant")
     p.add_argument("--data", required=True, action="append", metavar="DIR", help="training dataset (repeatable)")
-    p.add_argument("--test", required=True, metavar="DIR", help="held-out dataset every variant is evaluated on")
+    p.add_argument("--test", required=True, action="append", metavar="DIR",
+                   help="held-out dataset every variant is evaluated on (repeatable: e.g. single-object and "
+                        "multi-object scenes, one column pair each)")
     p.add_argument("--out", required=True, metavar="DIR", help="one sub-folder per variant, plus table.json")
     p.add_argument("--epochs", type=int, help="override the config's epochs for every variant")
     p.add_argument("--variants", nargs="+", choices=[r[0] for r in ROWS], help="a subset of rows (default: all)")
     p.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default)")
     p.add_argument("--resume", action="store_true", help="continue each variant from its last.pt")
+    p.add_argument("--init-backbone", metavar="CKPT",
+                   help="start every variant's backbone from this checkpoint's (same backbone, width and input; "
+                        "the fusion, attention and heads start fresh), as the paper starts every row from one "
+                        "pretrained backbone")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -45,7 +51,7 @@ def main(args: argparse.Namespace) -> int:
 
     cfg = load_train_config(args.config, args.epochs)
     return run(cfg, args.data, args.test, args.out, variants=args.variants, device=args.device, resume=args.resume,
-               command=command_line(args))
+               init_backbone=args.init_backbone, command=command_line(args))
 
 
 def row_config(cfg: TrainConfig, variant: str) -> TrainConfig:
@@ -56,30 +62,32 @@ def row_config(cfg: TrainConfig, variant: str) -> TrainConfig:
 def run(
     cfg: TrainConfig,
     data: Sequence[str],
-    test: str,
+    tests: Sequence[str],
     out: str | Path,
     *,
     variants: Sequence[str] | None = None,
     device: str = "auto",
     resume: bool = False,
+    init_backbone: str | None = None,
     command: str = "",
 ) -> int:
     """Train every Table I row (or `variants`) with `cfg` on `data` into `out/<variant>`, evaluate each
-    best.pt on `test`, write out/table.json and print the table beside the paper's figures."""
+    best.pt on every set of `tests` (every object it finds counts, whatever its presence: the paper's
+    figure has no threshold), write out/table.json and print the table beside the paper's figures.
+    `init_backbone`: a checkpoint whose backbone starts every row."""
     from perception.datasets import open_dataset, open_training_data
     from perception.detector import GraspDetector
     from perception.device import resolve_device
     from perception.evaluate import evaluate
+    from perception.model import resolve_config
     from perception.train import train
 
     logging.getLogger("perception.train").setLevel(logging.INFO)  # a line per epoch while a row trains
     out = Path(out)
     wanted = set(variants or [r[0] for r in ROWS])
     device = resolve_device(device)
-    from perception.model import resolve_config
-
     rgbd = resolve_config({"n_classes": 2, **cfg.model})["input"] == "rgbd"
-    test_set = open_dataset(test, "all", load_depth=rgbd)
+    test_sets = {str(t): open_dataset(t, "all", load_depth=rgbd) for t in tests}
     # Every row trains and validates on the same lists: the data is read once.
     sets = open_training_data(data, "image", val_max_images=cfg.val_max_images, seed=cfg.seed, load_depth=rgbd)
     table = []
@@ -88,21 +96,36 @@ def run(
             continue
         res = train(
             row_config(cfg, variant), sets.train_set, sets.val_set, out / variant, resume=resume, device=device,
+            init_checkpoint=init_backbone, init_backbone_only=init_backbone is not None,
             command=f"{command} {shlex.join(['#', variant])}", preprocess={"input_width_px": sets.input_width_px},
             training_objects=sets.training_objects,
         )
-        det = GraspDetector.from_checkpoint(res["best_path"], device=device)
-        scores = evaluate(det, test_set, device=device, measure_latency=True)
-        table.append({
-            "variant": variant, "row": label, "paper_cornell_percent": paper,
-            "image_accuracy_percent": scores["image_accuracy"] * 100, "miou_percent": scores["miou"] * 100,
-            "latency_ms_median": scores.get("latency_ms_median"),
-        })
+        det = GraspDetector.from_checkpoint(res["best_path"], device=device).without_threshold()
+        row = {"variant": variant, "row": label, "paper_cornell_percent": paper, "tests": {}}
+        for name, test_set in test_sets.items():
+            scores = evaluate(det, test_set, device=device, measure_latency=True)
+            row["tests"][name] = {
+                "image_accuracy_percent": scores["image_accuracy"] * 100,
+                "pair_accuracy_percent": scores["accuracy"] * 100,
+                "miou_percent": scores["miou"] * 100,
+                "latency_ms_median": scores.get("latency_ms_median"),
+            }
+        table.append(row)
     out.mkdir(parents=True, exist_ok=True)
     (out / "table.json").write_text(json.dumps(table, indent=1))
-    print(f"{'Table I row':<28} {'paper (Cornell)':>16} {'here':>8} {'mIoU':>7} {'latency ms':>11}")
-    for r in table:
-        lat = r["latency_ms_median"]
-        print(f"{r['row']:<28} {r['paper_cornell_percent']:>15.2f}% {r['image_accuracy_percent']:>7.2f}% "
-              f"{r['miou_percent']:>7.2f} {lat if lat is None else round(lat, 1)!s:>11}")
+    _print_table(table, list(test_sets))
     return 0
+
+
+def _print_table(table: list[dict], tests: list[str]) -> None:
+    """One line per row: the paper's Cornell figure, then image-wise and per-pair accuracy and mIoU per test set."""
+    for i, name in enumerate(tests):
+        print(f"test {chr(ord('A') + i)}: {name}")
+    head = f"{'Table I row':<26} {'paper':>7}" + "".join(
+        f" | {chr(ord('A') + i)} image  pairs   mIoU" for i in range(len(tests)))
+    print(head)
+    for r in table:
+        cells = "".join(
+            f" | {t['image_accuracy_percent']:6.2f}% {t['pair_accuracy_percent']:6.2f}% {t['miou_percent']:6.2f}"
+            for t in (r["tests"][n] for n in tests))
+        print(f"{r['row']:<26} {r['paper_cornell_percent']:6.2f}%{cells}")

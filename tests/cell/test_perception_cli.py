@@ -1,6 +1,7 @@
 """The perception commands end to end on tiny data: synth -> inspect -> train -> eval, and bad input."""
 
 import json
+import shutil
 
 import pytest
 
@@ -127,7 +128,8 @@ def test_rgbd_train_and_eval_read_the_depth(synth_dir, tmp_path, capsys):
 
 
 def test_ablation_trains_each_row_and_writes_the_table(synth_dir, tmp_path, capsys):
-    """`cell ablation --variants` trains each named Table I row with its switches and tabulates them."""
+    """`cell ablation --variants` trains each named Table I row with its switches, evaluates each on every
+    --test set and tabulates them; --init-backbone starts every row's backbone from one checkpoint."""
     from perception.checkpoint import load_checkpoint
 
     cfg = tmp_path / "tiny.yaml"
@@ -138,13 +140,28 @@ def test_ablation_trains_each_row_and_writes_the_table(synth_dir, tmp_path, caps
                  "--out", str(out), "--epochs", "1", "--variants", "baseline_f3", "both_c4", "--device", "cpu"]) == 0
     table = json.loads((out / "table.json").read_text())
     assert [r["variant"] for r in table] == ["baseline_f3", "both_c4"]
-    assert all(0.0 <= r["image_accuracy_percent"] <= 100.0 for r in table)
+    assert all(0.0 <= r["tests"][str(synth_dir)]["image_accuracy_percent"] <= 100.0 for r in table)
     assert "+ attention" not in capsys.readouterr().out  # only the rows asked for are printed
     for variant, attention, level in (("baseline_f3", False, "F3"), ("both_c4", True, "C4")):
         ck = load_checkpoint(out / variant / "best.pt")
         assert ck["epoch"] == 1  # --epochs overrides the config's 2
         assert (ck["model_config"]["attention"], ck["model_config"]["grasp_level"]) == (attention, level)
         assert ck["command"].startswith("cell ablation") and ck["command"].endswith(f"'#' {variant}")
+
+    started = tmp_path / "started"
+    donor = out / "both_c4" / "best.pt"
+    other = shutil.copytree(synth_dir, tmp_path / "other-test")
+    assert main(["ablation", "--config", str(cfg), "--data", str(synth_dir), "--test", str(synth_dir),
+                 "--test", str(other), "--out", str(started), "--epochs", "1", "--variants", "fusion_c3",
+                 "--device", "cpu", "--init-backbone", str(donor)]) == 0
+    printed = capsys.readouterr().out
+    assert "test A:" in printed and "test B:" in printed and "+ fusion (C3)" in printed
+    [row] = json.loads((started / "table.json").read_text())
+    assert list(row["tests"]) == [str(synth_dir), str(other)]
+    assert row["tests"][str(synth_dir)] == {**row["tests"][str(other)],  # the same images, the same figures
+                                            "latency_ms_median": row["tests"][str(synth_dir)]["latency_ms_median"]}
+    ck = load_checkpoint(started / "fusion_c3" / "best.pt")
+    assert "--init-backbone" in ck["command"] and ck["model_config"]["grasp_level"] == "C3"
 
 
 @pytest.mark.parametrize(

@@ -344,6 +344,36 @@ def test_rgb_checkpoint_starts_an_rgbd_model_with_depth_filters_at_zero(tmp_path
         train(other, data, None, tmp_path / "other", init_checkpoint=rgb["best_path"], progress=False)
 
 
+def test_backbone_only_start_takes_the_backbone_of_another_variant_and_nothing_else(tmp_path: Path) -> None:
+    """`init_backbone_only` (the ablation's shared start) loads the backbone of a checkpoint of another
+    Table I row and leaves the rest fresh; another backbone is refused, naming the key."""
+    root = write_cornell(tmp_path / "cornell", n_images=2, size=(72, 96), seed=4)
+    data = CornellDataset(root)
+    kw = {"epochs": 1, "lr": 1e-3, "batch_size": 2, "input_size": 48, "augment": False}
+    donor = train(TrainConfig(model=TINY_CFG, **kw), data, None, tmp_path / "donor", progress=False,
+                  training_objects=["cup#1"])
+    donor_state = load_checkpoint(donor["best_path"])["state_dict"]
+    still = {**kw, "lr": 1e-12}  # the weights stay where they started
+    row = TrainConfig(model={**TINY_CFG, "variant": "baseline_f3"}, **still)
+    with pytest.raises(PerceptionError, match="another architecture"):
+        train(row, data, None, tmp_path / "whole", init_checkpoint=donor["best_path"], progress=False)
+    res = train(row, data, None, tmp_path / "row", init_checkpoint=donor["best_path"], init_backbone_only=True,
+                progress=False, training_objects=["tape#2"])
+    ck = load_checkpoint(res["best_path"])
+    assert ck["model_config"]["attention"] is False and ck["training_objects"] == ["cup#1", "tape#2"]
+    convs = [k for k, v in ck["state_dict"].items() if v.ndim == 4]
+    backbone = [k for k in convs if k.startswith("backbone.")]
+    assert backbone and all(torch.allclose(ck["state_dict"][k], donor_state[k], atol=1e-6) for k in backbone)
+    # The fusion and heads are the row's own fresh ones, not the donor's (the same shapes where both have them).
+    shared = [k for k in convs if not k.startswith("backbone.") and k in donor_state
+              and donor_state[k].shape == ck["state_dict"][k].shape]
+    assert shared and not any(torch.allclose(ck["state_dict"][k], donor_state[k], atol=1e-6) for k in shared)
+    with pytest.raises(PerceptionError, match=r"another architecture: width: checkpoint 0\.25 vs expected 0\.5"):
+        wider = TrainConfig(model={**TINY_CFG, "width": 0.5}, **still)
+        train(wider, data, None, tmp_path / "wider", init_checkpoint=donor["best_path"], init_backbone_only=True,
+              progress=False)
+
+
 def test_init_and_resume_keep_the_training_objects_of_the_runs_before(tmp_path: Path) -> None:
     """A checkpoint started from another (`--init`) records the object instances that one was trained on
     beside its own, and a resumed run keeps them: the object-wise figure counts an instance any of the
