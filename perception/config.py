@@ -48,6 +48,9 @@ class TrainConfig(ConfigSection):
     seg_object_weight: float = field(default=1.0, metadata={"gt": 0.0, "max": 100.0})
     # Segmentation loss: average only the hardest share of the known pixels (bootstrapped cross-entropy).
     seg_hard_fraction: float = field(default=1.0, metadata={"gt": 0.0, "max": 1.0})
+    # The backbone's weights and batch-norm statistics stay as the run starts them (from --init or the
+    # ablation's --init-backbone); only the fusion, attention and heads learn.
+    freeze_backbone: bool = False
 
     def validate(self) -> None:
         # The model's rules (known keys, variants, backbones) are the model's own; checking them here

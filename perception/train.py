@@ -260,6 +260,12 @@ def train(
             "TrainConfig(model={...}, epochs=..., ...)"
         )
     model_cfg, class_names = _check_data(cfg, train_set, val_set)
+    if cfg.freeze_backbone and init_checkpoint is None and not (resume and (Path(out_dir) / LAST).is_file()):
+        raise PerceptionError(
+            "freeze_backbone keeps the backbone as the run starts it, and this run starts it at random: start "
+            "from trained weights (cell train --init CKPT, cell ablation --init-backbone CKPT) or set "
+            "freeze_backbone: false"
+        )
     distributed, rank, world, device = _dist_setup(device)
     run = _Run(
         cfg=cfg, model_cfg=model_cfg, class_names=class_names, out_dir=Path(out_dir), device=device,
@@ -420,9 +426,12 @@ def _check_data(cfg: TrainConfig, train_set: Any, val_set: Any) -> tuple[dict[st
 
 
 def _build_optimisation(run: _Run) -> _Optimisation:
-    """A freshly initialised model on the run's device, Adam with the per-epoch lr decay, the AMP scaler."""
+    """A freshly initialised model on the run's device, Adam with the per-epoch lr decay, the AMP scaler.
+    With ``freeze_backbone`` the backbone's parameters take no gradient and are left out of the optimiser."""
     net = build_model(run.model_cfg).to(run.device)
-    optimizer = torch.optim.Adam(net.parameters(), lr=run.cfg.lr)
+    if run.cfg.freeze_backbone:
+        net.backbone.requires_grad_(False)
+    optimizer = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=run.cfg.lr)
     decay = run.cfg.lr_decay_per_epoch
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda e: lr_factor(e, decay))
     scaler = torch.amp.GradScaler("cuda", enabled=run.use_amp)
@@ -602,6 +611,8 @@ def _train_epoch(
 ) -> dict[str, float]:
     """One pass over `loader` with an optimiser step per batch, then the lr decay; the mean loss parts."""
     model.train()
+    if run.cfg.freeze_backbone:  # its batch-norm statistics stay the loaded ones too
+        getattr(model, "module", model).backbone.eval()
     sums: dict[str, float] = {}
     n_steps = 0
     bar = tqdm(

@@ -374,6 +374,29 @@ def test_backbone_only_start_takes_the_backbone_of_another_variant_and_nothing_e
               progress=False)
 
 
+def test_a_frozen_backbone_stays_as_loaded_while_the_rest_learns(tmp_path: Path) -> None:
+    """``freeze_backbone``: the backbone's weights and batch-norm statistics end as they were loaded, the
+    other layers move; a run that would freeze a random backbone is refused in one line."""
+    root = write_cornell(tmp_path / "cornell", n_images=2, size=(72, 96), seed=4)
+    data = CornellDataset(root)
+    kw = {"epochs": 1, "lr": 1e-3, "batch_size": 2, "input_size": 48, "augment": False}
+    donor = train(TrainConfig(model=TINY_CFG, **kw), data, None, tmp_path / "donor", progress=False)
+    before = load_checkpoint(donor["best_path"])["state_dict"]
+    frozen = TrainConfig(model={**TINY_CFG, "variant": "fusion_c3"}, freeze_backbone=True, **{**kw, "epochs": 2})
+    res = train(frozen, data, None, tmp_path / "frozen", init_checkpoint=donor["best_path"], init_backbone_only=True,
+                progress=False)
+    after = load_checkpoint(res["best_path"])["state_dict"]
+    backbone = [k for k in after if k.startswith("backbone.") and after[k].is_floating_point()]
+    assert any("running_mean" in k for k in backbone)
+    assert all(torch.equal(after[k], before[k]) for k in backbone)
+    rest = [k for k in after if not k.startswith("backbone.") and after[k].ndim == 4
+            and k in before and before[k].shape == after[k].shape]
+    assert rest and not any(torch.equal(after[k], before[k]) for k in rest)
+    with pytest.raises(PerceptionError, match="starts it at random") as e:
+        train(frozen, data, None, tmp_path / "random", progress=False)
+    assert "\n" not in str(e.value)
+
+
 def test_init_and_resume_keep_the_training_objects_of_the_runs_before(tmp_path: Path) -> None:
     """A checkpoint started from another (`--init`) records the object instances that one was trained on
     beside its own, and a resumed run keeps them: the object-wise figure counts an instance any of the

@@ -1,0 +1,19 @@
+# Table I on the object families at a CPU budget: `cell ablation --init-backbone cell/checkpoints/families-rgbd.pt`.
+# Every row starts from the same trained RGB-D backbone and keeps it frozen (weights and batch-norm
+# statistics), so that what differs between the rows is what Table I switches: the attention and the
+# feature map the grasp head reads. The fusion, attention and heads learn from scratch.
+model:
+  backbone: resnet18
+  width: 0.5
+  input: rgbd
+epochs: 4
+lr: 1.0e-3
+lr_decay_per_epoch: 0.15
+batch_size: 8
+seed: 11
+input_size: 240
+augment: true
+sensor_effects: true
+val_max_images: 100
+split_negatives: true
+freeze_backbone: true
