@@ -260,6 +260,8 @@ def train(
             "TrainConfig(model={...}, epochs=..., ...)"
         )
     model_cfg, class_names = _check_data(cfg, train_set, val_set)
+    if init_backbone_only and init_checkpoint is None:
+        raise PerceptionError("init_backbone_only needs init_checkpoint: the checkpoint whose backbone starts the run")
     if cfg.freeze_backbone and init_checkpoint is None and not (resume and (Path(out_dir) / LAST).is_file()):
         raise PerceptionError(
             "freeze_backbone keeps the backbone as the run starts it, and this run starts it at random: start "
@@ -464,6 +466,13 @@ def _resume(run: _Run, opt: _Optimisation) -> tuple[_Progress, list[str] | None]
     )
     load_state(opt.net, ckpt["state_dict"], where=str(run.last_path))
     if "optimizer" in ckpt:
+        stored = sum(len(g["params"]) for g in ckpt["optimizer"]["param_groups"])
+        if stored != sum(len(g["params"]) for g in opt.optimizer.param_groups):
+            # Only the frozen backbone's parameters are left out of the optimiser.
+            raise PerceptionError(
+                f"{run.last_path} was written with freeze_backbone: {str(not run.cfg.freeze_backbone).lower()}; "
+                "resume with the config it was started with, or train into a new --out"
+            )
         opt.optimizer.load_state_dict(ckpt["optimizer"])
     if "scheduler" in ckpt:
         opt.scheduler.load_state_dict(ckpt["scheduler"])
@@ -488,7 +497,10 @@ def _start_from(
     its colour filters and its depth inputs start at zero, so the model begins as the RGB one and learns
     what depth adds. With `backbone_only` only the backbone must match (and only it is loaded); its
     training objects still count as seen, since the backbone's features were learnt on them."""
-    init = load_checkpoint(init_checkpoint, expected_class_names=run.class_names, map_location=run.device)
+    # A backbone does not depend on the classes: only a whole model must have been trained on the same list.
+    init = load_checkpoint(
+        init_checkpoint, expected_class_names=None if backbone_only else run.class_names, map_location=run.device
+    )
     stored = resolve_config(init["model_config"])
     state = init["state_dict"]
     net = getattr(opt.net, "module", opt.net)
@@ -497,6 +509,12 @@ def _start_from(
         expected = {**stored, **{k: run.model_cfg[k] for k in BACKBONE_KEYS}}
     if stored.get("input") == "rgb" and run.model_cfg.get("input") == "rgbd":
         check_compatible(init, expected_config={**expected, "input": "rgb"}, where=str(init_checkpoint))
+        if run.cfg.freeze_backbone:
+            raise PerceptionError(
+                f"{init_checkpoint} is an RGB checkpoint: its backbone starts this RGB-D model with the depth "
+                "filters at zero, and freeze_backbone would keep them there (depth never used); start from an "
+                "RGB-D checkpoint or set freeze_backbone: false"
+            )
         state = inflate_input_channels(state, net.state_dict())
         log.info("RGB weights of %s start this RGB-D model (depth filters at zero)", init_checkpoint)
     else:

@@ -10,9 +10,10 @@ import shlex
 from collections.abc import Sequence
 from pathlib import Path
 
+from cell.core.errors import PerceptionError
 from perception.config import TrainConfig
 
-HELP = "rerun the Table I ablation: train each variant with one config, evaluate all on one test set"
+HELP = "rerun the Table I ablation: train each variant with one config, evaluate all on the same test sets"
 EXAMPLE = (
     "cell ablation --config cell/configs/train-light.yaml --data data/synth-train-multi "
     "--test data/synth-test-multi --out runs/ablation --epochs 4"
@@ -33,7 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, action="append", metavar="DIR", help="training dataset (repeatable)")
     p.add_argument("--test", required=True, action="append", metavar="DIR",
                    help="held-out dataset every variant is evaluated on (repeatable: e.g. single-object and "
-                        "multi-object scenes, one column pair each)")
+                        "multi-object scenes; image-wise, per-pair and mIoU columns for each)")
     p.add_argument("--out", required=True, metavar="DIR", help="one sub-folder per variant, plus table.json")
     p.add_argument("--epochs", type=int, help="override the config's epochs for every variant")
     p.add_argument("--variants", nargs="+", choices=[r[0] for r in ROWS], help="a subset of rows (default: all)")
@@ -86,8 +87,14 @@ def run(
     out = Path(out)
     wanted = set(variants or [r[0] for r in ROWS])
     device = resolve_device(device)
+    if cfg.freeze_backbone and init_backbone is None:  # refused before any row trains, not at the first one
+        raise PerceptionError(
+            "the config's freeze_backbone: true would keep a random backbone in every row: give --init-backbone "
+            "CKPT, or set freeze_backbone: false"
+        )
     rgbd = resolve_config({"n_classes": 2, **cfg.model})["input"] == "rgbd"
-    test_sets = {str(t): open_dataset(t, "all", load_depth=rgbd) for t in tests}
+    names = list(dict.fromkeys(str(Path(t)) for t in tests))  # a folder named twice is one column set
+    test_sets = {name: open_dataset(name, "all", load_depth=rgbd) for name in names}
     # Every row trains and validates on the same lists: the data is read once.
     sets = open_training_data(data, "image", val_max_images=cfg.val_max_images, seed=cfg.seed, load_depth=rgbd)
     table = []
@@ -101,7 +108,8 @@ def run(
             training_objects=sets.training_objects,
         )
         det = GraspDetector.from_checkpoint(res["best_path"], device=device).without_threshold()
-        row = {"variant": variant, "row": label, "paper_cornell_percent": paper, "tests": {}}
+        row = {"variant": variant, "row": label, "paper_cornell_percent": paper, "init_backbone": init_backbone,
+               "presence_threshold": None, "tests": {}}
         for name, test_set in test_sets.items():
             scores = evaluate(det, test_set, device=device, measure_latency=True)
             row["tests"][name] = {
@@ -109,6 +117,7 @@ def run(
                 "pair_accuracy_percent": scores["accuracy"] * 100,
                 "miou_percent": scores["miou"] * 100,
                 "latency_ms_median": scores.get("latency_ms_median"),
+                "n_images": scores["n_images"],
             }
         table.append(row)
     out.mkdir(parents=True, exist_ok=True)
@@ -122,7 +131,7 @@ def _print_table(table: list[dict], tests: list[str]) -> None:
     for i, name in enumerate(tests):
         print(f"test {chr(ord('A') + i)}: {name}")
     head = f"{'Table I row':<26} {'paper':>7}" + "".join(
-        f" | {chr(ord('A') + i)} image  pairs   mIoU" for i in range(len(tests)))
+        f" | {chr(ord('A') + i) + ' image':>7} {'pairs':>7} {'mIoU':>6}" for i in range(len(tests)))
     print(head)
     for r in table:
         cells = "".join(

@@ -1,7 +1,9 @@
 # Table I on the object families at a CPU budget: `cell ablation --init-backbone cell/checkpoints/families-rgbd.pt`.
 # Every row starts from the same trained RGB-D backbone and keeps it frozen (weights and batch-norm
 # statistics), so that what differs between the rows is what Table I switches: the attention and the
-# feature map the grasp head reads. The fusion, attention and heads learn from scratch.
+# feature map the grasp head reads. The fusion, attention and heads learn from scratch. Unlike the
+# paper's generic ImageNet backbone, this one was trained end to end as the both_c3 row (attention at
+# C3) on the same families, which may favour that row.
 model:
   backbone: resnet18
   width: 0.5

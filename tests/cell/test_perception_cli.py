@@ -4,6 +4,7 @@ import json
 import shutil
 
 import pytest
+import torch
 
 from cell.cli import main
 
@@ -148,20 +149,29 @@ def test_ablation_trains_each_row_and_writes_the_table(synth_dir, tmp_path, caps
         assert (ck["model_config"]["attention"], ck["model_config"]["grasp_level"]) == (attention, level)
         assert ck["command"].startswith("cell ablation") and ck["command"].endswith(f"'#' {variant}")
 
+    # --init-backbone with a frozen backbone: the row's backbone is the donor's, tensor for tensor; a second
+    # test folder (fewer images) gets its own columns.
+    frozen = tmp_path / "frozen.yaml"
+    frozen.write_text(cfg.read_text() + "freeze_backbone: true\n")
     started = tmp_path / "started"
     donor = out / "both_c4" / "best.pt"
     other = shutil.copytree(synth_dir, tmp_path / "other-test")
-    assert main(["ablation", "--config", str(cfg), "--data", str(synth_dir), "--test", str(synth_dir),
-                 "--test", str(other), "--out", str(started), "--epochs", "1", "--variants", "fusion_c3",
-                 "--device", "cpu", "--init-backbone", str(donor)]) == 0
+    for f in (other / "01").glob("pcd0107*"):
+        f.unlink()
+    argv = ["ablation", "--config", str(frozen), "--data", str(synth_dir), "--test", str(synth_dir), "--test",
+            str(other), "--out", str(started), "--epochs", "1", "--variants", "fusion_c3", "--device", "cpu"]
+    assert main(argv) != 0  # a frozen random backbone is refused before any row trains
+    assert "--init-backbone" in capsys.readouterr().err and not started.exists()
+    assert main([*argv, "--init-backbone", str(donor)]) == 0
     printed = capsys.readouterr().out
     assert "test A:" in printed and "test B:" in printed and "+ fusion (C3)" in printed
     [row] = json.loads((started / "table.json").read_text())
-    assert list(row["tests"]) == [str(synth_dir), str(other)]
-    assert row["tests"][str(synth_dir)] == {**row["tests"][str(other)],  # the same images, the same figures
-                                            "latency_ms_median": row["tests"][str(synth_dir)]["latency_ms_median"]}
+    assert list(row["tests"]) == [str(synth_dir), str(other)] and row["init_backbone"] == str(donor)
+    assert [row["tests"][str(d)]["n_images"] for d in (synth_dir, other)] == [8, 7]
     ck = load_checkpoint(started / "fusion_c3" / "best.pt")
-    assert "--init-backbone" in ck["command"] and ck["model_config"]["grasp_level"] == "C3"
+    assert ck["model_config"]["grasp_level"] == "C3" and ck["model_config"]["attention"] is False
+    given = load_checkpoint(donor)["state_dict"]
+    assert all(torch.equal(v, given[k]) for k, v in ck["state_dict"].items() if k.startswith("backbone."))
 
 
 @pytest.mark.parametrize(

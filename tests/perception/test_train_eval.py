@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -375,26 +376,41 @@ def test_backbone_only_start_takes_the_backbone_of_another_variant_and_nothing_e
 
 
 def test_a_frozen_backbone_stays_as_loaded_while_the_rest_learns(tmp_path: Path) -> None:
-    """``freeze_backbone``: the backbone's weights and batch-norm statistics end as they were loaded, the
-    other layers move; a run that would freeze a random backbone is refused in one line."""
-    root = write_cornell(tmp_path / "cornell", n_images=2, size=(72, 96), seed=4)
-    data = CornellDataset(root)
+    """``freeze_backbone``: the backbone's weights and batch-norm statistics end as they were loaded, also
+    over a resumed epoch, while the other layers move. Refused in one line each: freezing a random
+    backbone, freezing an RGB backbone's zero depth filters, resuming with the other setting."""
+    root = write_cornell(tmp_path / "cornell", n_images=2, size=(72, 96), seed=4, depth="tiff", depth_unit="m")
+    data = CornellDataset(root, load_depth=True)
     kw = {"epochs": 1, "lr": 1e-3, "batch_size": 2, "input_size": 48, "augment": False}
-    donor = train(TrainConfig(model=TINY_CFG, **kw), data, None, tmp_path / "donor", progress=False)
+    rgbd = {**TINY_CFG, "input": "rgbd"}
+    donor = train(TrainConfig(model=rgbd, **kw), data, None, tmp_path / "donor", progress=False)
     before = load_checkpoint(donor["best_path"])["state_dict"]
-    frozen = TrainConfig(model={**TINY_CFG, "variant": "fusion_c3"}, freeze_backbone=True, **{**kw, "epochs": 2})
-    res = train(frozen, data, None, tmp_path / "frozen", init_checkpoint=donor["best_path"], init_backbone_only=True,
-                progress=False)
-    after = load_checkpoint(res["best_path"])["state_dict"]
+    # Another seed than the donor's: the row's fresh layers start elsewhere than the donor's did.
+    row = {"model": {**rgbd, "variant": "fusion_c3"}, "freeze_backbone": True, "seed": 3, **kw}
+    train(TrainConfig(**{**row, "epochs": 2}), data, None, tmp_path / "frozen", init_checkpoint=donor["best_path"],
+          init_backbone_only=True, progress=False)
+    train(TrainConfig(**{**row, "epochs": 3}), data, None, tmp_path / "frozen", resume=True, progress=False)
+    last = load_checkpoint(tmp_path / "frozen" / "last.pt")
+    after = last["state_dict"]
+    assert last["epoch"] == 3
     backbone = [k for k in after if k.startswith("backbone.") and after[k].is_floating_point()]
     assert any("running_mean" in k for k in backbone)
     assert all(torch.equal(after[k], before[k]) for k in backbone)
     rest = [k for k in after if not k.startswith("backbone.") and after[k].ndim == 4
             and k in before and before[k].shape == after[k].shape]
     assert rest and not any(torch.equal(after[k], before[k]) for k in rest)
-    with pytest.raises(PerceptionError, match="starts it at random") as e:
-        train(frozen, data, None, tmp_path / "random", progress=False)
-    assert "\n" not in str(e.value)
+
+    def refused(match: str, **how: Any) -> None:
+        with pytest.raises(PerceptionError, match=match) as e:
+            train(TrainConfig(**{**row, **how.pop("cfg", {})}), data, None, tmp_path / how.pop("out"),
+                  progress=False, **how)
+        assert "\n" not in str(e.value)
+
+    refused("starts it at random", out="random")
+    refused("was written with freeze_backbone: true", out="frozen", cfg={"freeze_backbone": False, "epochs": 4},
+            resume=True)
+    rgb = train(TrainConfig(model=TINY_CFG, **kw), data, None, tmp_path / "rgb", progress=False)
+    refused("depth filters at zero", out="from-rgb", init_checkpoint=rgb["best_path"], init_backbone_only=True)
 
 
 def test_init_and_resume_keep_the_training_objects_of_the_runs_before(tmp_path: Path) -> None:
