@@ -48,14 +48,18 @@ class TrainConfig(ConfigSection):
     seg_object_weight: float = field(default=1.0, metadata={"gt": 0.0, "max": 100.0})
     # Segmentation loss: average only the hardest share of the known pixels (bootstrapped cross-entropy).
     seg_hard_fraction: float = field(default=1.0, metadata={"gt": 0.0, "max": 1.0})
-    # The backbone's weights and batch-norm statistics stay as the run starts them (from --init or the
-    # ablation's --init-backbone); only the fusion, attention and heads learn.
-    freeze_backbone: bool = False
+    # A part whose weights and batch-norm statistics stay as the run starts them (from --init, or the
+    # ablation's --init with --init-part): "none", "backbone", or "segmentation" (backbone, fusion and
+    # seg head: only the attention and the grasp head learn). See perception.model.PARTS.
+    freeze: str = "none"
 
     def validate(self) -> None:
         # The model's rules (known keys, variants, backbones) are the model's own; checking them here
         # makes a bad model section fail when the config is built, before any data is read.
-        from perception.model import resolve_config
+        from perception.model import PARTS, resolve_config
+
+        if self.freeze not in ("none", *PARTS):
+            raise FieldError("freeze", f"must be one of none, {', '.join(PARTS)}; got {self.freeze!r}")
 
         try:
             resolve_config({"n_classes": 2, **self.model})

@@ -40,11 +40,11 @@ from perception.grasp import N_ANGLE_CLASSES, GraspRect
 from perception.targets import decode_grasp_maps, ranked_grasps_on_class
 
 __all__ = [
-    "BACKBONE_KEYS",
     "DEFAULT_BACKBONE",
     "DEPTH_SCALE_M",
     "GRASP_LEVELS",
     "INPUTS",
+    "PARTS",
     "VARIANTS",
     "AttentionGraspNet",
     "ObjectGrasp",
@@ -94,8 +94,16 @@ DEFAULT_BACKBONE = "resnet18"  # the light CPU model; "vgg16" is the paper's bac
 _PAD_MULTIPLE = 32  # five down-samplings
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
 _IMAGENET_STD = (0.229, 0.224, 0.225)
-# The config keys that shape the backbone: the same in every Table I row, so one backbone can start them all.
-BACKBONE_KEYS = ("backbone", "width", "batch_norm", "input")
+# Parts of the network that are the same in every Table I row (the rows switch only the attention and the
+# map the grasp head reads), so one trained checkpoint can start, or be frozen in, them all: part -> (its
+# modules, the config keys that shape them). "segmentation" is the backbone, the fusion and the seg head.
+_BACKBONE_KEYS = ("backbone", "width", "batch_norm", "input")
+PARTS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "backbone": (("backbone",), _BACKBONE_KEYS),
+    "segmentation": (
+        ("backbone", "fuse", "seg_head"), (*_BACKBONE_KEYS, "n_classes", "fusion_channels", "fusion_block")
+    ),
+}
 INPUTS = {"rgb": 3, "rgbd": 5}  # model.input -> input channels (rgbd: colour, depth, depth validity)
 # Depth enters in units of this many metres about the image's median: a fixed scale keeps heights metric
 # (a 2 cm lipstick and a 9 cm cup stay apart, which dividing by each image's spread would blur).

@@ -60,10 +60,10 @@ from perception.checkpoint import (
 from perception.config import TrainConfig
 from perception.evaluate import evaluate
 from perception.loss import IGNORE_INDEX, grasp_net_loss
-from perception.model import BACKBONE_KEYS, AttentionGraspNet, build_model, resolve_config
+from perception.model import PARTS, AttentionGraspNet, build_model, resolve_config
 from perception.targets import class_grasps, encode_grasps
 
-__all__ = ["GraspTrainingSet", "compute_loss", "lr_factor", "train"]
+__all__ = ["GraspTrainingSet", "check_start", "compute_loss", "lr_factor", "train"]
 
 log = logging.getLogger(__name__)
 
@@ -228,7 +228,7 @@ def train(
     *,
     resume: bool = False,
     init_checkpoint: str | Path | None = None,
-    init_backbone_only: bool = False,
+    init_part: str | None = None,
     device: str | torch.device = "cpu",
     command: str = "",
     progress: bool = True,
@@ -245,9 +245,10 @@ def train(
     DistributedDataParallel; rank 0 validates and writes. AMP (float16) is used on CUDA.
     ``resume``: continue from out_dir/last.pt when it exists. ``init_checkpoint``: start from that
     checkpoint's weights (same architecture and classes) with a fresh optimizer, e.g. to fine-tune at a
-    lower learning rate; ignored when resuming. ``init_backbone_only``: take only the backbone's weights
-    from it (same backbone, width, normalisation and input; the fusion, attention and heads start fresh),
-    as the paper starts every Table I row from one pretrained backbone. ``command``: the command line, recorded in the
+    lower learning rate; ignored when resuming. ``init_part`` ("backbone" or "segmentation", see
+    `perception.model.PARTS`): take only that part's weights from it, the rest starting fresh (only the
+    keys shaping that part must match), as the paper starts every Table I row from one pretrained
+    backbone; ``cfg.freeze`` may then keep that part as loaded. ``command``: the command line, recorded in the
     checkpoints and run.json. ``preprocess`` (e.g. ``{"input_width_px": 320}``) and ``training_objects``
     (the object ids of the training data; with ``init_checkpoint`` or ``resume`` together with those the
     earlier checkpoint records) are recorded in the checkpoints for the detector and `cell eval`.
@@ -260,14 +261,7 @@ def train(
             "TrainConfig(model={...}, epochs=..., ...)"
         )
     model_cfg, class_names = _check_data(cfg, train_set, val_set)
-    if init_backbone_only and init_checkpoint is None:
-        raise PerceptionError("init_backbone_only needs init_checkpoint: the checkpoint whose backbone starts the run")
-    if cfg.freeze_backbone and init_checkpoint is None and not (resume and (Path(out_dir) / LAST).is_file()):
-        raise PerceptionError(
-            "freeze_backbone keeps the backbone as the run starts it, and this run starts it at random: start "
-            "from trained weights (cell train --init CKPT, cell ablation --init-backbone CKPT) or set "
-            "freeze_backbone: false"
-        )
+    check_start(cfg, init_checkpoint, init_part, resumed=resume and (Path(out_dir) / LAST).is_file())
     distributed, rank, world, device = _dist_setup(device)
     run = _Run(
         cfg=cfg, model_cfg=model_cfg, class_names=class_names, out_dir=Path(out_dir), device=device,
@@ -282,7 +276,7 @@ def train(
     try:
         return _train(
             run, train_set, val_set, resume=resume, init_checkpoint=init_checkpoint,
-            init_backbone_only=init_backbone_only,
+            init_part=init_part,
         )
     finally:
         if distributed and dist.is_initialized():
@@ -349,13 +343,13 @@ class _Progress:
 
 def _train(
     run: _Run, train_set: Any, val_set: Any, *, resume: bool, init_checkpoint: str | Path | None,
-    init_backbone_only: bool,
+    init_part: str | None,
 ) -> dict:
     _seed_everything(run.cfg.seed + run.rank)
     opt = _build_optimisation(run)
     progress, earlier = _resume(run, opt) if resume else (_Progress(), None)
     if init_checkpoint is not None and progress.start_epoch == 0:
-        earlier = _start_from(run, opt, init_checkpoint, backbone_only=init_backbone_only)
+        earlier = _start_from(run, opt, init_checkpoint, part=init_part)
     if earlier is not None:
         run = replace(run, training_objects=_objects_seen(run.training_objects, earlier))
     if run.rank == 0:
@@ -429,10 +423,10 @@ def _check_data(cfg: TrainConfig, train_set: Any, val_set: Any) -> tuple[dict[st
 
 def _build_optimisation(run: _Run) -> _Optimisation:
     """A freshly initialised model on the run's device, Adam with the per-epoch lr decay, the AMP scaler.
-    With ``freeze_backbone`` the backbone's parameters take no gradient and are left out of the optimiser."""
+    The parameters of the ``freeze`` part take no gradient and are left out of the optimiser."""
     net = build_model(run.model_cfg).to(run.device)
-    if run.cfg.freeze_backbone:
-        net.backbone.requires_grad_(False)
+    for module in _frozen_modules(net, run.cfg.freeze):
+        module.requires_grad_(False)
     optimizer = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=run.cfg.lr)
     decay = run.cfg.lr_decay_per_epoch
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda e: lr_factor(e, decay))
@@ -468,10 +462,10 @@ def _resume(run: _Run, opt: _Optimisation) -> tuple[_Progress, list[str] | None]
     if "optimizer" in ckpt:
         stored = sum(len(g["params"]) for g in ckpt["optimizer"]["param_groups"])
         if stored != sum(len(g["params"]) for g in opt.optimizer.param_groups):
-            # Only the frozen backbone's parameters are left out of the optimiser.
+            # Only a frozen part's parameters are left out of the optimiser.
             raise PerceptionError(
-                f"{run.last_path} was written with freeze_backbone: {str(not run.cfg.freeze_backbone).lower()}; "
-                "resume with the config it was started with, or train into a new --out"
+                f"{run.last_path} was written with another freeze setting than this config's "
+                f"freeze: {run.cfg.freeze}; resume with the config it was started with, or train into a new --out"
             )
         opt.optimizer.load_state_dict(ckpt["optimizer"])
     if "scheduler" in ckpt:
@@ -487,43 +481,68 @@ def _resume(run: _Run, opt: _Optimisation) -> tuple[_Progress, list[str] | None]
     return progress, list(ckpt.get("training_objects") or [])
 
 
-def _start_from(
-    run: _Run, opt: _Optimisation, init_checkpoint: str | Path, *, backbone_only: bool = False
-) -> list[str]:
+def check_start(cfg: TrainConfig, init_checkpoint: str | Path | None, init_part: str | None, *, resumed: bool) -> None:
+    """PerceptionError (one line) for a start that cannot work: a part named without a checkpoint, or a
+    frozen part that would stay at random (`resumed`: the run continues its own last.pt)."""
+    if init_part is not None and init_part not in PARTS:
+        raise PerceptionError(f"init_part must be one of {', '.join(PARTS)}; got {init_part!r}")
+    if init_part is not None and init_checkpoint is None:
+        raise PerceptionError(f"init_part {init_part!r} needs init_checkpoint: the checkpoint it is taken from")
+    if cfg.freeze == "none" or resumed:
+        return
+    loaded = set(PARTS[init_part][0]) if init_part is not None else set(PARTS[cfg.freeze][0])
+    if init_checkpoint is None or not set(PARTS[cfg.freeze][0]) <= loaded:
+        raise PerceptionError(
+            f"freeze: {cfg.freeze} keeps that part as the run starts it, and this run starts (some of) it at "
+            "random: start it from trained weights (cell train --init CKPT; cell ablation --init CKPT --init-part "
+            f"{cfg.freeze}) or set freeze: none"
+        )
+
+
+def _frozen_modules(net: AttentionGraspNet, freeze: str) -> list[torch.nn.Module]:
+    """The modules of the part `freeze` names (none for "none")."""
+    return [] if freeze == "none" else [getattr(net, name) for name in PARTS[freeze][0]]
+
+
+def _start_from(run: _Run, opt: _Optimisation, init_checkpoint: str | Path, *, part: str | None = None) -> list[str]:
     """Load another run's weights (same architecture and classes) into the fresh model; returns the object
     instances that checkpoint was trained on.
 
     An RGB checkpoint may start an RGB-D model of the same architecture: the first convolution keeps
     its colour filters and its depth inputs start at zero, so the model begins as the RGB one and learns
-    what depth adds. With `backbone_only` only the backbone must match (and only it is loaded); its
-    training objects still count as seen, since the backbone's features were learnt on them."""
-    # A backbone does not depend on the classes: only a whole model must have been trained on the same list.
+    what depth adds. With `part` (`perception.model.PARTS`) only that part must match and only it is
+    loaded; the classes must match only where the part holds the seg head. The checkpoint's training
+    objects still count as seen, since the part's features were learnt on them."""
+    modules, keys = PARTS[part] if part is not None else ((), ())
     init = load_checkpoint(
-        init_checkpoint, expected_class_names=None if backbone_only else run.class_names, map_location=run.device
+        init_checkpoint, expected_class_names=None if part == "backbone" else run.class_names,
+        map_location=run.device,
     )
     stored = resolve_config(init["model_config"])
     state = init["state_dict"]
     net = getattr(opt.net, "module", opt.net)
     expected = dict(run.model_cfg)
-    if backbone_only:  # the other keys (variant, fusion, heads) read as the checkpoint's own
-        expected = {**stored, **{k: run.model_cfg[k] for k in BACKBONE_KEYS}}
+    if part is not None:  # the other keys (variant, heads) read as the checkpoint's own
+        expected = {**stored, **{k: run.model_cfg[k] for k in keys}}
     if stored.get("input") == "rgb" and run.model_cfg.get("input") == "rgbd":
-        check_compatible(init, expected_config={**expected, "input": "rgb"}, where=str(init_checkpoint))
-        if run.cfg.freeze_backbone:
+        if run.cfg.freeze != "none":
             raise PerceptionError(
-                f"{init_checkpoint} is an RGB checkpoint: its backbone starts this RGB-D model with the depth "
-                "filters at zero, and freeze_backbone would keep them there (depth never used); start from an "
-                "RGB-D checkpoint or set freeze_backbone: false"
+                f"{init_checkpoint} is an RGB checkpoint: it starts this RGB-D model with the depth filters at "
+                f"zero, and freeze: {run.cfg.freeze} would keep them there (depth never used); start from an "
+                "RGB-D checkpoint or set freeze: none"
             )
+        check_compatible(init, expected_config={**expected, "input": "rgb"}, where=str(init_checkpoint))
         state = inflate_input_channels(state, net.state_dict())
         log.info("RGB weights of %s start this RGB-D model (depth filters at zero)", init_checkpoint)
     else:
         check_compatible(init, expected_config=expected, where=str(init_checkpoint))
-    if backbone_only:
-        prefix = "backbone."
-        load_state(net.backbone, {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)},
-                   where=f"{init_checkpoint} (backbone)")
-        log.info("starting the backbone from %s (epoch %s); the rest starts fresh", init_checkpoint, init["epoch"])
+    if part is not None:
+        for name in modules:
+            prefix = f"{name}."
+            load_state(getattr(net, name), {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)},
+                       where=f"{init_checkpoint} ({name})")
+        log.info("starting the %s (%s) from %s (epoch %s); the rest starts fresh", part, ", ".join(modules),
+                 init_checkpoint, init["epoch"])
     else:
         load_state(opt.net, state, where=str(init_checkpoint))
         log.info("starting from the weights of %s (epoch %s)", init_checkpoint, init["epoch"])
@@ -629,8 +648,8 @@ def _train_epoch(
 ) -> dict[str, float]:
     """One pass over `loader` with an optimiser step per batch, then the lr decay; the mean loss parts."""
     model.train()
-    if run.cfg.freeze_backbone:  # its batch-norm statistics stay the loaded ones too
-        getattr(model, "module", model).backbone.eval()
+    for module in _frozen_modules(getattr(model, "module", model), run.cfg.freeze):
+        module.eval()  # its batch-norm statistics stay the loaded ones too
     sums: dict[str, float] = {}
     n_steps = 0
     bar = tqdm(

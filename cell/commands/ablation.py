@@ -10,7 +10,6 @@ import shlex
 from collections.abc import Sequence
 from pathlib import Path
 
-from cell.core.errors import PerceptionError
 from perception.config import TrainConfig
 
 HELP = "rerun the Table I ablation: train each variant with one config, evaluate all on the same test sets"
@@ -40,10 +39,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--variants", nargs="+", choices=[r[0] for r in ROWS], help="a subset of rows (default: all)")
     p.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default)")
     p.add_argument("--resume", action="store_true", help="continue each variant from its last.pt")
-    p.add_argument("--init-backbone", metavar="CKPT",
-                   help="start every variant's backbone from this checkpoint's (same backbone, width and input; "
-                        "the fusion, attention and heads start fresh), as the paper starts every row from one "
-                        "pretrained backbone")
+    p.add_argument("--init", metavar="CKPT",
+                   help="start every variant's --init-part from this checkpoint's (the rest starts fresh), as the "
+                        "paper starts every row from one pretrained backbone; the config's `freeze` may keep it")
+    p.add_argument("--init-part", choices=("backbone", "segmentation"), default="backbone",
+                   help="with --init: the backbone (default), or the whole segmentation branch (backbone, fusion, "
+                        "seg head), which every row shares: then only the attention and grasp head differ")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -52,7 +53,7 @@ def main(args: argparse.Namespace) -> int:
 
     cfg = load_train_config(args.config, args.epochs)
     return run(cfg, args.data, args.test, args.out, variants=args.variants, device=args.device, resume=args.resume,
-               init_backbone=args.init_backbone, command=command_line(args))
+               init=args.init, init_part=args.init_part, command=command_line(args))
 
 
 def row_config(cfg: TrainConfig, variant: str) -> TrainConfig:
@@ -69,29 +70,28 @@ def run(
     variants: Sequence[str] | None = None,
     device: str = "auto",
     resume: bool = False,
-    init_backbone: str | None = None,
+    init: str | None = None,
+    init_part: str = "backbone",
     command: str = "",
 ) -> int:
     """Train every Table I row (or `variants`) with `cfg` on `data` into `out/<variant>`, evaluate each
     best.pt on every set of `tests` (every object it finds counts, whatever its presence: the paper's
     figure has no threshold), write out/table.json and print the table beside the paper's figures.
-    `init_backbone`: a checkpoint whose backbone starts every row."""
+    `init`: a checkpoint whose `init_part` starts every row."""
     from perception.datasets import open_dataset, open_training_data
     from perception.detector import GraspDetector
     from perception.device import resolve_device
     from perception.evaluate import evaluate
     from perception.model import resolve_config
-    from perception.train import train
+    from perception.train import LAST, check_start, train
 
     logging.getLogger("perception.train").setLevel(logging.INFO)  # a line per epoch while a row trains
     out = Path(out)
     wanted = set(variants or [r[0] for r in ROWS])
     device = resolve_device(device)
-    if cfg.freeze_backbone and init_backbone is None:  # refused before any row trains, not at the first one
-        raise PerceptionError(
-            "the config's freeze_backbone: true would keep a random backbone in every row: give --init-backbone "
-            "CKPT, or set freeze_backbone: false"
-        )
+    part = None if init is None else init_part
+    for variant in wanted:  # a start that cannot work is refused before any row trains, not at its own row
+        check_start(cfg, init, part, resumed=resume and (out / variant / LAST).is_file())
     rgbd = resolve_config({"n_classes": 2, **cfg.model})["input"] == "rgbd"
     names = list(dict.fromkeys(str(Path(t)) for t in tests))  # a folder named twice is one column set
     test_sets = {name: open_dataset(name, "all", load_depth=rgbd) for name in names}
@@ -103,13 +103,14 @@ def run(
             continue
         res = train(
             row_config(cfg, variant), sets.train_set, sets.val_set, out / variant, resume=resume, device=device,
-            init_checkpoint=init_backbone, init_backbone_only=init_backbone is not None,
+            init_checkpoint=init, init_part=part,
             command=f"{command} {shlex.join(['#', variant])}", preprocess={"input_width_px": sets.input_width_px},
             training_objects=sets.training_objects,
         )
         det = GraspDetector.from_checkpoint(res["best_path"], device=device).without_threshold()
-        row = {"variant": variant, "row": label, "paper_cornell_percent": paper, "init_backbone": init_backbone,
-               "presence_threshold": None, "tests": {}}
+        row = {"variant": variant, "row": label, "paper_cornell_percent": paper, "init": init,
+               "init_part": part, "freeze": cfg.freeze, "presence_threshold": None,
+               "tests": {}}
         for name, test_set in test_sets.items():
             scores = evaluate(det, test_set, device=device, measure_latency=True)
             row["tests"][name] = {

@@ -1,9 +1,11 @@
-# Table I on the object families at a CPU budget: `cell ablation --init-backbone cell/checkpoints/families-rgbd.pt`.
-# Every row starts from the same trained RGB-D backbone and keeps it frozen (weights and batch-norm
-# statistics), so that what differs between the rows is what Table I switches: the attention and the
-# feature map the grasp head reads. The fusion, attention and heads learn from scratch. Unlike the
-# paper's generic ImageNet backbone, this one was trained end to end as the both_c3 row (attention at
-# C3) on the same families, which may favour that row.
+# Table I on the object families at a CPU budget:
+#   cell ablation --config cell/configs/ablation-families.yaml --init cell/checkpoints/families-rgbd.pt --init-part segmentation ...
+# Every row starts its segmentation branch (backbone, fusion, seg head: the same modules in every row)
+# from the same trained RGB-D checkpoint and keeps it frozen (weights and batch-norm statistics), so
+# that what differs between the rows is what Table I switches: the attention and the feature map the
+# grasp head reads. Only the grasp head learns, from scratch. Unlike the paper's generic ImageNet
+# backbone, this branch was trained end to end as the both_c3 row (attention at C3) on the same
+# families, which may favour that row's features.
 model:
   backbone: resnet18
   width: 0.5
@@ -18,4 +20,4 @@ augment: true
 sensor_effects: true
 val_max_images: 100
 split_negatives: true
-freeze_backbone: true
+freeze: segmentation

@@ -130,7 +130,8 @@ def test_rgbd_train_and_eval_read_the_depth(synth_dir, tmp_path, capsys):
 
 def test_ablation_trains_each_row_and_writes_the_table(synth_dir, tmp_path, capsys):
     """`cell ablation --variants` trains each named Table I row with its switches, evaluates each on every
-    --test set and tabulates them; --init-backbone starts every row's backbone from one checkpoint."""
+    --test set and tabulates them; --init starts every row's backbone (or segmentation branch) from one
+    checkpoint."""
     from perception.checkpoint import load_checkpoint
 
     cfg = tmp_path / "tiny.yaml"
@@ -149,10 +150,10 @@ def test_ablation_trains_each_row_and_writes_the_table(synth_dir, tmp_path, caps
         assert (ck["model_config"]["attention"], ck["model_config"]["grasp_level"]) == (attention, level)
         assert ck["command"].startswith("cell ablation") and ck["command"].endswith(f"'#' {variant}")
 
-    # --init-backbone with a frozen backbone: the row's backbone is the donor's, tensor for tensor; a second
-    # test folder (fewer images) gets its own columns.
+    # --init with the segmentation branch frozen: the row's backbone, fusion and seg head are the donor's,
+    # tensor for tensor; a second test folder (fewer images) gets its own columns.
     frozen = tmp_path / "frozen.yaml"
-    frozen.write_text(cfg.read_text() + "freeze_backbone: true\n")
+    frozen.write_text(cfg.read_text() + "freeze: segmentation\n")
     started = tmp_path / "started"
     donor = out / "both_c4" / "best.pt"
     other = shutil.copytree(synth_dir, tmp_path / "other-test")
@@ -160,18 +161,23 @@ def test_ablation_trains_each_row_and_writes_the_table(synth_dir, tmp_path, caps
         f.unlink()
     argv = ["ablation", "--config", str(frozen), "--data", str(synth_dir), "--test", str(synth_dir), "--test",
             str(other), "--out", str(started), "--epochs", "1", "--variants", "fusion_c3", "--device", "cpu"]
-    assert main(argv) != 0  # a frozen random backbone is refused before any row trains
-    assert "--init-backbone" in capsys.readouterr().err and not started.exists()
-    assert main([*argv, "--init-backbone", str(donor)]) == 0
+    assert main(argv) != 0  # a frozen random part is refused before any row trains
+    assert "--init CKPT" in capsys.readouterr().err and not started.exists()
+    assert main([*argv, "--init", str(donor)]) != 0  # only the backbone loaded: fusion and seg head stay random
+    assert "at random" in capsys.readouterr().err and not started.exists()
+    assert main([*argv, "--init", str(donor), "--init-part", "segmentation"]) == 0
     printed = capsys.readouterr().out
     assert "test A:" in printed and "test B:" in printed and "+ fusion (C3)" in printed
     [row] = json.loads((started / "table.json").read_text())
-    assert list(row["tests"]) == [str(synth_dir), str(other)] and row["init_backbone"] == str(donor)
+    assert list(row["tests"]) == [str(synth_dir), str(other)]
+    assert (row["init"], row["init_part"], row["freeze"]) == (str(donor), "segmentation", "segmentation")
     assert [row["tests"][str(d)]["n_images"] for d in (synth_dir, other)] == [8, 7]
     ck = load_checkpoint(started / "fusion_c3" / "best.pt")
     assert ck["model_config"]["grasp_level"] == "C3" and ck["model_config"]["attention"] is False
     given = load_checkpoint(donor)["state_dict"]
-    assert all(torch.equal(v, given[k]) for k, v in ck["state_dict"].items() if k.startswith("backbone."))
+    shared = [k for k in ck["state_dict"] if k.startswith(("backbone.", "fuse.", "seg_head."))]
+    assert any(k.startswith("seg_head.") for k in shared)
+    assert all(torch.equal(ck["state_dict"][k], given[k]) for k in shared)
 
 
 @pytest.mark.parametrize(

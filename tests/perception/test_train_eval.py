@@ -346,7 +346,7 @@ def test_rgb_checkpoint_starts_an_rgbd_model_with_depth_filters_at_zero(tmp_path
 
 
 def test_backbone_only_start_takes_the_backbone_of_another_variant_and_nothing_else(tmp_path: Path) -> None:
-    """`init_backbone_only` (the ablation's shared start) loads the backbone of a checkpoint of another
+    """`init_part="backbone"` (the ablation's shared start) loads the backbone of a checkpoint of another
     Table I row and leaves the rest fresh; another backbone is refused, naming the key."""
     root = write_cornell(tmp_path / "cornell", n_images=2, size=(72, 96), seed=4)
     data = CornellDataset(root)
@@ -358,7 +358,7 @@ def test_backbone_only_start_takes_the_backbone_of_another_variant_and_nothing_e
     row = TrainConfig(model={**TINY_CFG, "variant": "baseline_f3"}, **still)
     with pytest.raises(PerceptionError, match="another architecture"):
         train(row, data, None, tmp_path / "whole", init_checkpoint=donor["best_path"], progress=False)
-    res = train(row, data, None, tmp_path / "row", init_checkpoint=donor["best_path"], init_backbone_only=True,
+    res = train(row, data, None, tmp_path / "row", init_checkpoint=donor["best_path"], init_part="backbone",
                 progress=False, training_objects=["tape#2"])
     ck = load_checkpoint(res["best_path"])
     assert ck["model_config"]["attention"] is False and ck["training_objects"] == ["cup#1", "tape#2"]
@@ -371,14 +371,15 @@ def test_backbone_only_start_takes_the_backbone_of_another_variant_and_nothing_e
     assert shared and not any(torch.allclose(ck["state_dict"][k], donor_state[k], atol=1e-6) for k in shared)
     with pytest.raises(PerceptionError, match=r"another architecture: width: checkpoint 0\.25 vs expected 0\.5"):
         wider = TrainConfig(model={**TINY_CFG, "width": 0.5}, **still)
-        train(wider, data, None, tmp_path / "wider", init_checkpoint=donor["best_path"], init_backbone_only=True,
+        train(wider, data, None, tmp_path / "wider", init_checkpoint=donor["best_path"], init_part="backbone",
               progress=False)
 
 
-def test_a_frozen_backbone_stays_as_loaded_while_the_rest_learns(tmp_path: Path) -> None:
-    """``freeze_backbone``: the backbone's weights and batch-norm statistics end as they were loaded, also
-    over a resumed epoch, while the other layers move. Refused in one line each: freezing a random
-    backbone, freezing an RGB backbone's zero depth filters, resuming with the other setting."""
+@pytest.mark.parametrize("part", ["backbone", "segmentation"])
+def test_a_frozen_part_stays_as_loaded_while_the_rest_learns(tmp_path: Path, part: str) -> None:
+    """``freeze``: the part's weights and batch-norm statistics end as they were loaded from another Table I
+    row, also over a resumed epoch, while the other layers move. Refused in one line each: freezing a part
+    left at random, freezing an RGB backbone's zero depth filters, resuming with another setting."""
     root = write_cornell(tmp_path / "cornell", n_images=2, size=(72, 96), seed=4, depth="tiff", depth_unit="m")
     data = CornellDataset(root, load_depth=True)
     kw = {"epochs": 1, "lr": 1e-3, "batch_size": 2, "input_size": 48, "augment": False}
@@ -386,17 +387,18 @@ def test_a_frozen_backbone_stays_as_loaded_while_the_rest_learns(tmp_path: Path)
     donor = train(TrainConfig(model=rgbd, **kw), data, None, tmp_path / "donor", progress=False)
     before = load_checkpoint(donor["best_path"])["state_dict"]
     # Another seed than the donor's: the row's fresh layers start elsewhere than the donor's did.
-    row = {"model": {**rgbd, "variant": "fusion_c3"}, "freeze_backbone": True, "seed": 3, **kw}
+    row = {"model": {**rgbd, "variant": "fusion_c3"}, "freeze": part, "seed": 3, **kw}
     train(TrainConfig(**{**row, "epochs": 2}), data, None, tmp_path / "frozen", init_checkpoint=donor["best_path"],
-          init_backbone_only=True, progress=False)
+          init_part=part, progress=False)
     train(TrainConfig(**{**row, "epochs": 3}), data, None, tmp_path / "frozen", resume=True, progress=False)
     last = load_checkpoint(tmp_path / "frozen" / "last.pt")
     after = last["state_dict"]
     assert last["epoch"] == 3
-    backbone = [k for k in after if k.startswith("backbone.") and after[k].is_floating_point()]
-    assert any("running_mean" in k for k in backbone)
-    assert all(torch.equal(after[k], before[k]) for k in backbone)
-    rest = [k for k in after if not k.startswith("backbone.") and after[k].ndim == 4
+    prefixes = ("backbone.",) if part == "backbone" else ("backbone.", "fuse.", "seg_head.")
+    kept = [k for k in after if k.startswith(prefixes) and after[k].is_floating_point()]
+    assert any("running_mean" in k for k in kept) and (part == "backbone" or any("seg_head" in k for k in kept))
+    assert all(torch.equal(after[k], before[k]) for k in kept)
+    rest = [k for k in after if not k.startswith(prefixes) and after[k].ndim == 4
             and k in before and before[k].shape == after[k].shape]
     assert rest and not any(torch.equal(after[k], before[k]) for k in rest)
 
@@ -406,11 +408,12 @@ def test_a_frozen_backbone_stays_as_loaded_while_the_rest_learns(tmp_path: Path)
                   progress=False, **how)
         assert "\n" not in str(e.value)
 
-    refused("starts it at random", out="random")
-    refused("was written with freeze_backbone: true", out="frozen", cfg={"freeze_backbone": False, "epochs": 4},
-            resume=True)
+    refused("starts \\(some of\\) it at random", out="random")
+    refused("another freeze setting", out="frozen", cfg={"freeze": "none", "epochs": 4}, resume=True)
     rgb = train(TrainConfig(model=TINY_CFG, **kw), data, None, tmp_path / "rgb", progress=False)
-    refused("depth filters at zero", out="from-rgb", init_checkpoint=rgb["best_path"], init_backbone_only=True)
+    refused("depth filters at zero", out="from-rgb", init_checkpoint=rgb["best_path"], init_part=part)
+    if part == "segmentation":  # the fusion and seg head would stay at random with only the backbone loaded
+        refused("at random", out="half", init_checkpoint=donor["best_path"], init_part="backbone")
 
 
 def test_init_and_resume_keep_the_training_objects_of_the_runs_before(tmp_path: Path) -> None:
