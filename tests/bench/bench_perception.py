@@ -219,20 +219,20 @@ def main() -> int:
 
     ckpt = args.checkpoint or shipped_checkpoint_path()
     detector = GraspDetector.from_checkpoint(ckpt)
-    r["shipped_checkpoint"] = str(ckpt)
-    r["shipped_input_width_px"] = detector.input_width_px
-    r["shipped_input"] = "rgbd" if detector.needs_depth else "rgb"
+    r["detector_checkpoint"] = str(ckpt)
+    r["detector_input_width_px"] = detector.input_width_px
+    r["detector_input"] = "rgbd" if detector.needs_depth else "rgb"
     rgb, depth = _rendered_frame()  # the depth goes in as the trial passes it (an RGB checkpoint ignores it)
     left = (rgb.shape[1] - LATENCY_SIZE_PX) // 2
     crop = rgb[:, left : left + LATENCY_SIZE_PX]  # (480, 480, 3)
     crop_depth = depth[:, left : left + LATENCY_SIZE_PX]
-    r["shipped_detect_median_ms"] = _ms(_timed(lambda: detector.detect_with_labels(rgb, None, TOP_K, depth_m=depth),
+    r["detector_detect_median_ms"] = _ms(_timed(lambda: detector.detect_with_labels(rgb, None, TOP_K, depth_m=depth),
                                                runs, warmup))
-    r["shipped_detect_target_median_ms"] = _ms(_timed(lambda: detector.detect(rgb, depth, target=TARGET), runs,
+    r["detector_detect_target_median_ms"] = _ms(_timed(lambda: detector.detect(rgb, depth, target=TARGET), runs,
                                                       warmup))
-    r["shipped_detect_480_median_ms"] = _ms(_timed(
+    r["detector_detect_480_median_ms"] = _ms(_timed(
         lambda: detector.detect_with_labels(crop, None, TOP_K, depth_m=crop_depth), runs, warmup))
-    r["shipped_detections"] = sorted(d.class_name for d in detector.detect(rgb, depth))
+    r["detector_detections"] = sorted(d.class_name for d in detector.detect(rgb, depth))
 
     r["light_train_step_b1_480_median_ms"] = _ms(_train_step_time(configs["light"], light_train.lr, 1, 480,
                                                                    train_runs, warmup))
@@ -249,8 +249,8 @@ def main() -> int:
     base_key = "light_latency" if args.quick else "vgg16_backbone"
     r["baseline"] = base_key
     base = r[f"{base_key}_median_ms"]
-    for key in ("light_latency", "vgg16_latency", "mobilenet_v2_latency", "shipped_detect", "shipped_detect_target",
-                "shipped_detect_480", "light_train_step_b1_480", "light_train_step_b8_240"):
+    for key in ("light_latency", "vgg16_latency", "mobilenet_v2_latency", "detector_detect", "detector_detect_target",
+                "detector_detect_480", "light_train_step_b1_480", "light_train_step_b8_240"):
         if f"{key}_median_ms" in r:
             r[f"{key}_vs_baseline"] = r[f"{key}_median_ms"] / base
 
@@ -294,15 +294,15 @@ def main() -> int:
     if not args.quick:
         rows.append(row("vgg16 model (paper), random weights", "vgg16_latency_median_ms",
                         f"{r['vgg16_params_m']:.2f} M params"))
-    seen = ", ".join(r["shipped_detections"]) or "nothing"
+    seen = ", ".join(r["detector_detections"]) or "nothing"
     w, h = DETECT_SIZE_PX
     which = "shipped" if args.checkpoint is None else str(args.checkpoint)
     rows += [
-        row(f"{which} detector, rendered {w}x{h} frame, all classes, top {TOP_K}", "shipped_detect_median_ms",
-            f"finds {seen}; net at {r['shipped_input_width_px']} px wide, {r['shipped_input']} input"),
-        row(f"{which} detector, rendered {w}x{h} frame, target {TARGET}", "shipped_detect_target_median_ms"),
+        row(f"{which} detector, rendered {w}x{h} frame, all classes, top {TOP_K}", "detector_detect_median_ms",
+            f"finds {seen}; net at {r['detector_input_width_px']} px wide, {r['detector_input']} input"),
+        row(f"{which} detector, rendered {w}x{h} frame, target {TARGET}", "detector_detect_target_median_ms"),
         row(f"{which} detector, {LATENCY_SIZE_PX}x{LATENCY_SIZE_PX} crop of it, all classes",
-            "shipped_detect_480_median_ms", "budget 100 ms"),
+            "detector_detect_480_median_ms", "budget 100 ms"),
         row("light train step, batch 1 at 480x480", "light_train_step_b1_480_median_ms"),
         row("light train step, batch 8 at 240x240", "light_train_step_b8_240_median_ms"),
     ]
