@@ -20,6 +20,16 @@ held-out scenes and not kept: chosen on 200 images to the same target (the large
 images of the same kind (the single threshold: 1-2), because each class's threshold then sits just
 above the few false detections of that class that the choice happened to see.
 
+Other scores were measured on the family checkpoint and not kept either (chosen on fam-val-mixed2 to
+the same target, figures on the novel-instance sets): the median, 90th percentile or maximum of the
+class probability over the mask; the mean over its largest blob, or over the object blob it wins by
+summed probability; the area or the count of confident pixels; the grasp score; the mask's height above
+the table around it. None gained more than about 4 points of accuracy at the target on any set. The thin
+classes' true objects are sure to be objects (background probability about 0.05) but split between
+look-alike classes (a stapler about 0.66 stapler and 0.24 spectacle case), while two thirds of the false
+detections lie on clutter or table (most of them screwdrivers) with presences as high as those true
+objects: the model's class separation, not the score, sets the gap.
+
 `cell train` chooses it on its validation split at the end of training and stores it in the best
 checkpoint (``detection``); `cell eval --set-threshold` chooses it on another data set and stores it.
 `GraspDetector` drops detections below it; a checkpoint without one reports every detection.
