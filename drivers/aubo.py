@@ -709,8 +709,9 @@ class AuboArm(Arm):
                 self._stop_for("stopping an aborted move")
                 return True
             if time.monotonic() - t0 > cfg.move_start_timeout_s:
-                # A move short enough to start and end between two polls leaves the arm at the goal.
-                if np.abs(self.joint_positions() - goal).max() <= cfg.goal_tolerance_rad and self.is_steady():
+                # A move short enough to start and end between two polls leaves the arm at the goal, perhaps
+                # still settling: the caller's isSteady wait follows.
+                if np.abs(self.joint_positions() - goal).max() <= cfg.goal_tolerance_rad:
                     return False
                 raise DeviceError(
                     f"moveJoint was accepted but getExecId stayed -1 for {cfg.move_start_timeout_s} s "

@@ -508,6 +508,20 @@ def test_move_joint_waits_for_is_steady_after_exec_id(password_env: None) -> Non
         assert steady[0] is False and steady[-1] is True
 
 
+def test_short_move_missed_between_polls_still_waits_for_is_steady(password_env: None) -> None:
+    """A move that starts and ends between two getExecId polls, the arm still settling at the goal after the
+    start timeout, is a completed move once isSteady says so, not one that never started."""
+    # The move runs from 0.05 s for about 0.09 s; the polls come at 0 and 0.3 s, after the 0.2 s start timeout.
+    with FakeAuboController(q0_rad=Q0, settle_s=1.0, exec_start_delay_s=0.05) as fake, \
+            AuboArm(_config(fake.port, poll_period_s=0.3, move_start_timeout_s=0.2)) as arm:
+        result = arm.move_joint(Q0 + 0.01, acc_rad_s2=5.0, vel_rad_s=2.0)
+        assert result.completed and np.abs(result.final_q_rad - (Q0 + 0.01)).max() < 1e-6
+        exec_ids = [ex.reply["result"] for ex in fake.exchanges if ex.request["method"].endswith("getExecId")]
+        assert set(exec_ids) == {-1}  # the move was never seen running
+        steady = [ex.reply["result"] for ex in fake.exchanges if ex.request["method"].endswith("isSteady")]
+        assert steady[0] is False and steady[-1] is True
+
+
 def test_move_joint_that_never_starts_times_out(password_env: None) -> None:
     """A moveJoint accepted but never executing (getExecId stays -1) raises naming the timeout key."""
     fake = FakeAuboController(q0_rad=Q0, exec_start_delay_s=30.0)
