@@ -227,9 +227,9 @@ def main() -> int:
     crop = rgb[:, left : left + LATENCY_SIZE_PX]  # (480, 480, 3)
     crop_depth = depth[:, left : left + LATENCY_SIZE_PX]
     r["detector_detect_median_ms"] = _ms(_timed(lambda: detector.detect_with_labels(rgb, None, TOP_K, depth_m=depth),
-                                               runs, warmup))
+                                                runs, warmup))
     r["detector_detect_target_median_ms"] = _ms(_timed(lambda: detector.detect(rgb, depth, target=TARGET), runs,
-                                                      warmup))
+                                                       warmup))
     r["detector_detect_480_median_ms"] = _ms(_timed(
         lambda: detector.detect_with_labels(crop, None, TOP_K, depth_m=crop_depth), runs, warmup))
     r["detector_detections"] = sorted(d.class_name for d in detector.detect(rgb, depth))
