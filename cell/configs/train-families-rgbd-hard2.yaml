@@ -1,7 +1,7 @@
 # The family RGB-D checkpoint's fourth phase: the bootstrapped phase (`train-families-rgbd-hard.yaml`) continued
 # from its best checkpoint (`cell train --init cell/checkpoints/families-rgbd.pt`, the third phase's epoch 5)
 # at half its learning rate, with another seed for the crops and augmentation. The shipped checkpoint is this
-# run's epoch 6, the best on validation (88.1 % image-wise, from 79.7 % at the start).
+# run's epoch 6, the best on its validation subset (88.1 % image-wise; the subset is drawn with the seed).
 model:
   backbone: resnet18
   width: 0.5
