@@ -1,7 +1,8 @@
 # The family RGB-D checkpoint's fourth phase: the bootstrapped phase (`train-families-rgbd-hard.yaml`) continued
 # from its best checkpoint (`cell train --init cell/checkpoints/families-rgbd.pt`, the third phase's epoch 5)
-# at half its learning rate, with another seed for the crops and augmentation. The shipped checkpoint is this
-# run's epoch 6, the best on its validation subset (88.1 % image-wise; the subset is drawn with the seed).
+# at half its learning rate, with another seed for the crops and augmentation. Its epoch 6, the best on its
+# validation subset (88.1 % image-wise; the subset is drawn with the seed), is what the fifth phase
+# (`train-families-rgbd-hard3.yaml`) continues.
 model:
   backbone: resnet18
   width: 0.5
