@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -144,6 +145,56 @@ DEFAULT_PLATE_EDGE = "second"
 # Synthetic datasets written before their synth.txt recorded the corner order put a plate first.
 _UNRECORDED_SYNTH_PLATE_EDGE = "first"
 SYNTH_INFO = "synth.txt"
+
+
+# Object ids for object-wise splits (objects.txt): a fixed Table V model in colour variant v is
+# "name@tint<v>", a family instance "name#<instance seed>" (`ObjectModel.identity`). Data and checkpoints
+# written before the tint had its own spelling named it "name#<v>" (v one digit: the variants are 0-4),
+# which a family instance of seed v shares: such a dataset's ids are re-read as tints (`read_object_ids`),
+# and a checkpoint's recorded "name#<v>" counts as that tint too (`object_id_aliases`), ambiguous as it
+# was written.
+_LEGACY_TINT_ID = re.compile(r"^(?P<name>[^\s#@]+)#(?P<variant>\d)$")
+
+
+def tint_object_id(name: str, variant: int) -> str:
+    """The object id of fixed model `name` in colour variant `variant`: "name@tint<variant>"."""
+    return f"{name}@tint{int(variant)}"
+
+
+def object_id_aliases(object_id: str) -> tuple[str, ...]:
+    """`object_id` and the spelling a checkpoint written before tints had their own recorded it with
+    ("cup@tint3" -> ("cup@tint3", "cup#3")); any other id stands alone."""
+    name, sep, variant = object_id.partition("@tint")
+    if sep and _LEGACY_TINT_ID.match(f"{name}#{variant}"):
+        return object_id, f"{name}#{variant}"
+    return (object_id,)
+
+
+def _synth_records_sampled_objects(root: Path) -> bool | None:
+    """None: `root` holds no synth.txt (not written by `cell dataset synth`); else whether its scenes drew
+    family instances (``objects: sampled``) rather than the fixed models."""
+    info = root / SYNTH_INFO
+    if not info.is_file():
+        return None
+    try:
+        lines = info.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise PerceptionError(f"cannot read {str(info)!r} ({exc}); it says how the dataset was written") from exc
+    return any(ln.partition(":")[0].strip() == "objects" and ln.partition(":")[2].strip() == "sampled"
+               for ln in lines)
+
+
+def read_object_ids(root: str | Path, ids: dict[str, str]) -> dict[str, str]:
+    """`ids` (image stem -> object id, from `root`'s objects.txt) with the fixed models' tints spelled
+    "name@tint<v>": a synthetic dataset of fixed models written before that spelling named them "name#<v>"."""
+    root = Path(root)
+    if _synth_records_sampled_objects(root) is not False:
+        return ids
+    out = {}
+    for stem, ident in ids.items():
+        m = _LEGACY_TINT_ID.match(ident)
+        out[stem] = tint_object_id(m["name"], int(m["variant"])) if m else ident
+    return out
 
 
 def read_mask_for(path: Path, shape: tuple[int, int]) -> tuple[np.ndarray, bool]:

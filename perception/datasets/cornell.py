@@ -50,6 +50,7 @@ from perception.datasets.common import (
     read_class_names,
     read_mask,
     read_mask_for,
+    read_object_ids,
     read_rect_file,
     read_rgb,
     require_root,
@@ -313,7 +314,8 @@ class CornellDataset:
 
     @cached_property
     def _objects(self) -> dict[str, str] | None:
-        return _read_objects_txt(self.root)
+        ids = _read_objects_txt(self.root)
+        return None if ids is None else read_object_ids(self.root, ids)
 
     @property
     def has_object_ids(self) -> bool:

@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from cell.core.errors import PerceptionError
-from perception.datasets.common import DEFAULT_PLATE_EDGE
+from perception.datasets.common import DEFAULT_PLATE_EDGE, tint_object_id
 from perception.grasp import GraspRect
 
 __all__ = [
@@ -290,7 +290,8 @@ def write_synthetic(
     metres, float32), `pcdNNNNmask.png` (class ids), and at the root `classes.txt`, `objects.txt`,
     `synth.txt` (how it was made). Deterministic by `seed`. ``variants``: the indices into
     `COLOUR_VARIANTS` that objects may wear (default all); leaving one out of a training set makes
-    every instance in that tint unseen, for an object-wise figure on a test set that has it.
+    every instance in that tint unseen, for an object-wise figure on a test set that has it (a fixed
+    model's identity in `objects.txt` is name@tint<variant>).
 
     Scenes come from `world.spec`: with `sim.objects: sampled` each object is a family instance (its
     identity in `objects.txt` is name#instance-seed, and it wears no tint), and `sim.randomise` adds
@@ -346,7 +347,7 @@ def write_synthetic(
                 objects_lines.append(f"{stem} none")
             else:
                 target = scene.objects[0].name
-                ident = world.object_model(target).identity if sampled else f"{target}#{tints[target]}"
+                ident = world.object_model(target).identity if sampled else tint_object_id(target, tints[target])
                 objects_lines.append(f"{stem} {ident}")
             stats.images += 1
             stats.positives += len(view.positives)

@@ -54,7 +54,9 @@ def test_synth_colour_variants_can_be_left_out(tmp_path, capsys):
     out = tmp_path / "two"
     assert main(["dataset", "synth", "--out", str(out), "--images", "6", "--scene", "multi", "--seed", "5",
                  "--width", "64", "--height", "48", "--variants", "1,3", "--no-splits"]) == 0
-    tints = {line.split()[1].split("#")[1] for line in (out / "objects.txt").read_text().splitlines()}
+    ids = [line.split()[1] for line in (out / "objects.txt").read_text().splitlines()]
+    tints = {i.rpartition("@tint")[2] for i in ids}  # name@tint<v>, never a family instance's name#<seed>
+    assert all("@tint" in i and "#" not in i for i in ids)
     assert tints <= {"1", "3"} and "variants: 1 3" in (out / "synth.txt").read_text()
     capsys.readouterr()
     for bad, message in (("7", "subset of 0..4"), ("a,b", "comma-separated integers")):

@@ -10,7 +10,7 @@ import pytest
 
 from cell.core.errors import PerceptionError
 from perception.datasets import CornellDataset, OcidDataset, detect_format, inspect_dataset, make_splits
-from perception.datasets.common import read_rect_file
+from perception.datasets.common import object_id_aliases, read_rect_file, tint_object_id
 from perception.datasets.cornell import read_pcd_depth
 from perception.grasp import GraspRect
 from tests.perception.writers import CORNELL_CLASSES, cornell_key, write_cornell, write_garbage, write_ocid
@@ -204,6 +204,29 @@ def test_object_split_has_no_shared_object(tmp_path):
     assert objs_train.isdisjoint(objs_test)
     assert objs_train | objs_test == {"obj0", "obj1", "obj2", "obj3"}
     assert train[0].object_id in objs_train
+
+
+def test_fixed_model_tints_and_family_instances_have_distinct_ids(tmp_path):
+    """A fixed model's tint is name@tint<v>, a family instance name#<seed>, so tint 3 and instance seed 3
+    never share an id. A fixed-model dataset written when tints were spelled name#<v> reads them as tints;
+    a family dataset and one not written by `cell dataset synth` keep their ids as written. A checkpoint
+    that recorded the old spelling still counts the tint as seen."""
+    ids = ["cup#3", "stapler#0", "tape#1000042", "none"]
+    roots = {}
+    for kind, info in (("legacy-fixed", "images: 4\nvariants: 0 1 2 3 4\n"),
+                       ("family", "images: 4\nobjects: sampled\ninstance_seeds: 0:1000000\n"),
+                       ("curated", None)):
+        root = roots[kind] = write_cornell(tmp_path / kind, n_images=4, size=(48, 64), per_folder=4)
+        stems = sorted(p.name.removesuffix("r.png") for p in root.glob("*/*r.png"))
+        (root / "objects.txt").write_text("".join(f"{st} {i}\n" for st, i in zip(stems, ids, strict=True)))
+        if info is not None:
+            (root / "synth.txt").write_text(info)
+    read = {k: sorted(CornellDataset(r).object_ids()) for k, r in roots.items()}
+    assert read["legacy-fixed"] == sorted(["cup@tint3", "stapler@tint0", "tape#1000042", "none"])
+    assert read["family"] == read["curated"] == sorted(ids)
+    assert tint_object_id("cup", 3) == "cup@tint3" != "cup#3"
+    assert object_id_aliases("cup@tint3") == ("cup@tint3", "cup#3")
+    assert object_id_aliases("cup#3") == ("cup#3",) and object_id_aliases("none") == ("none",)
 
 
 def test_split_reader_uses_the_list_not_the_folder(cornell):

@@ -281,6 +281,32 @@ def test_cornell_train_checkpoint_detector_evaluate(tmp_path: Path) -> None:
     assert all(d.class_name in data.class_names[1:] for d in found)
 
 
+def test_object_wise_figure_counts_a_tint_recorded_in_the_old_spelling_as_seen(tmp_path: Path) -> None:
+    """A checkpoint that recorded fixed model tints as name#<v> (before they were spelled name@tint<v>) has
+    seen that tint in any fixed-model dataset, old or new; a family instance whose seed is the same number
+    is another object, unseen."""
+    torch.manual_seed(0)
+    fixed = write_cornell(tmp_path / "fixed", n_images=2, size=(48, 64), per_folder=2)
+    family = write_cornell(tmp_path / "family", n_images=2, size=(48, 64), per_folder=2)
+    for root, info, ids in ((fixed, "variants: 0 1 2 3 4\n", ("cup#3", "mouse@tint1")),
+                            (family, "objects: sampled\n", ("cup#3", "mouse#1"))):
+        stems = sorted(p.name.removesuffix("r.png") for p in root.glob("*/*r.png"))
+        (root / "objects.txt").write_text("".join(f"{st} {i}\n" for st, i in zip(stems, ids, strict=True)))
+        (root / "synth.txt").write_text(info)
+    data = CornellDataset(fixed)
+    model = build_model({"n_classes": len(data.class_names), **TINY_CFG}).eval()
+    ckpt = save_checkpoint(tmp_path / "m.pt", model=model, class_names=data.class_names,
+                           training_objects=["cup#3", "mouse#1"])
+    det = GraspDetector.from_checkpoint(ckpt)
+    assert evaluate(det, data)["by_instance"]["seen"]["images"] == 2
+    by_instance = evaluate(det, CornellDataset(family))["by_instance"]
+    assert by_instance["unseen"]["images"] == 0 and by_instance["seen"]["images"] == 2  # as recorded
+    again = save_checkpoint(tmp_path / "new.pt", model=model, class_names=data.class_names,
+                            training_objects=["cup@tint3", "mouse@tint1"])
+    by_instance = evaluate(GraspDetector.from_checkpoint(again), CornellDataset(family))["by_instance"]
+    assert by_instance["seen"]["images"] == 0 and by_instance["unseen"]["images"] == 2
+
+
 def test_rgbd_model_trains_on_cornell_depth_and_evaluates(tmp_path: Path) -> None:
     """model.input: rgbd trains on a Cornell folder's depth (pcdNNNNd.tiff, with NaN holes), its checkpoint says
     so, and evaluation hands each image's depth to the detector; data without depth is one clear error."""
