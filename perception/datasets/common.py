@@ -170,25 +170,29 @@ def object_id_aliases(object_id: str) -> tuple[str, ...]:
     return (object_id,)
 
 
-def _synth_records_sampled_objects(root: Path) -> bool | None:
-    """None: `root` holds no synth.txt (not written by `cell dataset synth`); else whether its scenes drew
-    family instances (``objects: sampled``) rather than the fixed models."""
-    info = root / SYNTH_INFO
+def _synth_info(root: str | Path) -> dict[str, str] | None:
+    """The "key: value" lines of `root`'s synth.txt, None when it has none (not written by `cell dataset
+    synth`)."""
+    info = Path(root) / SYNTH_INFO
     if not info.is_file():
         return None
     try:
         lines = info.read_text().splitlines()
     except (OSError, UnicodeDecodeError) as exc:
         raise PerceptionError(f"cannot read {str(info)!r} ({exc}); it says how the dataset was written") from exc
-    return any(ln.partition(":")[0].strip() == "objects" and ln.partition(":")[2].strip() == "sampled"
-               for ln in lines)
+    out = {}
+    for line in lines:
+        key, sep, value = line.partition(":")
+        if sep:
+            out.setdefault(key.strip(), value.strip())
+    return out
 
 
 def read_object_ids(root: str | Path, ids: dict[str, str]) -> dict[str, str]:
     """`ids` (image stem -> object id, from `root`'s objects.txt) with the fixed models' tints spelled
     "name@tint<v>": a synthetic dataset of fixed models written before that spelling named them "name#<v>"."""
-    root = Path(root)
-    if _synth_records_sampled_objects(root) is not False:
+    info = _synth_info(root)
+    if info is None or info.get("objects") == "sampled":
         return ids
     out = {}
     for stem, ident in ids.items():
@@ -224,21 +228,16 @@ def dataset_plate_edge(root: str | Path) -> str:
     """The corner order of the dataset at `root`: what its ``synth.txt`` records (``plate_edge: ...``), "first"
     for a synthetic dataset whose synth.txt predates that record (its writer put a plate edge first), else
     the common reading `DEFAULT_PLATE_EDGE`."""
-    info = Path(root) / SYNTH_INFO
-    if not info.is_file():
+    info = _synth_info(root)
+    if info is None:
         return DEFAULT_PLATE_EDGE
-    try:
-        lines = info.read_text().splitlines()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise PerceptionError(f"cannot read {str(info)!r} ({exc}); it says how the dataset was written") from exc
-    for line in lines:
-        key, sep, value = line.partition(":")
-        if sep and key.strip() == "plate_edge":
-            try:
-                return check_plate_edge(value.strip())
-            except PerceptionError as exc:
-                raise PerceptionError(f"{info}: {exc}") from None
-    log.info("%s records no plate_edge: written before it did, with a jaw plate as the first edge", info)
+    where = Path(root) / SYNTH_INFO
+    if "plate_edge" in info:
+        try:
+            return check_plate_edge(info["plate_edge"])
+        except PerceptionError as exc:
+            raise PerceptionError(f"{where}: {exc}") from None
+    log.info("%s records no plate_edge: written before it did, with a jaw plate as the first edge", where)
     return _UNRECORDED_SYNTH_PLATE_EDGE
 
 
