@@ -183,9 +183,10 @@ def sample_scene(
     seed: int = 0,
 ) -> Scene:
     """A random scene: the target alone (`single`), with distractors of other classes (`multi`,
-    between n_distractors[0] and n_distractors[1] of them, inclusive), or none of the classes
-    (`empty`). Objects are fixed models or family instances as `spec.objects` says; clutter and looks
-    follow `spec.randomise`. Deterministic by `seed`."""
+    between n_distractors[0] and n_distractors[1] of them, inclusive; drawn ones that do not fit beside
+    the others are left out, down to n_distractors[0]), or none of the classes (`empty`). Objects are
+    fixed models or family instances as `spec.objects` says; clutter and looks follow `spec.randomise`.
+    Deterministic by `seed`."""
     _check_mode(mode, target, n_distractors)
     lo, hi = n_distractors
     rng = np.random.default_rng(seed)
@@ -205,11 +206,19 @@ def sample_scene(
         s0, s1 = spec.instance_seeds
         models = [sample_object(n, int(inst.integers(s0, s1)), r.hue_range_deg, r.object_textures) for n in names]
     fixtures = [fixture_outline(fx) for fx in spec.fixtures]
-    for _ in range(_TRIES_PER_SCENE):
-        poses = _place(models, rng, spec.scene_region_m, spec.table_top_z_m, fixtures)
+    while True:
+        poses = next(
+            (p for _ in range(_TRIES_PER_SCENE)
+             if (p := _place(models, rng, spec.scene_region_m, spec.table_top_z_m, fixtures)) is not None),
+            None,
+        )
         if poses is not None:
             break
-    else:
+        if mode == "multi" and len(names) - 1 > lo:
+            # Large instances drawn together can crowd the region: the scene keeps fewer of its drawn
+            # distractors (the last one goes), never fewer than n_distractors[0].
+            names, models = names[:-1], models[:-1]
+            continue
         raise ConfigError(
             f"could not place {names} without overlap in sim.scene_region_m = {spec.scene_region_m}; "
             "enlarge the region or ask for fewer distractors"

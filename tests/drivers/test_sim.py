@@ -3,6 +3,7 @@ the scene sampler and fault injection."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import tempfile
 
@@ -377,6 +378,28 @@ def test_scene_sampler_is_deterministic_and_non_overlapping() -> None:
     assert len(single.objects) == 1 and single.target in OBJECT_NAMES
     with pytest.raises(ConfigError, match="one of"):
         sample_scene(spec, target="banana")
+
+
+def test_a_crowded_region_keeps_fewer_distractors_instead_of_failing() -> None:
+    """Distractors drawn that do not fit beside the others are left out (the last drawn first), down to
+    n_distractors[0]; only when that many cannot be placed is it a ConfigError naming the region."""
+    spec = SimWorldSpec()
+    x0, y0, x1, y1 = spec.scene_region_m
+    cx, cy, half = (x0 + x1) / 2, (y0 + y1) / 2, 0.125
+    small = dataclasses.replace(spec, scene_region_m=(cx - half, cy - half, cx + half, cy + half))
+    counts = []
+    for seed in range(5):
+        s = sample_scene(small, "multi", target="cup", n_distractors=(1, 6), seed=seed)
+        again = sample_scene(small, "multi", target="cup", n_distractors=(1, 6), seed=seed)
+        assert s.names == again.names and s.names[0] == "cup" and len(s.names) >= 2
+        outlines = [footprint_corners(p.name, p.T_world_object) for p in s.objects]
+        for i in range(len(outlines)):
+            for j in range(i + 1, len(outlines)):
+                assert not _inside_any(_fill(outlines[i]), outlines[j]), (s.names[i], s.names[j])
+        counts.append(len(s.names) - 1)
+    assert max(counts) < 6  # six distractors do not fit in a 25 cm square
+    with pytest.raises(ConfigError, match="scene_region_m"):
+        sample_scene(small, "multi", target="cup", n_distractors=(6, 6), seed=0)
 
 
 def _fill(rect: np.ndarray, n: int = 12) -> np.ndarray:
