@@ -21,15 +21,18 @@ from typing import Any
 import torch
 
 from cell.core.errors import PerceptionError
+from perception.datasets.common import with_tint_spellings
 from perception.model import AttentionGraspNet, resolve_config
 
 __all__ = [
     "CHECKPOINT_FORMAT",
+    "OBJECT_ID_SPELLING",
     "check_compatible",
     "load_checkpoint",
     "load_state",
     "model_from_checkpoint",
     "network_and_classes",
+    "recorded_training_objects",
     "save_checkpoint",
     "store_detection",
 ]
@@ -37,6 +40,9 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = 1
+# How `training_objects` spells a fixed model's tint: 2 is "name@tint<v>" (`perception.datasets.common`);
+# a checkpoint without the key wrote "name#<v>", which a family instance of seed v shares.
+OBJECT_ID_SPELLING = 2
 _REQUIRED = ("format", "state_dict", "model_config", "class_names", "epoch")
 
 
@@ -94,6 +100,7 @@ def save_checkpoint(
         "torch_version": str(torch.__version__),
         "preprocess": _plain(preprocess or {}),
         "training_objects": sorted({str(o) for o in training_objects or ()}),
+        "object_id_spelling": OBJECT_ID_SPELLING,
     }
     if detection:
         ckpt["detection"] = _plain(detection)
@@ -189,6 +196,13 @@ def load_checkpoint(
         ckpt, expected_config=expected_config, expected_class_names=expected_class_names, where=str(path)
     )
     return ckpt
+
+
+def recorded_training_objects(ckpt: dict[str, Any]) -> list[str]:
+    """The object ids `ckpt` records having been trained on, in today's spelling: a checkpoint written before
+    tints were spelled "name@tint<v>" has each of its one-digit "name#<v>" taken as that tint too."""
+    ids = [str(o) for o in ckpt.get("training_objects") or ()]
+    return ids if ckpt.get("object_id_spelling") == OBJECT_ID_SPELLING else with_tint_spellings(ids)
 
 
 def check_compatible(

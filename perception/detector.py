@@ -24,7 +24,7 @@ from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from cell.core.errors import PerceptionError
-from perception.checkpoint import model_from_checkpoint, network_and_classes
+from perception.checkpoint import model_from_checkpoint, network_and_classes, recorded_training_objects
 from perception.grasp import Detection, GraspRect
 from perception.model import AttentionGraspNet
 
@@ -109,7 +109,7 @@ class GraspDetector:
             "metrics": ckpt.get("metrics", {}),
             "command": ckpt.get("command", ""),
             "seed": ckpt.get("seed"),
-            "training_objects": list(ckpt.get("training_objects") or []),
+            "training_objects": recorded_training_objects(ckpt),
             "detection": detection,
         }
         return cls(

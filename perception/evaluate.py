@@ -27,8 +27,9 @@ ground-truth mask's centroid, closing across its short axis) on the same pairs; 
 Object-wise: when the detector knows the object instances it was trained on (``training_objects``,
 recorded by `cell train`) and the dataset names each image's object (objects.txt), ``by_instance``
 gives the image-wise accuracy separately over images of ``seen`` and of ``unseen`` instances; the
-unseen figure is the object-wise one (instances never shown in training). A fixed model's tint counts as
-seen under either spelling of its id (`perception.datasets.common.object_id_aliases`).
+unseen figure is the object-wise one (instances never shown in training). A checkpoint written before a
+fixed model's tint was spelled "name@tint<v>" counts its "name#<v>" as that tint
+(`perception.checkpoint.recorded_training_objects`).
 """
 
 from __future__ import annotations
@@ -46,7 +47,6 @@ from tqdm import tqdm
 
 from cell.core.errors import PerceptionError
 from perception.baseline import mask_grasp
-from perception.datasets.common import object_id_aliases
 from perception.detector import GraspDetector
 from perception.grasp import Detection, GraspRect
 from perception.metrics import (
@@ -149,7 +149,7 @@ def collect(
         baseline = {c: mask_grasp(s.mask == c) if has_mask else None for c in truths}
         instance = None
         if instance_of is not None:
-            instance = "seen" if any(a in seen_set for a in object_id_aliases(instance_of(i))) else "unseen"
+            instance = "seen" if instance_of(i) in seen_set else "unseen"
         out.records.append(ImageRecord(s.key, detections, truths, present, baseline, instance))
     return out
 

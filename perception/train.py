@@ -54,6 +54,7 @@ from perception.checkpoint import (
     load_checkpoint,
     load_state,
     model_from_checkpoint,
+    recorded_training_objects,
     save_checkpoint,
     store_detection,
 )
@@ -478,7 +479,7 @@ def _resume(run: _Run, opt: _Optimisation) -> tuple[_Progress, list[str] | None]
         history=list(ckpt["metrics"].get("history", [])),
     )
     log.info("resuming from %s at epoch %d", run.last_path, progress.start_epoch)
-    return progress, list(ckpt.get("training_objects") or [])
+    return progress, recorded_training_objects(ckpt)
 
 
 def check_start(cfg: TrainConfig, init_checkpoint: str | Path | None, init_part: str | None, *, resumed: bool) -> None:
@@ -546,7 +547,7 @@ def _start_from(run: _Run, opt: _Optimisation, init_checkpoint: str | Path, *, p
     else:
         load_state(opt.net, state, where=str(init_checkpoint))
         log.info("starting from the weights of %s (epoch %s)", init_checkpoint, init["epoch"])
-    return list(init.get("training_objects") or [])
+    return recorded_training_objects(init)
 
 
 def inflate_input_channels(

@@ -163,6 +163,17 @@ def _place(
     return out
 
 
+def _place_scene(
+    models: list[ObjectModel], rng: np.random.Generator, spec: SimWorldSpec, obstacles: list[np.ndarray]
+) -> list[tuple[np.ndarray, np.ndarray]] | None:
+    """`_place` tried afresh up to _TRIES_PER_SCENE times in `spec`'s scene region; None when none fits."""
+    for _ in range(_TRIES_PER_SCENE):
+        poses = _place(models, rng, spec.scene_region_m, spec.table_top_z_m, obstacles)
+        if poses is not None:
+            return poses
+    return None
+
+
 def _check_mode(mode: str, target: str | None, n_distractors: tuple[int, int]) -> None:
     if mode not in SCENE_MODES:
         raise ConfigError(f"scene mode {mode!r}; one of {', '.join(repr(m) for m in SCENE_MODES)}")
@@ -206,22 +217,17 @@ def sample_scene(
         s0, s1 = spec.instance_seeds
         models = [sample_object(n, int(inst.integers(s0, s1)), r.hue_range_deg, r.object_textures) for n in names]
     fixtures = [fixture_outline(fx) for fx in spec.fixtures]
-    while True:
-        poses = next(
-            (p for _ in range(_TRIES_PER_SCENE)
-             if (p := _place(models, rng, spec.scene_region_m, spec.table_top_z_m, fixtures)) is not None),
-            None,
-        )
-        if poses is not None:
-            break
-        if mode == "multi" and len(names) - 1 > lo:
-            # Large instances drawn together can crowd the region: the scene keeps fewer of its drawn
-            # distractors (the last one goes), never fewer than n_distractors[0].
-            names, models = names[:-1], models[:-1]
-            continue
+    poses = _place_scene(models, rng, spec, fixtures)
+    # Large instances drawn together can crowd the region: the scene keeps fewer of its drawn distractors
+    # (the last drawn goes first), never fewer than n_distractors[0].
+    while poses is None and mode == "multi" and len(names) - 1 > lo:
+        names, models = names[:-1], models[:-1]
+        poses = _place_scene(models, rng, spec, fixtures)
+    if poses is None:
+        fewer = f"lower n_distractors[0] ({lo})" if mode == "multi" else "use smaller objects"
         raise ConfigError(
             f"could not place {names} without overlap in sim.scene_region_m = {spec.scene_region_m}; "
-            "enlarge the region or ask for fewer distractors"
+            f"enlarge the region or {fewer}"
         )
     sampled = spec.objects == "sampled"
     placed = tuple(

@@ -10,6 +10,7 @@ import dataclasses
 import logging
 import math
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -32,9 +33,12 @@ __all__ = [
     "read_class_names",
     "read_mask",
     "read_mask_for",
+    "read_object_ids",
     "read_rect_file",
     "read_rgb",
     "require_root",
+    "tint_object_id",
+    "with_tint_spellings",
 ]
 
 log = logging.getLogger(__name__)
@@ -151,8 +155,8 @@ SYNTH_INFO = "synth.txt"
 # "name@tint<v>", a family instance "name#<instance seed>" (`ObjectModel.identity`). Data and checkpoints
 # written before the tint had its own spelling named it "name#<v>" (v one digit: the variants are 0-4),
 # which a family instance of seed v shares: such a dataset's ids are re-read as tints (`read_object_ids`),
-# and a checkpoint's recorded "name#<v>" counts as that tint too (`object_id_aliases`), ambiguous as it
-# was written.
+# and such a checkpoint's "name#<v>" is taken as either (`with_tint_spellings`), ambiguous as it was
+# written.
 _LEGACY_TINT_ID = re.compile(r"^(?P<name>[^\s#@]+)#(?P<variant>\d)$")
 
 
@@ -161,13 +165,18 @@ def tint_object_id(name: str, variant: int) -> str:
     return f"{name}@tint{int(variant)}"
 
 
-def object_id_aliases(object_id: str) -> tuple[str, ...]:
-    """`object_id` and the spelling a checkpoint written before tints had their own recorded it with
-    ("cup@tint3" -> ("cup@tint3", "cup#3")); any other id stands alone."""
-    name, sep, variant = object_id.partition("@tint")
-    if sep and _LEGACY_TINT_ID.match(f"{name}#{variant}"):
-        return object_id, f"{name}#{variant}"
-    return (object_id,)
+def _as_tint(object_id: str) -> str | None:
+    """The tint id an old-spelling "name#<v>" (one digit) stands for, else None."""
+    m = _LEGACY_TINT_ID.match(object_id)
+    return tint_object_id(m["name"], int(m["variant"])) if m else None
+
+
+def with_tint_spellings(object_ids: Sequence[str]) -> list[str]:
+    """`object_ids` as recorded before tints had their own spelling, with every one-digit "name#<v>" also
+    as the tint "name@tint<v>" (it may have been either), sorted."""
+    out = set(object_ids)
+    out.update(t for o in object_ids if (t := _as_tint(o)) is not None)
+    return sorted(out)
 
 
 def _synth_info(root: str | Path) -> dict[str, str] | None:
@@ -191,14 +200,14 @@ def _synth_info(root: str | Path) -> dict[str, str] | None:
 def read_object_ids(root: str | Path, ids: dict[str, str]) -> dict[str, str]:
     """`ids` (image stem -> object id, from `root`'s objects.txt) with the fixed models' tints spelled
     "name@tint<v>": a synthetic dataset of fixed models written before that spelling named them "name#<v>"."""
-    info = _synth_info(root)
+    try:
+        info = _synth_info(root)
+    except PerceptionError as exc:
+        log.warning("%s; its objects.txt ids are taken as written", exc)
+        return ids
     if info is None or info.get("objects") == "sampled":
         return ids
-    out = {}
-    for stem, ident in ids.items():
-        m = _LEGACY_TINT_ID.match(ident)
-        out[stem] = tint_object_id(m["name"], int(m["variant"])) if m else ident
-    return out
+    return {stem: _as_tint(ident) or ident for stem, ident in ids.items()}
 
 
 def read_mask_for(path: Path, shape: tuple[int, int]) -> tuple[np.ndarray, bool]:

@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from cell.core.errors import PerceptionError
-from perception.datasets.common import DEFAULT_PLATE_EDGE, tint_object_id
+from perception.datasets.common import DEFAULT_PLATE_EDGE, SYNTH_INFO, tint_object_id
 from perception.grasp import GraspRect
 
 __all__ = [
@@ -362,7 +362,7 @@ def write_synthetic(
         if bar is not None:
             bar.close()
     (out / "objects.txt").write_text("\n".join(objects_lines) + "\n")
-    (out / "synth.txt").write_text(
+    (out / SYNTH_INFO).write_text(
         f"command: {command}\nimages: {n_images}\nscene: {scene_mode}\nseed: {seed}\n"
         f"variants: {' '.join(map(str, allowed))}\n"
         f"{_spec_lines(world.spec)}empty_fraction: {empty_fraction}\n"

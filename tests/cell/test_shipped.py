@@ -21,7 +21,7 @@ def test_shipped_checkpoint_is_small_and_says_how_it_was_made():
     assert ck["class_names"][0] == "background" and "cup" in ck["class_names"]
     # Trained with colour variant 2 left out (see the README): its instances are the object-wise test.
     seen = ck["training_objects"]
-    assert len(seen) == 40 and not any(o.endswith("#2") for o in seen)
+    assert len(seen) == 40 and not any(o.endswith(("#2", "@tint2")) for o in seen)
 
 
 def test_shipped_checkpoint_detects_in_a_simulated_frame():
@@ -113,7 +113,8 @@ def test_family_checkpoint_is_rgbd_and_says_how_it_was_made():
     assert path.stat().st_size <= 30 * 1024 * 1024
     ck = load_checkpoint(path)
     assert ck["model_config"]["input"] == "rgbd" and ck["command"].startswith("cell train")
-    seeds = [int(o.rsplit("#", 1)[1]) for o in ck["training_objects"] if o != "none"]  # "none": empty scenes
+    # Family instances are name#<seed> ("none": empty scenes; name@tint<v>: a fixed model's tint).
+    seeds = [int(o.rsplit("#", 1)[1]) for o in ck["training_objects"] if "#" in o]
     assert len(seeds) > 1000 and max(seeds) < 1_000_000
     det = GraspDetector.from_checkpoint(path)
     assert det.needs_depth and det.presence_threshold is not None

@@ -381,24 +381,33 @@ def test_scene_sampler_is_deterministic_and_non_overlapping() -> None:
 
 
 def test_a_crowded_region_keeps_fewer_distractors_instead_of_failing() -> None:
-    """Distractors drawn that do not fit beside the others are left out (the last drawn first), down to
-    n_distractors[0]; only when that many cannot be placed is it a ConfigError naming the region."""
+    """Distractors drawn that do not fit beside the others are left out, the last drawn first, down to
+    n_distractors[0]; only when that many cannot be placed is it a ConfigError naming the bound."""
     spec = SimWorldSpec()
     x0, y0, x1, y1 = spec.scene_region_m
-    cx, cy, half = (x0 + x1) / 2, (y0 + y1) / 2, 0.125
-    small = dataclasses.replace(spec, scene_region_m=(cx - half, cy - half, cx + half, cy + half))
-    counts = []
+    cx, cy, half = (x0 + x1) / 2, (y0 + y1) / 2, 0.15
+    region = (cx - half, cy - half, cx + half, cy + half)
+    lo, hi = 2, 6
+    small = dataclasses.replace(spec, scene_region_m=region)
+    others = [n for n in OBJECT_NAMES if n != "cup"]
+    dropped = 0
     for seed in range(5):
-        s = sample_scene(small, "multi", target="cup", n_distractors=(1, 6), seed=seed)
-        again = sample_scene(small, "multi", target="cup", n_distractors=(1, 6), seed=seed)
-        assert s.names == again.names and s.names[0] == "cup" and len(s.names) >= 2
+        rng = np.random.default_rng(seed)  # the sampler's first draws: how many distractors, which ones
+        k = int(rng.integers(lo, hi + 1))
+        drawn = ["cup", *(str(n) for n in rng.choice(others, size=k, replace=False))]
+        s = sample_scene(small, "multi", target="cup", n_distractors=(lo, hi), seed=seed)
+        assert s.names == sample_scene(small, "multi", target="cup", n_distractors=(lo, hi), seed=seed).names
+        assert len(s.names) - 1 >= lo and list(s.names) == drawn[: len(s.names)]
+        dropped += k - (len(s.names) - 1)
         outlines = [footprint_corners(p.name, p.T_world_object) for p in s.objects]
+        for o in outlines:
+            assert o[:, 0].min() >= region[0] and o[:, 0].max() <= region[2]
+            assert o[:, 1].min() >= region[1] and o[:, 1].max() <= region[3]
         for i in range(len(outlines)):
             for j in range(i + 1, len(outlines)):
                 assert not _inside_any(_fill(outlines[i]), outlines[j]), (s.names[i], s.names[j])
-        counts.append(len(s.names) - 1)
-    assert max(counts) < 6  # six distractors do not fit in a 25 cm square
-    with pytest.raises(ConfigError, match="scene_region_m"):
+    assert dropped > 0
+    with pytest.raises(ConfigError, match=r"lower n_distractors\[0\] \(6\)"):
         sample_scene(small, "multi", target="cup", n_distractors=(6, 6), seed=0)
 
 

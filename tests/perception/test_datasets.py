@@ -10,7 +10,7 @@ import pytest
 
 from cell.core.errors import PerceptionError
 from perception.datasets import CornellDataset, OcidDataset, detect_format, inspect_dataset, make_splits
-from perception.datasets.common import object_id_aliases, read_rect_file, tint_object_id
+from perception.datasets.common import read_rect_file, tint_object_id, with_tint_spellings
 from perception.datasets.cornell import read_pcd_depth
 from perception.grasp import GraspRect
 from tests.perception.writers import CORNELL_CLASSES, cornell_key, write_cornell, write_garbage, write_ocid
@@ -209,8 +209,8 @@ def test_object_split_has_no_shared_object(tmp_path):
 def test_fixed_model_tints_and_family_instances_have_distinct_ids(tmp_path):
     """A fixed model's tint is name@tint<v>, a family instance name#<seed>, so tint 3 and instance seed 3
     never share an id. A fixed-model dataset written when tints were spelled name#<v> reads them as tints;
-    a family dataset and one not written by `cell dataset synth` keep their ids as written. A checkpoint
-    that recorded the old spelling still counts the tint as seen."""
+    a family dataset and one not written by `cell dataset synth` keep their ids as written. Ids recorded in
+    the old spelling may have been either."""
     ids = ["cup#3", "stapler#0", "tape#1000042", "none"]
     roots = {}
     for kind, info in (("legacy-fixed", "images: 4\nvariants: 0 1 2 3 4\n"),
@@ -225,8 +225,8 @@ def test_fixed_model_tints_and_family_instances_have_distinct_ids(tmp_path):
     assert read["legacy-fixed"] == sorted(["cup@tint3", "stapler@tint0", "tape#1000042", "none"])
     assert read["family"] == read["curated"] == sorted(ids)
     assert tint_object_id("cup", 3) == "cup@tint3" != "cup#3"
-    assert object_id_aliases("cup@tint3") == ("cup@tint3", "cup#3")
-    assert object_id_aliases("cup#3") == ("cup#3",) and object_id_aliases("none") == ("none",)
+    assert with_tint_spellings(ids) == sorted([*ids, "cup@tint3", "stapler@tint0"])
+    assert with_tint_spellings(["cup@tint3", "cup#33"]) == ["cup#33", "cup@tint3"]
 
 
 def test_split_reader_uses_the_list_not_the_folder(cornell):

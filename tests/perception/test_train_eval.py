@@ -13,7 +13,7 @@ import torch
 
 import perception.train as train_mod
 from cell.core.errors import PerceptionError
-from perception.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
+from perception.checkpoint import OBJECT_ID_SPELLING, load_checkpoint, model_from_checkpoint, save_checkpoint
 from perception.config import TrainConfig
 from perception.datasets.common import Sample
 from perception.datasets.cornell import CornellDataset
@@ -281,10 +281,11 @@ def test_cornell_train_checkpoint_detector_evaluate(tmp_path: Path) -> None:
     assert all(d.class_name in data.class_names[1:] for d in found)
 
 
-def test_object_wise_figure_counts_a_tint_recorded_in_the_old_spelling_as_seen(tmp_path: Path) -> None:
-    """A checkpoint that recorded fixed model tints as name#<v> (before they were spelled name@tint<v>) has
-    seen that tint in any fixed-model dataset, old or new; a family instance whose seed is the same number
-    is another object, unseen."""
+def test_object_wise_figure_tells_tints_from_family_seeds(tmp_path: Path) -> None:
+    """A checkpoint records its spelling of object ids: in today's, a family instance of seed 3 (cup#3) is not
+    the fixed cup in tint 3 (cup@tint3). One written before (no `object_id_spelling`) spelled tints name#<v>:
+    its cup#3 counts as seen in a fixed-model dataset, old or new, and, ambiguous as written, for a family
+    instance of seed 3 too."""
     torch.manual_seed(0)
     fixed = write_cornell(tmp_path / "fixed", n_images=2, size=(48, 64), per_folder=2)
     family = write_cornell(tmp_path / "family", n_images=2, size=(48, 64), per_folder=2)
@@ -293,18 +294,24 @@ def test_object_wise_figure_counts_a_tint_recorded_in_the_old_spelling_as_seen(t
         stems = sorted(p.name.removesuffix("r.png") for p in root.glob("*/*r.png"))
         (root / "objects.txt").write_text("".join(f"{st} {i}\n" for st, i in zip(stems, ids, strict=True)))
         (root / "synth.txt").write_text(info)
-    data = CornellDataset(fixed)
-    model = build_model({"n_classes": len(data.class_names), **TINY_CFG}).eval()
-    ckpt = save_checkpoint(tmp_path / "m.pt", model=model, class_names=data.class_names,
-                           training_objects=["cup#3", "mouse#1"])
-    det = GraspDetector.from_checkpoint(ckpt)
-    assert evaluate(det, data)["by_instance"]["seen"]["images"] == 2
-    by_instance = evaluate(det, CornellDataset(family))["by_instance"]
-    assert by_instance["unseen"]["images"] == 0 and by_instance["seen"]["images"] == 2  # as recorded
-    again = save_checkpoint(tmp_path / "new.pt", model=model, class_names=data.class_names,
+    names = CornellDataset(fixed).class_names
+    model = build_model({"n_classes": len(names), **TINY_CFG}).eval()
+
+    def seen(ckpt: Path, root: Path) -> tuple[int, int]:
+        by = evaluate(GraspDetector.from_checkpoint(ckpt), CornellDataset(root))["by_instance"]
+        return by["seen"]["images"], by["unseen"]["images"]
+
+    today = save_checkpoint(tmp_path / "today.pt", model=model, class_names=names,
+                            training_objects=["cup#3", "mouse#1"])
+    assert load_checkpoint(today)["object_id_spelling"] == OBJECT_ID_SPELLING
+    assert seen(today, family) == (2, 0) and seen(today, fixed) == (0, 2)
+    tints = save_checkpoint(tmp_path / "tints.pt", model=model, class_names=names,
                             training_objects=["cup@tint3", "mouse@tint1"])
-    by_instance = evaluate(GraspDetector.from_checkpoint(again), CornellDataset(family))["by_instance"]
-    assert by_instance["seen"]["images"] == 0 and by_instance["unseen"]["images"] == 2
+    assert seen(tints, fixed) == (2, 0) and seen(tints, family) == (0, 2)
+    old = load_checkpoint(today)
+    del old["object_id_spelling"]
+    torch.save(old, tmp_path / "old.pt")
+    assert seen(tmp_path / "old.pt", fixed) == (2, 0) and seen(tmp_path / "old.pt", family) == (2, 0)
 
 
 def test_rgbd_model_trains_on_cornell_depth_and_evaluates(tmp_path: Path) -> None:
@@ -466,3 +473,11 @@ def test_init_and_resume_keep_the_training_objects_of_the_runs_before(tmp_path: 
     unnamed = train(TrainConfig(model=TINY_CFG, **kw), data, None, tmp_path / "c", progress=False,
                     init_checkpoint=first["best_path"])
     assert load_checkpoint(unnamed["best_path"])["training_objects"] == []
+    # Started from a checkpoint that spelled tints name#<v>: its cup#1 may have been the tint, so it is both.
+    old = load_checkpoint(first["best_path"])
+    del old["object_id_spelling"]
+    torch.save(old, tmp_path / "old.pt")
+    after = train(TrainConfig(model=TINY_CFG, **kw), data, None, tmp_path / "d", progress=False,
+                  init_checkpoint=tmp_path / "old.pt", training_objects=["tape@tint3"])
+    assert load_checkpoint(after["best_path"])["training_objects"] == [
+        "cup#1", "cup@tint1", "mouse#2", "mouse@tint2", "tape@tint3"]
