@@ -1,7 +1,8 @@
 # The family RGB-D checkpoint's fifth phase: the fourth (`train-families-rgbd-hard2.yaml`) continued from its best
 # checkpoint (`cell train --init runs/hard2/best.pt`, its epoch 6) at half its learning rate again, with another
-# seed. The shipped checkpoint is this run's epoch 2, the best on its validation subset (85.8 % image-wise; the
-# subset is drawn with the seed, so the figure is not comparable with the fourth phase's).
+# seed. Its epoch 2, the best on its validation subset (85.8 % image-wise; the subset is drawn with the seed, so
+# the figure is not comparable with the fourth phase's), was shipped until the seventh phase
+# (`train-families-rgbd-hard5.yaml`) continued it.
 model:
   backbone: resnet18
   width: 0.5
