@@ -92,6 +92,11 @@ _BACKBONE_DEFAULTS: dict[str, dict[str, Any]] = {
 }
 DEFAULT_BACKBONE = "resnet18"  # the light CPU model; "vgg16" is the paper's backbone
 _PAD_MULTIPLE = 32  # five down-samplings
+# Padding that always follows the image on the right and at the bottom. Training crops (240 px, padded to
+# 256) always have it, so a network trained on them never sees an image edge there without it: on a
+# 320x240 frame (no padding to the right) the family checkpoint painted a screwdriver sliver along the right
+# edge of every image, a false detection in nearly every scene and part of every true screwdriver's mask.
+_PAD_MARGIN = 16
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
 _IMAGENET_STD = (0.229, 0.224, 0.225)
 # Parts of the network that are the same in every Table I row (the rows switch only the attention and the
@@ -359,7 +364,8 @@ class AttentionGraspNet(nn.Module):
     def encode(self, images: torch.Tensor, depth_m: torch.Tensor | None = None) -> dict[str, Any]:
         """Run backbone, fusion and segmentation once (shared by all target classes).
 
-        images: (B, 3, H, W) float RGB in [0, 1], any H, W (padded to a multiple of 32 inside).
+        images: (B, 3, H, W) float RGB in [0, 1], any H, W (padded inside to a multiple of 32, with at least
+        ``_PAD_MARGIN`` padded columns and rows after the image, as in training).
         depth_m: (B, H, W) or (B, 1, H, W) metres, NaN where unknown; required by an ``rgbd`` model,
         ignored by an ``rgb`` one. Returns ``seg_logits_padded`` (B, n_classes, Hp, Wp), ``features``
         (B, C, Hp/s, Wp/s) at the grasp level (before attention), ``size`` (H, W) and ``padded`` (Hp, Wp).
@@ -369,8 +375,8 @@ class AttentionGraspNet(nn.Module):
                 f"model input must be (B, 3, H, W) float RGB in [0, 1], got {tuple(images.shape)}"
             )
         H, W = int(images.shape[-2]), int(images.shape[-1])
-        Hp = math.ceil(H / _PAD_MULTIPLE) * _PAD_MULTIPLE
-        Wp = math.ceil(W / _PAD_MULTIPLE) * _PAD_MULTIPLE
+        Hp = math.ceil((H + _PAD_MARGIN) / _PAD_MULTIPLE) * _PAD_MULTIPLE
+        Wp = math.ceil((W + _PAD_MARGIN) / _PAD_MULTIPLE) * _PAD_MULTIPLE
         x = (images - self.pixel_mean) / self.pixel_std
         if self.needs_depth:
             if depth_m is None:
@@ -384,10 +390,9 @@ class AttentionGraspNet(nn.Module):
                     f"got {tuple(depth_m.shape)}"
                 )
             x = torch.cat([x, depth_channels(depth_m).to(x.dtype)], dim=1)
-        if (Hp, Wp) != (H, W):
-            # Zero after normalisation = the mean colour (and the median depth, marked as no reading):
-            # the least surprising filler.
-            x = nnf.pad(x, (0, Wp - W, 0, Hp - H))
+        # Zero after normalisation = the mean colour (and the median depth, marked as no reading): the
+        # least surprising filler.
+        x = nnf.pad(x, (0, Wp - W, 0, Hp - H))
         f = self.backbone(x)  # [F1..F5]
         c = [None, None, None, None]
         coarse = f[4]

@@ -49,6 +49,24 @@ def test_output_shapes_at_odd_size(variant: str, backbone: str) -> None:
     assert all(torch.isfinite(v).all() for v in out.values())
 
 
+@pytest.mark.parametrize(("h", "w"), [(240, 240), (240, 320), (320, 320), (256, 352), (67, 93)])
+def test_padding_follows_the_image_on_the_right_and_at_the_bottom(h: int, w: int) -> None:
+    """Whatever the size, at least 16 padded rows and columns follow the image, as after a 240 px training
+    crop (padded to 256): a 320x240 frame padded to 320 wide let the shipped family checkpoint paint an
+    object along its right edge in every image."""
+    model = _tiny()
+    with torch.no_grad():
+        enc = model.encode(torch.rand(1, 3, h, w))
+    hp, wp = enc["padded"]
+    assert enc["size"] == (h, w)
+    assert hp % 32 == 0 and wp % 32 == 0
+    assert hp - h >= 16 and wp - w >= 16
+    assert hp - h < 48 and wp - w < 48  # no more than the next multiple of 32 after the margin
+    assert enc["seg_logits_padded"].shape[-2:] == (hp, wp)
+    if (h, w) == (240, 240):
+        assert (hp, wp) == (256, 256)  # the training crop's frame is what it was
+
+
 def test_variants_match_table_one() -> None:
     """The named variants switch attention and grasp level as the paper's Table I rows."""
     got = {
@@ -87,12 +105,14 @@ def test_config_round_trip_and_errors() -> None:
 
 
 def _noise_outside_hook(model: AttentionGraspNet, keep: torch.Tensor, scale: float):
-    """Forward hook on the pre-attention grasp features adding noise where ``keep`` (B, 1, h, w) is 0."""
+    """Forward hook on the pre-attention grasp features adding noise where ``keep`` (B, 1, h, w) is 0,
+    and on the padding after the image (the features cover the padded frame)."""
     gen = torch.Generator().manual_seed(1)
 
     def hook(_module, _inputs, output):
         noise = torch.randn(output.shape, generator=gen) * scale
-        return output + noise * (1.0 - keep)
+        k = nnf.pad(keep, (0, output.shape[-1] - keep.shape[-1], 0, output.shape[-2] - keep.shape[-2]))
+        return output + noise * (1.0 - k)
 
     return model.grasp_features.register_forward_hook(hook)
 
