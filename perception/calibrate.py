@@ -26,9 +26,15 @@ class probability over the mask; the mean over its largest blob, or over the obj
 summed probability; the area or the count of confident pixels; the grasp score; the mask's height above
 the table around it. None gained more than about 4 points of accuracy at the target on any set. The thin
 classes' true objects are sure to be objects (background probability about 0.05) but split between
-look-alike classes (a stapler about 0.66 stapler and 0.24 spectacle case), while two thirds of the false
-detections lie on clutter or table (most of them screwdrivers) with presences as high as those true
-objects: the model's class separation, not the score, sets the gap.
+look-alike classes (a stapler about 0.66 stapler and 0.24 spectacle case). Most of the false detections
+then lay on the table, nearly all screwdrivers: a sliver the network painted along the right edge of
+every 320x240 frame, an edge it had never seen without padding after it (`perception.model` now always
+pads). With that gone, the false detections that set the threshold are mostly one class taken for
+another on a real object (a spectacle case called a mouse or a stapler, a stapler called a spectacle
+case), with presences as high as the thin classes' true objects. A logistic regression over some twenty
+of the features above (fit on another held-out set's detections) gained 4-7 points on the multi-object
+sets but let 1.33 false detections per 100 images through on two of them, so it was not kept either:
+the model's class separation, not the score, sets the gap.
 
 `cell train` chooses it on its validation split at the end of training and stores it in the best
 checkpoint (``detection``); `cell eval --set-threshold` chooses it on another data set and stores it.
