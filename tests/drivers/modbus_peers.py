@@ -296,7 +296,10 @@ def tcp_config(config_cls, port: int, **overrides):
         transport="tcp",
         host="127.0.0.1",
         port=port,
-        timeout_s=0.2,
+        # A reply from the loopback peer takes well under a millisecond, but on a loaded 2-core machine
+        # its event-loop thread can wait for the GIL longer than 0.2 s (a connect-time read timed out
+        # there once); no test here depends on the reply timeout.
+        timeout_s=2.0,
         retries=0,
         poll_period_s=0.005,
         speed_frac=1.0,
