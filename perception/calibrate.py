@@ -20,21 +20,21 @@ held-out scenes and not kept: chosen on 200 images to the same target (the large
 images of the same kind (the single threshold: 1-2), because each class's threshold then sits just
 above the few false detections of that class that the choice happened to see.
 
-Other scores were measured on the family checkpoint and not kept either (chosen on fam-val-mixed2 to
-the same target, figures on the novel-instance sets): the median, 90th percentile or maximum of the
-class probability over the mask; the mean over its largest blob, or over the object blob it wins by
-summed probability; the area or the count of confident pixels; the grasp score; the mask's height above
-the table around it. None gained more than about 4 points of accuracy at the target on any set. The thin
+Other scores were measured on the family checkpoint and not kept either (chosen on fam-val-mixed2 to the
+same target, figures on the novel-instance sets): the median, 90th percentile or maximum of the class
+probability over the mask; the mean over its largest blob, or over the object blob it wins by summed
+probability; the area or the count of confident pixels; the grasp score; the mask's height above the
+table around it. None gained more than about 4 points of accuracy at the target on any set. The thin
 classes' true objects are sure to be objects (background probability about 0.05) but split between
-look-alike classes (a stapler about 0.66 stapler and 0.24 spectacle case). Most of the false detections
-then lay on the table, nearly all screwdrivers: a sliver the network painted along the right edge of
-every 320x240 frame, an edge it had never seen without padding after it (`perception.model` now always
-pads). With that gone, the false detections that set the threshold are mostly one class taken for
-another on a real object (a spectacle case called a mouse or a stapler, a stapler called a spectacle
-case), with presences as high as the thin classes' true objects. A logistic regression over some twenty
-of the features above (fit on another held-out set's detections) gained 4-7 points on the multi-object
-sets but let 1.33 false detections per 100 images through on two of them, so it was not kept either:
-the model's class separation, not the score, sets the gap.
+look-alike classes (a stapler about 0.66 stapler and 0.24 spectacle case). About three quarters of the
+false detections then lay on the table, two thirds of those screwdrivers: a sliver the network painted
+along the right edge of every 320x240 frame, an edge it had never seen without padding after it
+(`perception.model` now always pads). With that gone, the false detections that set the threshold are
+mostly one class taken for another on a real object (a spectacle case called a mouse or a stapler, a
+stapler called a spectacle case), with presences as high as the thin classes' true objects. A logistic
+regression over some twenty of the features above (fit on another held-out set's detections) gained 4-7
+points on the multi-object sets but let 1.33 false detections per 100 images through on two of them, so
+it was not kept either: the model's class separation, not the score, sets the gap.
 
 `cell train` chooses it on its validation split at the end of training and stores it in the best
 checkpoint (``detection``); `cell eval --set-threshold` chooses it on another data set and stores it.

@@ -558,13 +558,16 @@ class AttentionGraspNet(nn.Module):
                 out = self.grasp_outputs(feats.expand(len(classes), -1, -1, -1), self.level_mask(masks))
             else:
                 out = self.grasp_outputs(feats, None)
+            # Only the cells over the image, as in training (`forward`): those wholly in the padding were
+            # never supervised.
+            h, w = math.ceil(H / self.grasp_stride), math.ceil(W / self.grasp_stride)
             found = []
             for k, c in enumerate(classes):
                 i = k if self.attention else 0
                 dec = decode_grasp_maps(
-                    out["grasp_offsets"][i],
-                    out["angle_logits"][i],
-                    out["score_logits"][i, 0],
+                    out["grasp_offsets"][i, :, :h, :w],
+                    out["angle_logits"][i, :, :h, :w],
+                    out["score_logits"][i, 0, :h, :w],
                     stride=self.grasp_stride,
                     size_ref_px=self.size_ref_px,
                 )

@@ -6,7 +6,8 @@
 # with the earlier phases' figures), was shipped until a fix of the network's input padding put the fifth
 # phase ahead again (see the README). A sixth phase, the fifth continued on the
 # four folders at half its rate (2.5e-5, seed 7, 4 epochs), lowered the recall at the threshold on
-# fam-val-mixed2 (59.8 % at best against 64.9 %) and was not shipped.
+# fam-val-mixed2 (59.8 % at best against 64.9 % before the padding fix; 63.0 against 68.8 % after it) and
+# was not shipped.
 model:
   backbone: resnet18
   width: 0.5

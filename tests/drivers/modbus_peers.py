@@ -19,7 +19,7 @@ from drivers.gripper_modbus import Ag95Config, Ag95Gripper, Robotiq2F85Gripper, 
 
 FULL_STROKE_S = 0.2  # simulated time for a full stroke at full speed
 ACTIVATION_S = 0.05
-MUTE_S = 0.6  # how long a muted peer sits on a request (longer than the client's timeout)
+MUTE_S = 0.6  # how long a muted peer sits on a request (longer than the timeout a test of it sets)
 
 
 # ------------------------------------------------------------------------------------ simulated peers

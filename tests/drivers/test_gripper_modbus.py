@@ -149,13 +149,16 @@ def test_fingers_that_never_stop_time_out(rig):
         rig.gripper.close(timeout_s=0.1)
 
 
-def test_unanswered_request_raises_device_error_naming_register_and_slave(rig):
-    """A peer that stops answering turns into DeviceError naming the register and the slave id."""
-    rig.gripper.connect()
-    rig.sim.mute = True
-    register = "0x0200" if rig.model == "ag95" else "0x07D0"
-    with pytest.raises(DeviceError, match=rf"slave {rig.sim.slave_id} .*{register}"):
-        rig.gripper.state()
+@pytest.mark.parametrize("model", sorted(MODELS))
+def test_unanswered_request_raises_device_error_naming_register_and_slave(model):
+    """A peer that stops answering turns into DeviceError naming the register and the slave id, once the
+    reply timeout (here shorter than the muted peer's delay) has passed."""
+    with peer_rig(model, timeout_s=0.2) as r:
+        r.gripper.connect()
+        r.sim.mute = True
+        register = "0x0200" if model == "ag95" else "0x07D0"
+        with pytest.raises(DeviceError, match=rf"slave {r.sim.slave_id} .*{register}.*[Nn]o response"):
+            r.gripper.state()
 
 
 def test_modbus_exception_names_register_slave_and_code(rig):

@@ -62,7 +62,8 @@ def test_padding_follows_the_image_on_the_right_and_at_the_bottom(h: int, w: int
     assert hp % 32 == 0 and wp % 32 == 0
     assert hp - h >= 16 and wp - w >= 16
     assert hp - h < 48 and wp - w < 48  # no more than the next multiple of 32 after the margin
-    assert enc["seg_logits_padded"].shape[-2:] == (hp, wp)
+    s = model.grasp_stride
+    assert enc["features"].shape[-2:] == (hp // s, wp // s)  # the network was given the padded frame
     if (h, w) == (240, 240):
         assert (hp, wp) == (256, 256)  # the training crop's frame is what it was
 
