@@ -298,7 +298,7 @@ def tcp_config(config_cls, port: int, **overrides):
         port=port,
         # A reply from the loopback peer takes well under a millisecond, but on a loaded 2-core machine
         # its event-loop thread can wait for the GIL longer than 0.2 s (a connect-time read timed out
-        # there once); no test here depends on the reply timeout.
+        # there once); the one test of the reply timeout sets its own.
         timeout_s=2.0,
         retries=0,
         poll_period_s=0.005,

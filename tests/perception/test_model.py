@@ -68,6 +68,34 @@ def test_padding_follows_the_image_on_the_right_and_at_the_bottom(h: int, w: int
         assert (hp, wp) == (256, 256)  # the training crop's frame is what it was
 
 
+def test_predict_takes_no_grasp_from_cells_in_the_padding() -> None:
+    """Grasp cells wholly in the padding after the image were never trained: `predict` ranks only the
+    cells over the image, even when a padded cell scores higher and points its centre back inside."""
+    model = _tiny("fusion_c3")  # no attention, so the padded cells see features
+    h, w = math.ceil(64 / model.grasp_stride), math.ceil(96 / model.grasp_stride)
+
+    def scores(_module, _inputs, out):
+        out = torch.zeros_like(out)  # the image's cells: graspable with probability 0.5
+        out[..., h:, :] = 50.0
+        out[..., :, w:] = 50.0
+        return out
+
+    def offsets(_module, _inputs, out):
+        out = out.clone()
+        out[:, 0, :, w:] = -1.0  # the centre one stride to the left: inside the image
+        out[:, 1, h:, :] = -1.0
+        return out
+
+    hooks = [model.score_out.register_forward_hook(scores), model.offset_out.register_forward_hook(offsets)]
+    try:
+        found = model.predict(torch.rand(1, 3, 64, 96))[0]
+    finally:
+        for hook in hooks:
+            hook.remove()
+    assert found
+    assert all(o.score < 0.9 for o in found), [o.score for o in found]
+
+
 def test_variants_match_table_one() -> None:
     """The named variants switch attention and grasp level as the paper's Table I rows."""
     got = {
