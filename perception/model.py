@@ -487,13 +487,19 @@ class AttentionGraspNet(nn.Module):
         att = self._attention_mask(enc, target_class, attention_mask)
         out = self.grasp_outputs(enc["features"], att)
         H, W = enc["size"]
-        h, w = math.ceil(H / self.grasp_stride), math.ceil(W / self.grasp_stride)
-        result = {k: v[:, :, :h, :w] for k, v in out.items()}
+        result = {k: self._over_image(v, H, W) for k, v in out.items()}
         result["seg_logits"] = enc["seg_logits_padded"][:, :, :H, :W]
         if att is None:
             att = torch.ones_like(result["score_logits"])
-        result["attention"] = att[:, :, :h, :w]
+        result["attention"] = self._over_image(att, H, W)
         return result
+
+    def _over_image(self, grid: torch.Tensor, H: int, W: int) -> torch.Tensor:
+        """A (B, C, Hp/s, Wp/s) grasp-level map cut to the ceil(H/s) x ceil(W/s) cells over the (H, W) image:
+        the cells wholly in the padding after it are never supervised, so neither training nor `predict`
+        reads them."""
+        h, w = math.ceil(H / self.grasp_stride), math.ceil(W / self.grasp_stride)
+        return grid[:, :, :h, :w]
 
     # --- inference --------------------------------------------------------------------------------
     @torch.inference_mode()
@@ -558,16 +564,14 @@ class AttentionGraspNet(nn.Module):
                 out = self.grasp_outputs(feats.expand(len(classes), -1, -1, -1), self.level_mask(masks))
             else:
                 out = self.grasp_outputs(feats, None)
-            # Only the cells over the image, as in training (`forward`): those wholly in the padding were
-            # never supervised.
-            h, w = math.ceil(H / self.grasp_stride), math.ceil(W / self.grasp_stride)
+            out = {k: self._over_image(v, H, W) for k, v in out.items()}
             found = []
             for k, c in enumerate(classes):
                 i = k if self.attention else 0
                 dec = decode_grasp_maps(
-                    out["grasp_offsets"][i, :, :h, :w],
-                    out["angle_logits"][i, :, :h, :w],
-                    out["score_logits"][i, 0, :h, :w],
+                    out["grasp_offsets"][i],
+                    out["angle_logits"][i],
+                    out["score_logits"][i, 0],
                     stride=self.grasp_stride,
                     size_ref_px=self.size_ref_px,
                 )
