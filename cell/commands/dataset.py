@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
 from cell.core.errors import ConfigError
@@ -18,6 +20,8 @@ EXAMPLE = (
     "cell dataset synth --out data/synth-train --images 3000 --scene multi --seed 1\n"
     "cell dataset synth --out data/fam-train --images 3000 --scene multi --seed 1 --objects sampled "
     "--instance-seeds 0:100000 --randomise --hue-range 0:300 --empty-fraction 0.05\n"
+    "cell dataset synth --out data/synth-train --images 3000 --scene multi --seed 1 --resume   "
+    "# after a stop: the same command, with --resume\n"
     "cell dataset inspect data/synth-train --json"
 )
 
@@ -28,7 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "synth", help="render scenes in the simulated cell into a Cornell-layout dataset with masks",
         description="render scenes in the simulated cell into a Cornell-layout dataset with masks",
     )
-    syn.add_argument("--out", required=True, help="output folder (new or empty)")
+    syn.add_argument("--out", required=True, help="output folder (new or empty, or a stopped render's with --resume)")
     syn.add_argument("--images", type=int, required=True, help="number of images")
     syn.add_argument("--scene", choices=("single", "multi"), default="single",
                      help="one object per image, or a target among distractors")
@@ -40,6 +44,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                      help="colour variants objects may wear, e.g. 0,1,3,4 (default all five); a training set "
                           "without one leaves every instance in that tint unseen, for object-wise figures")
     syn.add_argument("--no-splits", action="store_true", help="do not write the image/object split lists")
+    syn.add_argument("--resume", action="store_true",
+                     help="continue a render into --out that was stopped (the same options and config; the images "
+                          "come out as an uninterrupted render's), or grow a finished one to a larger --images")
     fam = syn.add_argument_group(
         "object families and randomisation",
         "(defaults: the config's sim section, which ships fixed models and no randomisation)",
@@ -85,7 +92,7 @@ def main(args: argparse.Namespace) -> int:
         hue_range_deg=_pair(args.hue_range, "--hue-range", float),
         light_kelvin=_pair(args.light_kelvin, "--light-kelvin", float),
         table_textures=_names(args.table_textures), object_textures=_names(args.object_textures),
-        empty_fraction=args.empty_fraction,
+        empty_fraction=args.empty_fraction, resume=args.resume,
     )
     return run(cfg, options, command=command_line(args))
 
@@ -112,6 +119,7 @@ class SynthOptions(ConfigSection):
     table_textures: tuple[str, ...] | None = None
     object_textures: tuple[str, ...] | None = None
     empty_fraction: float = 0.0
+    resume: bool = False  # continue a stopped render of the same options in `out`
 
     def validate(self) -> None:
         if not (32 <= self.width_px <= 4096 and 32 <= self.height_px <= 4096):
@@ -175,7 +183,7 @@ def run(cfg: CellConfig, options: SynthOptions, command: str = "") -> int:
     from cell.wiring import description_of, sim_world_spec
     from drivers.sim import SimWorld
     from perception.datasets import make_splits
-    from perception.datasets.synth import write_synthetic
+    from perception.datasets.synth import IMAGE_RECORDS, write_synthetic
 
     o = options
     if not cfg.is_sim:
@@ -186,7 +194,14 @@ def run(cfg: CellConfig, options: SynthOptions, command: str = "") -> int:
             world, o.out, n_images=o.images, scene_mode=o.scene, seed=o.seed,
             width_px=o.width_px, height_px=o.height_px, max_opening_m=cfg.robot.gripper.stroke_m,
             arm_q_rad=cfg.robot.home_rad, command=command, variants=o.variants, empty_fraction=o.empty_fraction,
+            resume=o.resume,
         )
+    except KeyboardInterrupt:
+        records = Path(o.out) / IMAGE_RECORDS
+        done = len(records.read_text().splitlines()) if records.is_file() else 0
+        print(f"cell: interrupted: {done} of {o.images} images are written in {o.out}; run the same command with "
+              "--resume to render the rest", file=sys.stderr)
+        return 130
     finally:
         world.close()
     if o.splits:

@@ -13,6 +13,8 @@ instances never seen in training.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import math
 from collections.abc import Sequence
@@ -268,6 +270,85 @@ def _spec_lines(spec: Any) -> str:
     )
 
 
+RUN_RECORD = "synth-run.json"  # what a render was asked for, so that --resume can check it is the same render
+IMAGE_RECORDS = "synth-images.jsonl"  # one line per image written, appended once its files are on disk
+
+
+def _run_record(world: Any, *, scene_mode: str, seed: int, width_px: int, height_px: int, max_opening_m: float,
+                allowed: list[int], empty_fraction: float, arm_q_rad: np.ndarray | None) -> dict[str, Any]:
+    """The settings that decide what image i of a render is (everything but the image count)."""
+    desc = getattr(world, "description", None)
+    return {
+        "scene": scene_mode, "seed": int(seed), "width": int(width_px), "height": int(height_px),
+        "max_opening_m": float(max_opening_m), "variants": list(allowed), "empty_fraction": float(empty_fraction),
+        "arm_q_rad": None if arm_q_rad is None else [round(float(q), 9) for q in np.asarray(arm_q_rad).ravel()],
+        "world": repr(world.spec),
+        "robot": hashlib.sha256(repr(desc).encode()).hexdigest()[:16],
+    }
+
+
+# How a setting that differs is named to the user (the command-line option, or what sets it).
+_RUN_OPTIONS = {
+    "scene": "--scene", "seed": "--seed", "width": "--width", "height": "--height", "variants": "--variants",
+    "empty_fraction": "--empty-fraction", "max_opening_m": "the config's gripper stroke",
+    "arm_q_rad": "the config's home pose", "robot": "the config's robot",
+    "world": "the simulated world (--config, --objects, --instance-seeds, --randomise and the look options)",
+}
+
+
+def _resume_point(out: Path, run: dict[str, Any], n_images: int) -> list[dict[str, Any]]:
+    """The records of the images an interrupted render of the same settings already wrote to `out` (their
+    files complete), or PerceptionError naming what differs."""
+    run_file = out / RUN_RECORD
+    if not run_file.is_file():
+        if any(out.glob("[0-9][0-9]/pcd*r.png")):
+            raise PerceptionError(
+                f"{out} holds images but no {RUN_RECORD}, so it was not written by a render that can be resumed; "
+                "render it again into an empty --out folder"
+            )
+        return []
+    try:
+        before = json.loads(run_file.read_text())
+    except (OSError, ValueError) as e:
+        raise PerceptionError(f"{run_file} cannot be read ({e}); render again into an empty --out folder") from None
+    for key, value in run.items():
+        if before.get(key) != value:
+            what = _RUN_OPTIONS.get(key, key)
+            shown = "" if key in ("world", "robot") else f" ({before.get(key)!r} then, {value!r} now)"
+            raise PerceptionError(
+                f"--resume: {out} was rendered with other settings: {what} differs{shown}; resume with the "
+                "options and config it was started with"
+            )
+    records: list[dict[str, Any]] = []
+    path = out / IMAGE_RECORDS
+    lines = path.read_text().splitlines() if path.is_file() else []
+    for i, line in enumerate(lines):
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            break  # a line cut short when the render was stopped: that image is rendered again
+        if rec.get("index") != i:
+            break
+        records.append(rec)
+    if len(records) > n_images:
+        raise PerceptionError(
+            f"--resume: {out} already holds {len(records)} images, more than --images {n_images}; pass --images "
+            f"{len(records)} or more"
+        )
+    return records
+
+
+def _draw_scene(spec: Any, rng: np.random.Generator, scene_mode: str, empty_fraction: float,
+                allowed: list[int], sampled: bool) -> tuple[Any, dict[str, int]]:
+    """The next scene and its objects' tints from the render's random stream (rendered or only replayed)."""
+    from drivers.sim import sample_scene  # rendering only (see DESIGN)
+
+    mode = "empty" if empty_fraction > 0 and rng.random() < empty_fraction else scene_mode
+    scene = sample_scene(spec, mode=mode, seed=int(rng.integers(2**31)))
+    tints = {p.name: 0 if sampled else allowed[int(rng.integers(len(allowed)))] for p in scene.objects}
+    return scene, tints
+
+
 def write_synthetic(
     world: Any,
     out: str | Path,
@@ -283,22 +364,27 @@ def write_synthetic(
     command: str = "",
     variants: Sequence[int] | None = None,
     empty_fraction: float = 0.0,
+    resume: bool = False,
 ) -> SynthStats:
     """Render `n_images` scenes from `world` (a `drivers.sim.SimWorld`) into `out` in the Cornell layout.
 
     Files: `<out>/<NN>/pcdNNNNr.png`, `pcdNNNNcpos.txt`, `pcdNNNNcneg.txt`, `pcdNNNNd.tiff` (depth in
     metres, float32), `pcdNNNNmask.png` (class ids), and at the root `classes.txt`, `objects.txt`,
-    `synth.txt` (how it was made). Deterministic by `seed`. ``variants``: the indices into
-    `COLOUR_VARIANTS` that objects may wear (default all); leaving one out of a training set makes
-    every instance in that tint unseen, for an object-wise figure on a test set that has it (a fixed
-    model's identity in `objects.txt` is name@tint<variant>).
+    `synth.txt` (how it was made; written last, so a folder without it is an unfinished render). Deterministic
+    by `seed`. ``variants``: the indices into `COLOUR_VARIANTS` that objects may wear (default all); leaving
+    one out of a training set makes every instance in that tint unseen, for an object-wise figure on a test
+    set that has it (a fixed model's identity in `objects.txt` is name@tint<variant>).
 
     Scenes come from `world.spec`: with `sim.objects: sampled` each object is a family instance (its
     identity in `objects.txt` is name#instance-seed, and it wears no tint), and `sim.randomise` adds
     clutter and randomised looks. ``empty_fraction``: the share of images holding none of the classes
     (their objects.txt entry is "none").
+
+    ``resume``: continue a render of the same settings (`synth-run.json`) that was stopped, from the first
+    image `synth-images.jsonl` does not list; the images are the same as those of an uninterrupted render,
+    and a finished one grows to a larger `n_images` the same way. Without it `out` must hold no images.
     """
-    from drivers.sim import OBJECT_CLASSES, sample_scene  # rendering only (see DESIGN)
+    from drivers.sim import OBJECT_CLASSES  # rendering only (see DESIGN)
 
     if n_images < 1:
         raise PerceptionError(f"--images must be at least 1, got {n_images}")
@@ -314,54 +400,54 @@ def write_synthetic(
     sampled = getattr(world.spec, "objects", "fixed") == "sampled"
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    if any(out.glob("[0-9][0-9]/pcd*r.png")):
-        raise PerceptionError(f"{out} already holds a dataset; choose an empty --out folder")
+    run = _run_record(world, scene_mode=scene_mode, seed=seed, width_px=width_px, height_px=height_px,
+                      max_opening_m=max_opening_m, allowed=allowed, empty_fraction=empty_fraction, arm_q_rad=arm_q_rad)
+    if resume:
+        records = _resume_point(out, run, n_images)
+    elif any(out.glob("[0-9][0-9]/pcd*r.png")):
+        raise PerceptionError(
+            f"{out} already holds a dataset; choose an empty --out folder (or pass --resume to continue a render "
+            "that was stopped)"
+        )
+    else:
+        records = []
     (out / "classes.txt").write_text("\n".join(OBJECT_CLASSES) + "\n")
-    stats = SynthStats(per_class={})
-    objects_lines = []
+    (out / RUN_RECORD).write_text(json.dumps(run, indent=1) + "\n")
+    # Rewritten to the complete records: drops a line cut short by a stop, which that image's render replaces.
+    (out / IMAGE_RECORDS).write_text("".join(json.dumps(r) + "\n" for r in records))
+    if records:
+        (out / SYNTH_INFO).unlink(missing_ok=True)  # written again when this render finishes
+        log.info("resuming the render in %s at image %d of %d", out, len(records) + 1, n_images)
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=n_images, desc="rendering", unit="img")
+        bar = tqdm(total=n_images, initial=len(records), desc="rendering", unit="img")
     rng = np.random.default_rng(seed)
+    for _ in records:  # the random draws of the images already written, so that the next ones come out the same
+        _draw_scene(world.spec, rng, scene_mode, empty_fraction, allowed, sampled)
     try:
-        for i in range(n_images):
-            folder = i // 100 + 1
-            stem = f"pcd{folder * 100 + i % 100:04d}"
-            d = out / f"{folder:02d}"
-            d.mkdir(exist_ok=True)
-            mode = "empty" if empty_fraction > 0 and rng.random() < empty_fraction else scene_mode
-            scene = sample_scene(world.spec, mode=mode, seed=int(rng.integers(2**31)))
-            tints = {p.name: 0 if sampled else allowed[int(rng.integers(len(allowed)))] for p in scene.objects}
-            for name, v in tints.items():
-                world.set_object_tint(name, COLOUR_VARIANTS[v])
-            world.reset(scene, arm_q_rad=arm_q_rad)
-            view = render_labelled(world, width_px, height_px, max_opening_m)
-            cv2.imwrite(str(d / f"{stem}r.png"), cv2.cvtColor(view.rgb, cv2.COLOR_RGB2BGR))
-            cv2.imwrite(str(d / f"{stem}d.tiff"), view.depth_m.astype(np.float32))
-            cv2.imwrite(str(d / f"{stem}mask.png"), view.class_id.astype(np.uint8))
-            _write_rects(d / f"{stem}cpos.txt", view.positives)
-            _write_rects(d / f"{stem}cneg.txt", view.negatives)
-            if not scene.objects:
-                objects_lines.append(f"{stem} none")
-            else:
-                target = scene.objects[0].name
-                ident = world.object_model(target).identity if sampled else tint_object_id(target, tints[target])
-                objects_lines.append(f"{stem} {ident}")
-            stats.images += 1
-            stats.positives += len(view.positives)
-            stats.negatives += len(view.negatives)
-            stats.occluded += view.occluded
-            stats.tilted += view.tilted
-            for name, n in view.per_class.items():
-                stats.per_class[name] = stats.per_class.get(name, 0) + n
-            if bar is not None:
-                bar.update(1)
+        with (out / IMAGE_RECORDS).open("a") as log_file:
+            for i in range(len(records), n_images):
+                records.append(_render_one(world, out, i, rng, scene_mode=scene_mode, empty_fraction=empty_fraction,
+                                           allowed=allowed, sampled=sampled, width_px=width_px, height_px=height_px,
+                                           max_opening_m=max_opening_m, arm_q_rad=arm_q_rad))
+                log_file.write(json.dumps(records[-1]) + "\n")
+                log_file.flush()
+                if bar is not None:
+                    bar.update(1)
     finally:
         if bar is not None:
             bar.close()
-    (out / "objects.txt").write_text("\n".join(objects_lines) + "\n")
+    stats = SynthStats(images=len(records), per_class={})
+    for r in records:
+        stats.positives += r["positives"]
+        stats.negatives += r["negatives"]
+        stats.occluded += r["occluded"]
+        stats.tilted += r["tilted"]
+        for name, n in r["per_class"].items():
+            stats.per_class[name] = stats.per_class.get(name, 0) + n
+    (out / "objects.txt").write_text("".join(f"{r['stem']} {r['identity']}\n" for r in records))
     (out / SYNTH_INFO).write_text(
         f"command: {command}\nimages: {n_images}\nscene: {scene_mode}\nseed: {seed}\n"
         f"variants: {' '.join(map(str, allowed))}\n"
@@ -371,3 +457,33 @@ def write_synthetic(
         f"plate_edge: {DEFAULT_PLATE_EDGE}\n"
     )
     return stats
+
+
+def _render_one(world: Any, out: Path, i: int, rng: np.random.Generator, *, scene_mode: str, empty_fraction: float,
+                allowed: list[int], sampled: bool, width_px: int, height_px: int, max_opening_m: float,
+                arm_q_rad: np.ndarray | None) -> dict[str, Any]:
+    """Draw, render and write image `i` of a render; its record for `IMAGE_RECORDS`."""
+    folder = i // 100 + 1
+    stem = f"pcd{folder * 100 + i % 100:04d}"
+    d = out / f"{folder:02d}"
+    d.mkdir(exist_ok=True)
+    scene, tints = _draw_scene(world.spec, rng, scene_mode, empty_fraction, allowed, sampled)
+    for name, v in tints.items():
+        world.set_object_tint(name, COLOUR_VARIANTS[v])
+    world.reset(scene, arm_q_rad=arm_q_rad)
+    view = render_labelled(world, width_px, height_px, max_opening_m)
+    cv2.imwrite(str(d / f"{stem}r.png"), cv2.cvtColor(view.rgb, cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(d / f"{stem}d.tiff"), view.depth_m.astype(np.float32))
+    cv2.imwrite(str(d / f"{stem}mask.png"), view.class_id.astype(np.uint8))
+    _write_rects(d / f"{stem}cpos.txt", view.positives)
+    _write_rects(d / f"{stem}cneg.txt", view.negatives)
+    if not scene.objects:
+        identity = "none"
+    else:
+        target = scene.objects[0].name
+        identity = world.object_model(target).identity if sampled else tint_object_id(target, tints[target])
+    return {
+        "index": i, "stem": stem, "identity": identity, "positives": len(view.positives),
+        "negatives": len(view.negatives), "occluded": view.occluded, "tilted": view.tilted,
+        "per_class": view.per_class,
+    }

@@ -49,6 +49,89 @@ def test_synth_refuses_a_folder_holding_data(synth_dir, capsys):
     assert sorted(p.name for p in synth_dir.glob("01/*")) == before
 
 
+def _stopped_render(monkeypatch, out, args, stop_after):
+    """Run `cell dataset synth` with `args`, interrupted (as by Ctrl-C) while rendering image `stop_after`."""
+    import perception.datasets.synth as synth
+
+    real = synth.render_labelled
+    calls = {"n": 0}
+
+    def interrupted(*a, **k):
+        calls["n"] += 1
+        if calls["n"] > stop_after:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    with monkeypatch.context() as m:
+        m.setattr(synth, "render_labelled", interrupted)
+        return main(["dataset", "synth", "--out", str(out), *args])
+
+
+SMALL = ["--scene", "multi", "--seed", "5", "--width", "128", "--height", "96"]
+
+
+def test_synth_resumes_a_stopped_render_to_the_same_images(synth_dir, tmp_path, monkeypatch, capsys):
+    """A render stopped part-way says how far it got and keeps what it wrote; `--resume` renders the rest, and
+    the finished folder matches an uninterrupted render file for file (the random stream is replayed)."""
+    out = tmp_path / "stopped"
+    code = _stopped_render(monkeypatch, out, ["--images", "8", *SMALL], stop_after=3)
+    err = capsys.readouterr().err
+    assert code == 130 and "3 of 8 images are written" in err and "--resume" in err and "Traceback" not in err
+    assert len(list(out.glob("01/pcd*r.png"))) == 3 and not (out / "synth.txt").exists()
+    # A plain rerun refuses the folder and points at --resume; nothing written is touched.
+    assert main(["dataset", "synth", "--out", str(out), "--images", "8", *SMALL]) == 1
+    assert "--resume" in capsys.readouterr().err and len(list(out.glob("01/pcd*r.png"))) == 3
+    # A record cut short by the stop (a partial last line) is rendered again.
+    with (out / "synth-images.jsonl").open("a") as f:
+        f.write('{"index": 3, "stem"')
+    assert main(["dataset", "synth", "--out", str(out), "--images", "8", *SMALL, "--resume"]) == 0
+    assert "wrote 8 images" in capsys.readouterr().out
+    for name in ("objects.txt", "classes.txt"):
+        assert (out / name).read_text() == (synth_dir / name).read_text()
+    written = sorted(p.relative_to(synth_dir) for p in synth_dir.glob("01/*"))
+    assert written == sorted(p.relative_to(out) for p in out.glob("01/*"))
+    for rel in written:
+        assert (out / rel).read_bytes() == (synth_dir / rel).read_bytes(), rel
+    for split in (synth_dir / "splits").iterdir():
+        assert (out / "splits" / split.name).read_text() == split.read_text()
+
+
+def test_synth_resume_refuses_other_settings_and_grows_a_finished_render(tmp_path, capsys):
+    """--resume with a setting that differs names it and changes nothing; fewer images than written is refused;
+    a finished render grows to a larger --images with its first images untouched."""
+    out = tmp_path / "grow"
+    settings = {"--scene": "single", "--seed": "3", "--width": "64", "--height": "48"}
+
+    def synth(images, **changed):
+        args = [x for k, v in {**settings, **changed}.items() for x in (k, v)]
+        return main(["dataset", "synth", "--out", str(out), "--images", str(images), *args, "--no-splits", "--resume"])
+
+    assert synth(2) == 0  # --resume into an empty folder is a plain render
+    first = {p.name: p.read_bytes() for p in out.glob("01/*")}
+    capsys.readouterr()
+    for changed, named in (({"--seed": "4"}, "--seed differs (3 then, 4 now)"), ({"--width": "80"}, "--width differs"),
+                           ({"--objects": "sampled"}, "the simulated world")):
+        code = synth(3, **changed)
+        err = capsys.readouterr().err
+        assert code == 1 and named in err and "Traceback" not in err, err
+    assert synth(1) == 1 and "already holds 2 images" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in out.glob("01/*")} == first
+    assert synth(4) == 0
+    assert len(list(out.glob("01/pcd*r.png"))) == 4 and "images: 4" in (out / "synth.txt").read_text()
+    assert all((out / "01" / name).read_bytes() == data for name, data in first.items())
+    assert len((out / "objects.txt").read_text().splitlines()) == 4
+
+
+def test_synth_resume_refuses_a_folder_it_did_not_write(synth_dir, tmp_path, capsys):
+    """A folder with images but no run record (copied, or from an older render) cannot be resumed."""
+    out = tmp_path / "copied"
+    shutil.copytree(synth_dir, out)
+    (out / "synth-run.json").unlink()
+    code = main(["dataset", "synth", "--out", str(out), "--images", "9", *SMALL, "--resume"])
+    err = capsys.readouterr().err
+    assert code == 1 and "not written by a render that can be resumed" in err and "Traceback" not in err
+
+
 def test_synth_colour_variants_can_be_left_out(tmp_path, capsys):
     """--variants limits the tints objects wear (recorded in synth.txt); a bad list is one line."""
     out = tmp_path / "two"
