@@ -43,6 +43,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     syn.add_argument("--variants", metavar="K,K,...",
                      help="colour variants objects may wear, e.g. 0,1,3,4 (default all five); a training set "
                           "without one leaves every instance in that tint unseen, for object-wise figures")
+    syn.add_argument("--targets", metavar="NAME,...",
+                     help="draw each scene's target from these classes only (distractors from all), e.g. "
+                          "stapler,screwdriver for more views of classes a model confuses")
     syn.add_argument("--no-splits", action="store_true", help="do not write the image/object split lists")
     syn.add_argument("--resume", action="store_true",
                      help="continue a render into --out that was stopped (the same options and config; the images "
@@ -92,7 +95,7 @@ def main(args: argparse.Namespace) -> int:
         hue_range_deg=_pair(args.hue_range, "--hue-range", float),
         light_kelvin=_pair(args.light_kelvin, "--light-kelvin", float),
         table_textures=_names(args.table_textures), object_textures=_names(args.object_textures),
-        empty_fraction=args.empty_fraction, resume=args.resume,
+        empty_fraction=args.empty_fraction, resume=args.resume, targets=_names(args.targets),
     )
     return run(cfg, options, command=command_line(args))
 
@@ -120,6 +123,7 @@ class SynthOptions(ConfigSection):
     object_textures: tuple[str, ...] | None = None
     empty_fraction: float = 0.0
     resume: bool = False  # continue a stopped render of the same options in `out`
+    targets: tuple[str, ...] | None = None  # the classes scene targets are drawn from (None: all)
 
     def validate(self) -> None:
         if not (32 <= self.width_px <= 4096 and 32 <= self.height_px <= 4096):
@@ -194,7 +198,7 @@ def run(cfg: CellConfig, options: SynthOptions, command: str = "") -> int:
             world, o.out, n_images=o.images, scene_mode=o.scene, seed=o.seed,
             width_px=o.width_px, height_px=o.height_px, max_opening_m=cfg.robot.gripper.stroke_m,
             arm_q_rad=cfg.robot.home_rad, command=command, variants=o.variants, empty_fraction=o.empty_fraction,
-            resume=o.resume,
+            resume=o.resume, targets=o.targets,
         )
     except KeyboardInterrupt:
         records = Path(o.out) / IMAGE_RECORDS

@@ -275,11 +275,12 @@ IMAGE_RECORDS = "synth-images.jsonl"  # one line per image written, appended onc
 
 
 def _run_record(world: Any, *, scene_mode: str, seed: int, width_px: int, height_px: int, max_opening_m: float,
-                allowed: list[int], empty_fraction: float, arm_q_rad: np.ndarray | None) -> dict[str, Any]:
+                allowed: list[int], empty_fraction: float, arm_q_rad: np.ndarray | None,
+                targets: list[str] | None) -> dict[str, Any]:
     """The settings that decide what image i of a render is (everything but the image count)."""
     desc = getattr(world, "description", None)
     return {
-        "scene": scene_mode, "seed": int(seed), "width": int(width_px), "height": int(height_px),
+        "scene": scene_mode, "seed": int(seed), "targets": targets, "width": int(width_px), "height": int(height_px),
         "max_opening_m": float(max_opening_m), "variants": list(allowed), "empty_fraction": float(empty_fraction),
         "arm_q_rad": None if arm_q_rad is None else [round(float(q), 9) for q in np.asarray(arm_q_rad).ravel()],
         "world": repr(world.spec),
@@ -289,7 +290,8 @@ def _run_record(world: Any, *, scene_mode: str, seed: int, width_px: int, height
 
 # How a setting that differs is named to the user (the command-line option, or what sets it).
 _RUN_OPTIONS = {
-    "scene": "--scene", "seed": "--seed", "width": "--width", "height": "--height", "variants": "--variants",
+    "scene": "--scene", "seed": "--seed", "targets": "--targets", "width": "--width", "height": "--height",
+    "variants": "--variants",
     "empty_fraction": "--empty-fraction", "max_opening_m": "the config's gripper stroke",
     "arm_q_rad": "the config's home pose", "robot": "the config's robot",
     "world": "the simulated world (--config, --objects, --instance-seeds, --randomise and the look options)",
@@ -339,12 +341,13 @@ def _resume_point(out: Path, run: dict[str, Any], n_images: int) -> list[dict[st
 
 
 def _draw_scene(spec: Any, rng: np.random.Generator, scene_mode: str, empty_fraction: float,
-                allowed: list[int], sampled: bool) -> tuple[Any, dict[str, int]]:
+                allowed: list[int], sampled: bool, targets: list[str] | None) -> tuple[Any, dict[str, int]]:
     """The next scene and its objects' tints from the render's random stream (rendered or only replayed)."""
     from drivers.sim import sample_scene  # rendering only (see DESIGN)
 
     mode = "empty" if empty_fraction > 0 and rng.random() < empty_fraction else scene_mode
-    scene = sample_scene(spec, mode=mode, seed=int(rng.integers(2**31)))
+    target = None if not targets or mode == "empty" else targets[int(rng.integers(len(targets)))]
+    scene = sample_scene(spec, mode=mode, target=target, seed=int(rng.integers(2**31)))
     tints = {p.name: 0 if sampled else allowed[int(rng.integers(len(allowed)))] for p in scene.objects}
     return scene, tints
 
@@ -365,6 +368,7 @@ def write_synthetic(
     variants: Sequence[int] | None = None,
     empty_fraction: float = 0.0,
     resume: bool = False,
+    targets: Sequence[str] | None = None,
 ) -> SynthStats:
     """Render `n_images` scenes from `world` (a `drivers.sim.SimWorld`) into `out` in the Cornell layout.
 
@@ -378,7 +382,9 @@ def write_synthetic(
     Scenes come from `world.spec`: with `sim.objects: sampled` each object is a family instance (its
     identity in `objects.txt` is name#instance-seed, and it wears no tint), and `sim.randomise` adds
     clutter and randomised looks. ``empty_fraction``: the share of images holding none of the classes
-    (their objects.txt entry is "none").
+    (their objects.txt entry is "none"). ``targets``: the classes a scene's target (its only object, or the
+    one among distractors) is drawn from, uniformly (default all ten), e.g. to render more views of the
+    classes a model confuses; distractors are still drawn from all.
 
     ``resume``: continue a render of the same settings (`synth-run.json`) that was stopped, from the first
     image `synth-images.jsonl` does not list; the images are the same as those of an uninterrupted render,
@@ -397,11 +403,20 @@ def write_synthetic(
         raise PerceptionError(f"--scene must be single or multi, got {scene_mode!r}")
     if not 0.0 <= empty_fraction <= 1.0:
         raise PerceptionError(f"--empty-fraction must be within 0..1, got {empty_fraction}")
+    if targets is not None:
+        names = list(OBJECT_CLASSES[1:])
+        unknown = [t for t in targets if t not in names]
+        if unknown or not targets:
+            raise PerceptionError(
+                f"--targets must name object classes among {', '.join(names)}; got {', '.join(unknown) or 'none'}"
+            )
+        targets = sorted(set(targets), key=names.index)
     sampled = getattr(world.spec, "objects", "fixed") == "sampled"
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     run = _run_record(world, scene_mode=scene_mode, seed=seed, width_px=width_px, height_px=height_px,
-                      max_opening_m=max_opening_m, allowed=allowed, empty_fraction=empty_fraction, arm_q_rad=arm_q_rad)
+                      max_opening_m=max_opening_m, allowed=allowed, empty_fraction=empty_fraction, arm_q_rad=arm_q_rad,
+                      targets=targets)
     if resume:
         records = _resume_point(out, run, n_images)
     elif any(out.glob("[0-9][0-9]/pcd*r.png")):
@@ -425,13 +440,13 @@ def write_synthetic(
         bar = tqdm(total=n_images, initial=len(records), desc="rendering", unit="img")
     rng = np.random.default_rng(seed)
     for _ in records:  # the random draws of the images already written, so that the next ones come out the same
-        _draw_scene(world.spec, rng, scene_mode, empty_fraction, allowed, sampled)
+        _draw_scene(world.spec, rng, scene_mode, empty_fraction, allowed, sampled, targets)
     try:
         with (out / IMAGE_RECORDS).open("a") as log_file:
             for i in range(len(records), n_images):
                 records.append(_render_one(world, out, i, rng, scene_mode=scene_mode, empty_fraction=empty_fraction,
                                            allowed=allowed, sampled=sampled, width_px=width_px, height_px=height_px,
-                                           max_opening_m=max_opening_m, arm_q_rad=arm_q_rad))
+                                           max_opening_m=max_opening_m, arm_q_rad=arm_q_rad, targets=targets))
                 log_file.write(json.dumps(records[-1]) + "\n")
                 log_file.flush()
                 if bar is not None:
@@ -451,6 +466,7 @@ def write_synthetic(
     (out / SYNTH_INFO).write_text(
         f"command: {command}\nimages: {n_images}\nscene: {scene_mode}\nseed: {seed}\n"
         f"variants: {' '.join(map(str, allowed))}\n"
+        f"targets: {','.join(targets) if targets else 'all'}\n"
         f"{_spec_lines(world.spec)}empty_fraction: {empty_fraction}\n"
         f"positives: {stats.positives}\nnegatives: {stats.negatives}\n"
         # How the corner files read: p0-p1 the closing direction, p1-p2 a jaw plate (the readers' default).
@@ -461,13 +477,13 @@ def write_synthetic(
 
 def _render_one(world: Any, out: Path, i: int, rng: np.random.Generator, *, scene_mode: str, empty_fraction: float,
                 allowed: list[int], sampled: bool, width_px: int, height_px: int, max_opening_m: float,
-                arm_q_rad: np.ndarray | None) -> dict[str, Any]:
+                arm_q_rad: np.ndarray | None, targets: list[str] | None) -> dict[str, Any]:
     """Draw, render and write image `i` of a render; its record for `IMAGE_RECORDS`."""
     folder = i // 100 + 1
     stem = f"pcd{folder * 100 + i % 100:04d}"
     d = out / f"{folder:02d}"
     d.mkdir(exist_ok=True)
-    scene, tints = _draw_scene(world.spec, rng, scene_mode, empty_fraction, allowed, sampled)
+    scene, tints = _draw_scene(world.spec, rng, scene_mode, empty_fraction, allowed, sampled, targets)
     for name, v in tints.items():
         world.set_object_tint(name, COLOUR_VARIANTS[v])
     world.reset(scene, arm_q_rad=arm_q_rad)

@@ -3,6 +3,7 @@
 import json
 import shutil
 
+import cv2
 import pytest
 import torch
 
@@ -130,6 +131,27 @@ def test_synth_resume_refuses_a_folder_it_did_not_write(synth_dir, tmp_path, cap
     code = main(["dataset", "synth", "--out", str(out), "--images", "9", *SMALL, "--resume"])
     err = capsys.readouterr().err
     assert code == 1 and "not written by a render that can be resumed" in err and "Traceback" not in err
+
+
+def test_synth_targets_limit_the_classes_scenes_are_drawn_for(tmp_path, capsys):
+    """--targets draws every scene's target from the listed classes (distractors from all ten; empty scenes
+    stay empty), is recorded in synth.txt, and an unknown name is one line naming the classes."""
+    out = tmp_path / "focus"
+    assert main(["dataset", "synth", "--out", str(out), "--images", "8", "--scene", "multi", "--seed", "2",
+                 "--width", "64", "--height", "48", "--targets", "toothbrush,stapler", "--empty-fraction", "0.2",
+                 "--no-splits"]) == 0
+    targets = [line.split()[1].partition("@")[0] for line in (out / "objects.txt").read_text().splitlines()]
+    assert set(targets) - {"none"} == {"stapler", "toothbrush"} and targets.count("none") < 8
+    classes = (out / "classes.txt").read_text().split()
+    seen = set()
+    for mask in out.glob("01/pcd*mask.png"):
+        seen |= {classes[c] for c in set(cv2.imread(str(mask), cv2.IMREAD_UNCHANGED).ravel()) if c}
+    assert seen - {"stapler", "toothbrush"}, "distractors come from every class"
+    assert "targets: stapler,toothbrush" in (out / "synth.txt").read_text()
+    capsys.readouterr()
+    code = main(["dataset", "synth", "--out", str(tmp_path / "bad"), "--images", "1", "--targets", "stapler,mug"])
+    err = capsys.readouterr().err
+    assert code == 1 and "--targets" in err and "got mug" in err and "cup" in err and "Traceback" not in err
 
 
 def test_synth_colour_variants_can_be_left_out(tmp_path, capsys):
