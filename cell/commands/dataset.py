@@ -210,6 +210,11 @@ def run(cfg: CellConfig, options: SynthOptions, command: str = "") -> int:
         world.close()
     if o.splits:
         make_splits(o.out, kind="all", seed=o.seed)
+    if stats.resumed_at:
+        print(f"resumed after the {stats.resumed_at} images already written")
+    if stats.grown and o.splits:
+        print(f"note: the split lists are drawn again over all {stats.images} images, so some of the new test lists "
+              "were in the old training lists: train again on the new lists before evaluating on them")
     print(f"wrote {stats.images} images to {o.out}: {stats.positives} grasp rectangles, "
           f"{stats.negatives} negatives (colliding), {stats.occluded} occluded and {stats.tilted} tilted frames "
           "left out")

@@ -13,6 +13,7 @@ instances never seen in training.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -69,6 +70,8 @@ class SynthStats:
     occluded: int = 0
     tilted: int = 0
     per_class: dict[str, int] | None = None
+    resumed_at: int = 0  # images already written when this render started (--resume)
+    grown: bool = False  # a finished render resumed to more images
 
 
 def _project(T_camera_world: np.ndarray, K: np.ndarray, p_world: np.ndarray) -> tuple[np.ndarray, float]:
@@ -272,30 +275,71 @@ def _spec_lines(spec: Any) -> str:
 
 RUN_RECORD = "synth-run.json"  # what a render was asked for, so that --resume can check it is the same render
 IMAGE_RECORDS = "synth-images.jsonl"  # one line per image written, appended once its files are on disk
+_RECORD_KEYS = {"index", "stem", "identity", "positives", "negatives", "occluded", "tilted", "per_class", "rng"}
+
+
+def _canonical(value: Any) -> Any:
+    """`value` as plain JSON data that is the same in every process: dataclasses as dicts, sets sorted (their
+    iteration order follows Python's per-process string hashing), tuples and arrays as lists."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _canonical(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, dict):
+        return {str(k): _canonical(v) for k, v in value.items()}
+    if isinstance(value, (set, frozenset)):
+        return sorted((_canonical(v) for v in value), key=lambda v: json.dumps(v, sort_keys=True))
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return [_canonical(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
 
 
 def _run_record(world: Any, *, scene_mode: str, seed: int, width_px: int, height_px: int, max_opening_m: float,
                 allowed: list[int], empty_fraction: float, arm_q_rad: np.ndarray | None,
                 targets: list[str] | None) -> dict[str, Any]:
     """The settings that decide what image i of a render is (everything but the image count)."""
-    desc = getattr(world, "description", None)
+    robot = json.dumps(_canonical(getattr(world, "description", None)), sort_keys=True)
     return {
         "scene": scene_mode, "seed": int(seed), "targets": targets, "width": int(width_px), "height": int(height_px),
         "max_opening_m": float(max_opening_m), "variants": list(allowed), "empty_fraction": float(empty_fraction),
         "arm_q_rad": None if arm_q_rad is None else [round(float(q), 9) for q in np.asarray(arm_q_rad).ravel()],
-        "world": repr(world.spec),
-        "robot": hashlib.sha256(repr(desc).encode()).hexdigest()[:16],
+        "world": _canonical(world.spec),
+        "robot": hashlib.sha256(robot.encode()).hexdigest()[:16],
     }
 
 
 # How a setting that differs is named to the user (the command-line option, or what sets it).
 _RUN_OPTIONS = {
     "scene": "--scene", "seed": "--seed", "targets": "--targets", "width": "--width", "height": "--height",
-    "variants": "--variants",
-    "empty_fraction": "--empty-fraction", "max_opening_m": "the config's gripper stroke",
+    "variants": "--variants", "empty_fraction": "--empty-fraction", "max_opening_m": "the config's gripper stroke",
     "arm_q_rad": "the config's home pose", "robot": "the config's robot",
-    "world": "the simulated world (--config, --objects, --instance-seeds, --randomise and the look options)",
 }
+
+
+def _difference(then: Any, now: Any, path: str) -> str | None:
+    """The first setting (dotted path) at which two run records differ, None when they are the same."""
+    if isinstance(then, dict) and isinstance(now, dict):
+        for key in sorted(set(then) | set(now)):
+            found = _difference(then.get(key), now.get(key), f"{path}.{key}" if path else key)
+            if found:
+                return found
+        return None
+    return None if then == now else path
+
+
+def _image_records(path: Path) -> list[dict[str, Any]]:
+    """The well-formed records at the start of `path`; a line cut short by a stop, or damaged, and everything
+    after it, is left out (those images are rendered again)."""
+    records: list[dict[str, Any]] = []
+    for i, line in enumerate(path.read_text().splitlines() if path.is_file() else []):
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            break
+        if not isinstance(rec, dict) or not set(rec) >= _RECORD_KEYS or rec["index"] != i:
+            break
+        records.append(rec)
+    return records
 
 
 def _resume_point(out: Path, run: dict[str, Any], n_images: int) -> list[dict[str, Any]]:
@@ -303,7 +347,7 @@ def _resume_point(out: Path, run: dict[str, Any], n_images: int) -> list[dict[st
     files complete), or PerceptionError naming what differs."""
     run_file = out / RUN_RECORD
     if not run_file.is_file():
-        if any(out.glob("[0-9][0-9]/pcd*r.png")):
+        if _holds_images(out):
             raise PerceptionError(
                 f"{out} holds images but no {RUN_RECORD}, so it was not written by a render that can be resumed; "
                 "render it again into an empty --out folder"
@@ -312,26 +356,24 @@ def _resume_point(out: Path, run: dict[str, Any], n_images: int) -> list[dict[st
     try:
         before = json.loads(run_file.read_text())
     except (OSError, ValueError) as e:
-        raise PerceptionError(f"{run_file} cannot be read ({e}); render again into an empty --out folder") from None
-    for key, value in run.items():
-        if before.get(key) != value:
-            what = _RUN_OPTIONS.get(key, key)
-            shown = "" if key in ("world", "robot") else f" ({before.get(key)!r} then, {value!r} now)"
-            raise PerceptionError(
-                f"--resume: {out} was rendered with other settings: {what} differs{shown}; resume with the "
-                "options and config it was started with"
-            )
-    records: list[dict[str, Any]] = []
-    path = out / IMAGE_RECORDS
-    lines = path.read_text().splitlines() if path.is_file() else []
-    for i, line in enumerate(lines):
-        try:
-            rec = json.loads(line)
-        except ValueError:
-            break  # a line cut short when the render was stopped: that image is rendered again
-        if rec.get("index") != i:
-            break
-        records.append(rec)
+        before = e
+    if not isinstance(before, dict):
+        detail = before if isinstance(before, Exception) else "not a JSON object"
+        raise PerceptionError(f"{run_file} cannot be read ({detail}); render again into an empty --out folder")
+    differs = _difference(before, run, "")
+    if differs:
+        top = differs.split(".")[0]
+        if top == "world":
+            what = f"the simulated world's {differs[len('world.'):]} (set by --config, --objects, --instance-seeds, " \
+                   "--randomise or the look options)"
+        else:
+            what = _RUN_OPTIONS.get(top, top)
+        shown = "" if top in ("world", "robot") else f" ({before.get(top)!r} then, {run.get(top)!r} now)"
+        raise PerceptionError(
+            f"--resume: {out} was rendered with other settings: {what} differs{shown}; resume with the options "
+            "and config it was started with"
+        )
+    records = _image_records(out / IMAGE_RECORDS)
     if len(records) > n_images:
         raise PerceptionError(
             f"--resume: {out} already holds {len(records)} images, more than --images {n_images}; pass --images "
@@ -340,16 +382,30 @@ def _resume_point(out: Path, run: dict[str, Any], n_images: int) -> list[dict[st
     return records
 
 
-def _draw_scene(spec: Any, rng: np.random.Generator, scene_mode: str, empty_fraction: float,
-                allowed: list[int], sampled: bool, targets: list[str] | None) -> tuple[Any, dict[str, int]]:
-    """The next scene and its objects' tints from the render's random stream (rendered or only replayed)."""
-    from drivers.sim import sample_scene  # rendering only (see DESIGN)
+def _holds_images(out: Path) -> bool:
+    return any(out.glob("[0-9][0-9]/pcd*r.png"))
 
-    mode = "empty" if empty_fraction > 0 and rng.random() < empty_fraction else scene_mode
-    target = None if not targets or mode == "empty" else targets[int(rng.integers(len(targets)))]
-    scene = sample_scene(spec, mode=mode, target=target, seed=int(rng.integers(2**31)))
-    tints = {p.name: 0 if sampled else allowed[int(rng.integers(len(allowed)))] for p in scene.objects}
-    return scene, tints
+
+@dataclass(frozen=True)
+class _SceneDraw:
+    """How a render draws each scene from its random stream."""
+
+    scene_mode: str
+    empty_fraction: float
+    allowed: list[int]  # colour variants
+    sampled: bool  # family instances (which wear no tint)
+    targets: list[str] | None
+
+    def __call__(self, spec: Any, rng: np.random.Generator) -> tuple[Any, dict[str, int]]:
+        """The next scene and its objects' tints."""
+        from drivers.sim import sample_scene  # rendering only (see DESIGN)
+
+        mode = "empty" if self.empty_fraction > 0 and rng.random() < self.empty_fraction else self.scene_mode
+        target = None if not self.targets or mode == "empty" else self.targets[int(rng.integers(len(self.targets)))]
+        scene = sample_scene(spec, mode=mode, target=target, seed=int(rng.integers(2**31)))
+        allowed = self.allowed
+        tints = {p.name: 0 if self.sampled else allowed[int(rng.integers(len(allowed)))] for p in scene.objects}
+        return scene, tints
 
 
 def write_synthetic(
@@ -374,10 +430,11 @@ def write_synthetic(
 
     Files: `<out>/<NN>/pcdNNNNr.png`, `pcdNNNNcpos.txt`, `pcdNNNNcneg.txt`, `pcdNNNNd.tiff` (depth in
     metres, float32), `pcdNNNNmask.png` (class ids), and at the root `classes.txt`, `objects.txt`,
-    `synth.txt` (how it was made; written last, so a folder without it is an unfinished render). Deterministic
-    by `seed`. ``variants``: the indices into `COLOUR_VARIANTS` that objects may wear (default all); leaving
-    one out of a training set makes every instance in that tint unseen, for an object-wise figure on a test
-    set that has it (a fixed model's identity in `objects.txt` is name@tint<variant>).
+    `synth.txt` (how it was made; written once every image is, so a folder without it is an unfinished
+    render). Deterministic by `seed`. ``variants``: the indices into `COLOUR_VARIANTS` that objects may wear
+    (default all); leaving one out of a training set makes every instance in that tint unseen, for an
+    object-wise figure on a test set that has it (a fixed model's identity in `objects.txt` is
+    name@tint<variant>).
 
     Scenes come from `world.spec`: with `sim.objects: sampled` each object is a family instance (its
     identity in `objects.txt` is name#instance-seed, and it wears no tint), and `sim.randomise` adds
@@ -387,8 +444,9 @@ def write_synthetic(
     classes a model confuses; distractors are still drawn from all.
 
     ``resume``: continue a render of the same settings (`synth-run.json`) that was stopped, from the first
-    image `synth-images.jsonl` does not list; the images are the same as those of an uninterrupted render,
-    and a finished one grows to a larger `n_images` the same way. Without it `out` must hold no images.
+    image `synth-images.jsonl` does not list (each record keeps the random stream's state after its image, so
+    the next images are those of an uninterrupted render); a finished one grows to a larger `n_images` the
+    same way. Without it `out` must hold no images.
     """
     from drivers.sim import OBJECT_CLASSES  # rendering only (see DESIGN)
 
@@ -408,28 +466,42 @@ def write_synthetic(
         unknown = [t for t in targets if t not in names]
         if unknown or not targets:
             raise PerceptionError(
-                f"--targets must name object classes among {', '.join(names)}; got {', '.join(unknown) or 'none'}"
+                f"--targets must name object classes among {', '.join(names)}; got "
+                f"{', '.join(unknown) if unknown else 'an empty list'}"
             )
         targets = sorted(set(targets), key=names.index)
-    sampled = getattr(world.spec, "objects", "fixed") == "sampled"
+    draw = _SceneDraw(scene_mode, empty_fraction, allowed, getattr(world.spec, "objects", "fixed") == "sampled",
+                      None if targets is None else list(targets))
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     run = _run_record(world, scene_mode=scene_mode, seed=seed, width_px=width_px, height_px=height_px,
                       max_opening_m=max_opening_m, allowed=allowed, empty_fraction=empty_fraction, arm_q_rad=arm_q_rad,
-                      targets=targets)
+                      targets=draw.targets)
     if resume:
         records = _resume_point(out, run, n_images)
-    elif any(out.glob("[0-9][0-9]/pcd*r.png")):
+    elif _holds_images(out):
         raise PerceptionError(
             f"{out} already holds a dataset; choose an empty --out folder (or pass --resume to continue a render "
             "that was stopped)"
         )
     else:
         records = []
+    rng = np.random.default_rng(seed)
+    while records:  # where the stream stood after the last image written (one whose state is damaged is redone)
+        try:
+            rng.bit_generator.state = records[-1]["rng"]
+            break
+        except (TypeError, ValueError, KeyError):
+            records.pop()
+    grown = bool(records) and len(records) < n_images and (out / SYNTH_INFO).is_file()
+    stats = SynthStats(per_class={}, resumed_at=len(records), grown=grown)
     (out / "classes.txt").write_text("\n".join(OBJECT_CLASSES) + "\n")
     (out / RUN_RECORD).write_text(json.dumps(run, indent=1) + "\n")
-    # Rewritten to the complete records: drops a line cut short by a stop, which that image's render replaces.
-    (out / IMAGE_RECORDS).write_text("".join(json.dumps(r) + "\n" for r in records))
+    # Rewritten to the complete records (drops a line cut short by a stop), by a rename so that a stop during
+    # the rewrite cannot lose the records.
+    tmp = out / (IMAGE_RECORDS + ".tmp")
+    tmp.write_text("".join(json.dumps(r) + "\n" for r in records))
+    tmp.replace(out / IMAGE_RECORDS)
     if records:
         (out / SYNTH_INFO).unlink(missing_ok=True)  # written again when this render finishes
         log.info("resuming the render in %s at image %d of %d", out, len(records) + 1, n_images)
@@ -438,15 +510,10 @@ def write_synthetic(
         from tqdm import tqdm
 
         bar = tqdm(total=n_images, initial=len(records), desc="rendering", unit="img")
-    rng = np.random.default_rng(seed)
-    for _ in records:  # the random draws of the images already written, so that the next ones come out the same
-        _draw_scene(world.spec, rng, scene_mode, empty_fraction, allowed, sampled, targets)
     try:
         with (out / IMAGE_RECORDS).open("a") as log_file:
             for i in range(len(records), n_images):
-                records.append(_render_one(world, out, i, rng, scene_mode=scene_mode, empty_fraction=empty_fraction,
-                                           allowed=allowed, sampled=sampled, width_px=width_px, height_px=height_px,
-                                           max_opening_m=max_opening_m, arm_q_rad=arm_q_rad, targets=targets))
+                records.append(_render_one(world, out, i, rng, draw, width_px, height_px, max_opening_m, arm_q_rad))
                 log_file.write(json.dumps(records[-1]) + "\n")
                 log_file.flush()
                 if bar is not None:
@@ -454,7 +521,7 @@ def write_synthetic(
     finally:
         if bar is not None:
             bar.close()
-    stats = SynthStats(images=len(records), per_class={})
+    stats.images = len(records)
     for r in records:
         stats.positives += r["positives"]
         stats.negatives += r["negatives"]
@@ -466,7 +533,7 @@ def write_synthetic(
     (out / SYNTH_INFO).write_text(
         f"command: {command}\nimages: {n_images}\nscene: {scene_mode}\nseed: {seed}\n"
         f"variants: {' '.join(map(str, allowed))}\n"
-        f"targets: {','.join(targets) if targets else 'all'}\n"
+        f"targets: {','.join(draw.targets) if draw.targets else 'all'}\n"
         f"{_spec_lines(world.spec)}empty_fraction: {empty_fraction}\n"
         f"positives: {stats.positives}\nnegatives: {stats.negatives}\n"
         # How the corner files read: p0-p1 the closing direction, p1-p2 a jaw plate (the readers' default).
@@ -475,31 +542,36 @@ def write_synthetic(
     return stats
 
 
-def _render_one(world: Any, out: Path, i: int, rng: np.random.Generator, *, scene_mode: str, empty_fraction: float,
-                allowed: list[int], sampled: bool, width_px: int, height_px: int, max_opening_m: float,
-                arm_q_rad: np.ndarray | None, targets: list[str] | None) -> dict[str, Any]:
+def _imwrite(path: Path, image: np.ndarray) -> None:
+    if not cv2.imwrite(str(path), image):
+        raise PerceptionError(f"could not write {path} (is the disk full, or the folder not writable?)")
+
+
+def _render_one(world: Any, out: Path, i: int, rng: np.random.Generator, draw: _SceneDraw, width_px: int,
+                height_px: int, max_opening_m: float, arm_q_rad: np.ndarray | None) -> dict[str, Any]:
     """Draw, render and write image `i` of a render; its record for `IMAGE_RECORDS`."""
     folder = i // 100 + 1
     stem = f"pcd{folder * 100 + i % 100:04d}"
     d = out / f"{folder:02d}"
     d.mkdir(exist_ok=True)
-    scene, tints = _draw_scene(world.spec, rng, scene_mode, empty_fraction, allowed, sampled, targets)
+    scene, tints = draw(world.spec, rng)
+    state = rng.bit_generator.state
     for name, v in tints.items():
         world.set_object_tint(name, COLOUR_VARIANTS[v])
     world.reset(scene, arm_q_rad=arm_q_rad)
     view = render_labelled(world, width_px, height_px, max_opening_m)
-    cv2.imwrite(str(d / f"{stem}r.png"), cv2.cvtColor(view.rgb, cv2.COLOR_RGB2BGR))
-    cv2.imwrite(str(d / f"{stem}d.tiff"), view.depth_m.astype(np.float32))
-    cv2.imwrite(str(d / f"{stem}mask.png"), view.class_id.astype(np.uint8))
+    _imwrite(d / f"{stem}r.png", cv2.cvtColor(view.rgb, cv2.COLOR_RGB2BGR))
+    _imwrite(d / f"{stem}d.tiff", view.depth_m.astype(np.float32))
+    _imwrite(d / f"{stem}mask.png", view.class_id.astype(np.uint8))
     _write_rects(d / f"{stem}cpos.txt", view.positives)
     _write_rects(d / f"{stem}cneg.txt", view.negatives)
     if not scene.objects:
         identity = "none"
     else:
         target = scene.objects[0].name
-        identity = world.object_model(target).identity if sampled else tint_object_id(target, tints[target])
+        identity = world.object_model(target).identity if draw.sampled else tint_object_id(target, tints[target])
     return {
         "index": i, "stem": stem, "identity": identity, "positives": len(view.positives),
         "negatives": len(view.negatives), "occluded": view.occluded, "tilted": view.tilted,
-        "per_class": view.per_class,
+        "per_class": view.per_class, "rng": state,
     }

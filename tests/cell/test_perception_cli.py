@@ -2,6 +2,7 @@
 
 import json
 import shutil
+from pathlib import Path
 
 import cv2
 import pytest
@@ -50,43 +51,45 @@ def test_synth_refuses_a_folder_holding_data(synth_dir, capsys):
     assert sorted(p.name for p in synth_dir.glob("01/*")) == before
 
 
-def _stopped_render(monkeypatch, out, args, stop_after):
-    """Run `cell dataset synth` with `args`, interrupted (as by Ctrl-C) while rendering image `stop_after`."""
+def _synth_counting(monkeypatch, out, args, stop_after=None):
+    """Run `cell dataset synth --out out *args`, counting the images it renders; with `stop_after`, interrupted
+    (as by Ctrl-C) when it starts the image after that many. Returns (exit code, images rendered)."""
     import perception.datasets.synth as synth
 
     real = synth.render_labelled
     calls = {"n": 0}
 
-    def interrupted(*a, **k):
-        calls["n"] += 1
-        if calls["n"] > stop_after:
+    def counted(*a, **k):
+        if stop_after is not None and calls["n"] >= stop_after:
             raise KeyboardInterrupt
+        calls["n"] += 1
         return real(*a, **k)
 
     with monkeypatch.context() as m:
-        m.setattr(synth, "render_labelled", interrupted)
-        return main(["dataset", "synth", "--out", str(out), *args])
+        m.setattr(synth, "render_labelled", counted)
+        return main(["dataset", "synth", "--out", str(out), *args]), calls["n"]
 
 
 SMALL = ["--scene", "multi", "--seed", "5", "--width", "128", "--height", "96"]
 
 
 def test_synth_resumes_a_stopped_render_to_the_same_images(synth_dir, tmp_path, monkeypatch, capsys):
-    """A render stopped part-way says how far it got and keeps what it wrote; `--resume` renders the rest, and
-    the finished folder matches an uninterrupted render file for file (the random stream is replayed)."""
+    """A render stopped part-way says how far it got and keeps what it wrote; `--resume` renders only the rest,
+    and the finished folder's images, labels, objects and splits match an uninterrupted render's byte for byte."""
     out = tmp_path / "stopped"
-    code = _stopped_render(monkeypatch, out, ["--images", "8", *SMALL], stop_after=3)
+    code, _ = _synth_counting(monkeypatch, out, ["--images", "8", *SMALL], stop_after=3)
     err = capsys.readouterr().err
     assert code == 130 and "3 of 8 images are written" in err and "--resume" in err and "Traceback" not in err
     assert len(list(out.glob("01/pcd*r.png"))) == 3 and not (out / "synth.txt").exists()
     # A plain rerun refuses the folder and points at --resume; nothing written is touched.
     assert main(["dataset", "synth", "--out", str(out), "--images", "8", *SMALL]) == 1
     assert "--resume" in capsys.readouterr().err and len(list(out.glob("01/pcd*r.png"))) == 3
-    # A record cut short by the stop (a partial last line) is rendered again.
-    with (out / "synth-images.jsonl").open("a") as f:
-        f.write('{"index": 3, "stem"')
-    assert main(["dataset", "synth", "--out", str(out), "--images", "8", *SMALL, "--resume"]) == 0
-    assert "wrote 8 images" in capsys.readouterr().out
+    # The last record damaged by the stop (cut short) is dropped and its image rendered again.
+    records = (out / "synth-images.jsonl").read_text().splitlines()
+    (out / "synth-images.jsonl").write_text("\n".join(records[:2]) + "\n" + records[2][:40])
+    code, rendered = _synth_counting(monkeypatch, out, ["--images", "8", *SMALL, "--resume"])
+    assert code == 0 and rendered == 6
+    assert "resumed after the 2 images" in capsys.readouterr().out
     for name in ("objects.txt", "classes.txt"):
         assert (out / name).read_text() == (synth_dir / name).read_text()
     written = sorted(p.relative_to(synth_dir) for p in synth_dir.glob("01/*"))
@@ -95,6 +98,32 @@ def test_synth_resumes_a_stopped_render_to_the_same_images(synth_dir, tmp_path, 
         assert (out / rel).read_bytes() == (synth_dir / rel).read_bytes(), rel
     for split in (synth_dir / "splits").iterdir():
         assert (out / "splits" / split.name).read_text() == split.read_text()
+
+
+def test_synth_resumes_in_another_process_with_families_targets_and_empty_scenes(tmp_path):
+    """Stopped in one process and resumed in another (each with its own string hashing), a render of family
+    instances with randomised looks, --targets and empty scenes comes out as an uninterrupted render's."""
+    import os
+    import subprocess
+    import sys
+
+    args = ["--scene", "multi", "--seed", "4", "--width", "64", "--height", "48", "--objects", "sampled",
+            "--randomise", "--targets", "mouse,tape", "--empty-fraction", "0.3", "--no-splits"]
+
+    def cell(out, images, *extra, hash_seed):
+        env = {**os.environ, "PYTHONHASHSEED": str(hash_seed)}
+        cmd = [sys.executable, "-m", "cell.cli", "dataset", "synth", "--out", str(out), "--images", str(images)]
+        done = subprocess.run([*cmd, *args, *extra], env=env, capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr
+        return done.stdout
+
+    cell(tmp_path / "full", 5, hash_seed=1)
+    cell(tmp_path / "part", 2, hash_seed=2)
+    assert "resumed after the 2 images" in cell(tmp_path / "part", 5, "--resume", hash_seed=3)
+    full = sorted(p.relative_to(tmp_path / "full") for p in (tmp_path / "full").glob("01/*"))
+    assert full == sorted(p.relative_to(tmp_path / "part") for p in (tmp_path / "part").glob("01/*"))
+    for rel in [*full, Path("objects.txt")]:
+        assert (tmp_path / "part" / rel).read_bytes() == (tmp_path / "full" / rel).read_bytes(), rel
 
 
 def test_synth_resume_refuses_other_settings_and_grows_a_finished_render(tmp_path, capsys):
@@ -117,20 +146,27 @@ def test_synth_resume_refuses_other_settings_and_grows_a_finished_render(tmp_pat
         assert code == 1 and named in err and "Traceback" not in err, err
     assert synth(1) == 1 and "already holds 2 images" in capsys.readouterr().err
     assert {p.name: p.read_bytes() for p in out.glob("01/*")} == first
-    assert synth(4) == 0
+    assert synth(4) == 0 and "resumed after the 2 images" in capsys.readouterr().out
     assert len(list(out.glob("01/pcd*r.png"))) == 4 and "images: 4" in (out / "synth.txt").read_text()
     assert all((out / "01" / name).read_bytes() == data for name, data in first.items())
     assert len((out / "objects.txt").read_text().splitlines()) == 4
 
 
 def test_synth_resume_refuses_a_folder_it_did_not_write(synth_dir, tmp_path, capsys):
-    """A folder with images but no run record (copied, or from an older render) cannot be resumed."""
+    """A folder with images but no run record (copied, or from an older render), or with a damaged one, cannot be
+    resumed: one line, nothing touched."""
     out = tmp_path / "copied"
     shutil.copytree(synth_dir, out)
     (out / "synth-run.json").unlink()
     code = main(["dataset", "synth", "--out", str(out), "--images", "9", *SMALL, "--resume"])
     err = capsys.readouterr().err
     assert code == 1 and "not written by a render that can be resumed" in err and "Traceback" not in err
+    for damaged in ("[]", "{", "null"):
+        (out / "synth-run.json").write_text(damaged)
+        code = main(["dataset", "synth", "--out", str(out), "--images", "9", *SMALL, "--resume"])
+        err = capsys.readouterr().err
+        assert code == 1 and "synth-run.json cannot be read" in err and "Traceback" not in err, err
+    assert len(list(out.glob("01/pcd*r.png"))) == 8
 
 
 def test_synth_targets_limit_the_classes_scenes_are_drawn_for(tmp_path, capsys):
