@@ -52,6 +52,9 @@ class TrainConfig(ConfigSection):
     # ablation's --init with --init-part): "none", "backbone", or "segmentation" (backbone, fusion and
     # seg head: only the attention and the grasp head learn). See perception.model.PARTS.
     freeze: str = "none"
+    # Also write each epoch's weights as epoch<N>.pt beside last.pt and best.pt, so that every epoch can be
+    # judged afterwards on data of its own (e.g. its recall at a presence threshold chosen on held-out scenes).
+    keep_epochs: bool = False
 
     def validate(self) -> None:
         # The model's rules (known keys, variants, backbones) are the model's own; checking them here

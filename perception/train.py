@@ -18,7 +18,8 @@ Choices, with the reasons:
   class 1.
 * Validation accuracy is image-wise (`perception.evaluate`): an image counts when the top grasp for
   each class present in it matches a ground truth of that class (Jaccard > 0.25, angle < 30 deg).
-  ``best.pt`` keeps the best such epoch; ``last.pt`` the latest (for ``resume``).
+  ``best.pt`` keeps the best such epoch; ``last.pt`` the latest (for ``resume``); with ``keep_epochs``,
+  ``epoch<N>.pt`` each epoch's weights.
 * A non-finite loss stops training with PerceptionError; checkpoints are only written at the end
   of an epoch whose weights are finite, so ``last.pt`` stays the last good one.
 * At the end, the detection presence threshold of ``best.pt`` is chosen on the validation set
@@ -744,7 +745,8 @@ def _validate(
 
 
 def _save_checkpoints(run: _Run, opt: _Optimisation, metrics: dict[str, Any], epoch: int, improved: bool) -> None:
-    """last.pt with what resuming needs; best.pt (weights only) when the epoch improved the metric."""
+    """last.pt with what resuming needs; best.pt (weights only) when the epoch improved the metric; with
+    ``keep_epochs`` epoch<N>.pt (weights only) every epoch."""
     common = {
         "model": opt.net,
         "class_names": run.class_names,
@@ -758,3 +760,5 @@ def _save_checkpoints(run: _Run, opt: _Optimisation, metrics: dict[str, Any], ep
     save_checkpoint(run.last_path, **common, **opt.state(run.use_amp))
     if improved:
         save_checkpoint(run.best_path, **common)
+    if run.cfg.keep_epochs:
+        save_checkpoint(run.last_path.with_name(f"epoch{epoch}.pt"), **common)

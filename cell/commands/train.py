@@ -34,6 +34,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="auto", help="cpu, cuda, cuda:N or auto (default)")
     p.add_argument("--split", choices=("image", "object"), default="image",
                    help="which split lists of the datasets to train and validate on")
+    p.add_argument("--keep-epochs", action="store_true",
+                   help="also keep every epoch's weights as OUT/epoch<N>.pt (the config's keep_epochs), to judge each "
+                        "epoch afterwards, e.g. with `cell eval --set-threshold` on held-out data")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -59,6 +62,8 @@ def main(args: argparse.Namespace) -> int:
     from cell.args import command_line
 
     cfg = load_train_config(args.config, args.epochs, args.variant)
+    if args.keep_epochs:
+        cfg = dataclasses.replace(cfg, keep_epochs=True)
     return run(cfg, args.data, args.out, split=args.split, resume=args.resume, init=args.init, device=args.device,
                progress=not args.no_progress, command=command_line(args))
 

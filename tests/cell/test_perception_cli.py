@@ -214,8 +214,9 @@ def test_train_then_eval(synth_dir, tmp_path, capsys):
     cfg.write_text("model: {backbone: resnet18, width: 0.25}\nepochs: 1\nlr: 1.0e-3\nbatch_size: 4\n"
                    "input_size: 64\nval_max_images: 2\n")
     out = tmp_path / "run"
-    assert main(["train", "--config", str(cfg), "--data", str(synth_dir), "--out", str(out), "--no-progress"]) == 0
-    assert (out / "best.pt").is_file() and (out / "last.pt").is_file()
+    assert main(["train", "--config", str(cfg), "--data", str(synth_dir), "--out", str(out), "--no-progress",
+                 "--keep-epochs"]) == 0
+    assert (out / "best.pt").is_file() and (out / "last.pt").is_file() and (out / "epoch1.pt").is_file()
     assert "best.pt presence threshold" in capsys.readouterr().out
 
     from perception.checkpoint import load_checkpoint

@@ -217,9 +217,23 @@ def test_resume_continues_from_last_checkpoint(tmp_path: Path) -> None:
     ckpt = load_checkpoint(tmp_path / "last.pt")
     assert ckpt["epoch"] == 2 and [h["epoch"] for h in ckpt["metrics"]["history"]] == [1, 2]
     assert "optimizer" in ckpt and "val" in ckpt["metrics"]["history"][-1]
+    assert not list(tmp_path.glob("epoch*.pt"))  # only with keep_epochs
     with pytest.raises(PerceptionError, match="another architecture"):
         other = TrainConfig(model={**TINY_CFG, "variant": "fusion_c3"}, epochs=3, **kw)
         train(other, data, data, tmp_path, resume=True, progress=False)
+
+
+def test_keep_epochs_writes_each_epochs_weights(tmp_path: Path) -> None:
+    """keep_epochs writes epoch<N>.pt every epoch: that epoch's weights (the last one's equal last.pt's), without
+    the optimiser state, loadable as a detector."""
+    data = ListDataset(_scenes(2), CLASSES)
+    cfg = TrainConfig(model=TINY_CFG, epochs=2, lr=1e-2, batch_size=2, input_size=64, augment=False, keep_epochs=True)
+    train(cfg, data, data, tmp_path, progress=False)
+    first, second, last = (load_checkpoint(tmp_path / n) for n in ("epoch1.pt", "epoch2.pt", "last.pt"))
+    assert (first["epoch"], second["epoch"]) == (1, 2) and "optimizer" not in first and "optimizer" in last
+    assert all(torch.equal(v, last["state_dict"][k]) for k, v in second["state_dict"].items())
+    assert any(not torch.equal(v, second["state_dict"][k]) for k, v in first["state_dict"].items())
+    assert GraspDetector.from_checkpoint(tmp_path / "epoch1.pt").class_names == list(CLASSES)
 
 
 def test_lr_decay_is_time_based_per_epoch() -> None:
