@@ -1,9 +1,10 @@
 # The family RGB-D checkpoint's fifth phase: the fourth (`train-families-rgbd-hard2.yaml`) continued from its best
 # checkpoint (`cell train --init runs/hard2/best.pt`, its epoch 6) at half its learning rate again, with another
 # seed. Its epoch 2, the best on its validation subset (85.8 % image-wise; the subset is drawn with the seed, so
-# the figure is not comparable with the fourth phase's), is the shipped checkpoint: the seventh phase
+# the figure is not comparable with the fourth phase's), was the shipped checkpoint: the seventh phase
 # (`train-families-rgbd-hard5.yaml`) replaced it for a while, until a fix of the network's input padding put
-# this one ahead again on both threshold-choice sets (see the README).
+# this one ahead again on both threshold-choice sets, and the eighth (`train-families-rgbd-focus.yaml`),
+# continued from it, then replaced it (see the README).
 model:
   backbone: resnet18
   width: 0.5
