@@ -21,6 +21,9 @@ def _light_model() -> dict[str, Any]:
     return {"backbone": "resnet18", "width": 0.5}
 
 
+BEST_BY = ("image_accuracy", "recall_at_threshold")  # TrainConfig.best_by
+
+
 @dataclass(frozen=True)
 class TrainConfig(ConfigSection):
     """A training run's settings: the model section (see `perception.model.resolve_config`; ``n_classes``
@@ -55,12 +58,19 @@ class TrainConfig(ConfigSection):
     # Also write each epoch's weights as epoch<N>.pt beside last.pt and best.pt, so that every epoch can be
     # judged afterwards on data of its own (e.g. its recall at a presence threshold chosen on held-out scenes).
     keep_epochs: bool = False
+    # What makes an epoch best.pt: "image_accuracy" on the validation split (no threshold), or
+    # "recall_at_threshold": the share of the validation objects found at the presence threshold chosen there
+    # for 1 false detection per 100 images (the way the family checkpoint's epochs are judged; it needs
+    # validation images with masks that lack some class, and falls back to image accuracy otherwise).
+    best_by: str = "image_accuracy"
 
     def validate(self) -> None:
         # The model's rules (known keys, variants, backbones) are the model's own; checking them here
         # makes a bad model section fail when the config is built, before any data is read.
         from perception.model import PARTS, resolve_config
 
+        if self.best_by not in BEST_BY:
+            raise FieldError("best_by", f"must be one of {', '.join(BEST_BY)}; got {self.best_by!r}")
         if self.freeze not in ("none", *PARTS):
             raise FieldError("freeze", f"must be one of none, {', '.join(PARTS)}; got {self.freeze!r}")
 

@@ -18,8 +18,9 @@ Choices, with the reasons:
   class 1.
 * Validation accuracy is image-wise (`perception.evaluate`): an image counts when the top grasp for
   each class present in it matches a ground truth of that class (Jaccard > 0.25, angle < 30 deg).
-  ``best.pt`` keeps the best such epoch; ``last.pt`` the latest (for ``resume``); with ``keep_epochs``,
-  ``epoch<N>.pt`` each epoch's weights.
+  ``best.pt`` keeps the best such epoch (with ``best_by: recall_at_threshold``, the epoch finding most of the
+  validation objects at the presence threshold chosen there, as below); ``last.pt`` the latest (for
+  ``resume``); with ``keep_epochs``, ``epoch<N>.pt`` each epoch's weights.
 * A non-finite loss stops training with PerceptionError; checkpoints are only written at the end
   of an epoch whose weights are finite, so ``last.pt`` stays the last good one.
 * At the end, the detection presence threshold of ``best.pt`` is chosen on the validation set
@@ -60,7 +61,7 @@ from perception.checkpoint import (
     store_detection,
 )
 from perception.config import TrainConfig
-from perception.evaluate import evaluate
+from perception.evaluate import as_detector, collect, summarise
 from perception.loss import IGNORE_INDEX, grasp_net_loss
 from perception.model import PARTS, AttentionGraspNet, build_model, resolve_config
 from perception.targets import class_grasps, encode_grasps
@@ -474,9 +475,13 @@ def _resume(run: _Run, opt: _Optimisation) -> tuple[_Progress, list[str] | None]
         opt.scheduler.load_state_dict(ckpt["scheduler"])
     if "scaler" in ckpt and run.use_amp:
         opt.scaler.load_state_dict(ckpt["scaler"])
+    best = float(ckpt["metrics"].get("best", -math.inf))
+    if ckpt["metrics"].get("best_by", "image_accuracy") != run.cfg.best_by:
+        log.info("best_by is now %s: the epochs before it do not count against the next best.pt", run.cfg.best_by)
+        best = -math.inf
     progress = _Progress(
         start_epoch=int(ckpt["epoch"]),
-        best=float(ckpt["metrics"].get("best", -math.inf)),
+        best=best,
         history=list(ckpt["metrics"].get("history", [])),
     )
     log.info("resuming from %s at epoch %d", run.last_path, progress.start_epoch)
@@ -719,7 +724,7 @@ def _end_epoch(
     improved = metric > progress.best
     progress.best = max(progress.best, metric)
     progress.history.append(record)
-    metrics = {"best": progress.best, "current": metric, "history": progress.history}
+    metrics = {"best": progress.best, "best_by": run.cfg.best_by, "current": metric, "history": progress.history}
     if val is not None:
         metrics["val"] = val  # the full table of this epoch (thresholds, per class, mIoU)
     _save_checkpoints(run, opt, metrics, epoch + 1, improved)
@@ -736,11 +741,25 @@ def _end_epoch(
 def _validate(
     run: _Run, net: AttentionGraspNet, val_set: Any, train_loss: dict[str, float]
 ) -> tuple[float, dict[str, Any] | None]:
-    """The epoch's metric (higher is better) and the full validation table: image-wise accuracy on
-    `val_set`, or without validation data the negated training loss (and no table)."""
+    """The epoch's metric (higher is better) and the full validation table: on `val_set`, image-wise
+    accuracy or (``best_by: recall_at_threshold``) the recall at the presence threshold chosen there; without
+    validation data the negated training loss (and no table)."""
+    from perception.calibrate import choose_threshold  # it builds on evaluate, as this module does
+
     if val_set is None or len(val_set) == 0:
         return -float(train_loss.get("total", math.inf)), None
-    val = evaluate(net, val_set, class_names=run.class_names, device=run.device, progress=False, measure_latency=False)
+    det = as_detector(net, val_set, run.class_names, run.device)
+    collected = collect(det, val_set, measure_latency=False)
+    val = summarise(collected, None)
+    if run.cfg.best_by == "recall_at_threshold":
+        try:
+            cal = choose_threshold(collected)
+        except PerceptionError as exc:
+            log.warning("best_by recall_at_threshold: %s; judging the epoch by image accuracy instead", exc)
+        else:
+            val["recall_at_threshold"] = cal.recall
+            val["threshold"] = cal.presence_threshold
+            return float(cal.recall), val
     return float(val["image_accuracy"]), val
 
 

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 import perception.train as train_mod
-from cell.core.errors import PerceptionError
+from cell.core.errors import ConfigError, PerceptionError
 from perception.checkpoint import OBJECT_ID_SPELLING, load_checkpoint, model_from_checkpoint, save_checkpoint
 from perception.config import TrainConfig
 from perception.datasets.common import Sample
@@ -234,6 +234,41 @@ def test_keep_epochs_writes_each_epochs_weights(tmp_path: Path) -> None:
     assert all(torch.equal(v, last["state_dict"][k]) for k, v in second["state_dict"].items())
     assert any(not torch.equal(v, second["state_dict"][k]) for k, v in first["state_dict"].items())
     assert GraspDetector.from_checkpoint(tmp_path / "epoch1.pt").class_names == list(CLASSES)
+
+
+def test_best_by_recall_at_threshold_picks_the_epoch_finding_most_objects(tmp_path: Path, monkeypatch) -> None:
+    """best_by recall_at_threshold makes best.pt the epoch whose recall at the threshold chosen on the validation
+    split is highest, whatever its image accuracy; validation without a class to miss falls back to accuracy; an
+    unknown best_by is one line."""
+    from cell.core.validate import from_data
+    from perception.calibrate import ScoreCalibration
+
+    data = ListDataset(_scenes(2), CLASSES)
+    recalls = [0.4, 0.9, 0.6]  # epochs 1-3; then best.pt's own threshold at the end
+
+    def chosen(collected, *a, **k):  # stands in for the threshold choice, epoch by epoch
+        recall = recalls.pop(0) if recalls else 0.9
+        return ScoreCalibration(presence_threshold=0.5, max_false_per_100_images=1.0, images=2,
+                                false_per_100_images=0.0, false_per_100_images_before=0.0, worst_class=None,
+                                worst_class_per_100_images=0.0, recall=recall, recall_before=1.0)
+
+    import perception.calibrate as calibrate
+
+    monkeypatch.setattr(calibrate, "choose_threshold", chosen)
+    kw = {"model": TINY_CFG, "epochs": 3, "lr": 1e-2, "batch_size": 2, "input_size": 64, "augment": False}
+    train(TrainConfig(**kw, best_by="recall_at_threshold", keep_epochs=True), data, data, tmp_path / "r",
+          progress=False)
+    best = load_checkpoint(tmp_path / "r" / "best.pt")
+    assert best["epoch"] == 2 and best["metrics"]["best"] == 0.9
+    assert [h["val"]["image_accuracy"] for h in best["metrics"]["history"]]  # the table is still recorded
+    monkeypatch.undo()
+    # The tiny scenes hold every class in every image: nothing to count false detections against.
+    res = train(TrainConfig(**kw, best_by="recall_at_threshold"), data, data, tmp_path / "f", progress=False)
+    history = load_checkpoint(tmp_path / "f" / "last.pt")["metrics"]["history"]
+    assert res["best"] == max(h["val"]["image_accuracy"] for h in history)
+    assert all("recall_at_threshold" not in h["val"] for h in history)
+    with pytest.raises(ConfigError, match=r"best_by: must be one of image_accuracy, recall_at_threshold"):
+        from_data(TrainConfig, {"best_by": "loss"}, "cfg.yaml")
 
 
 def test_lr_decay_is_time_based_per_epoch() -> None:
