@@ -271,6 +271,23 @@ def test_best_by_recall_at_threshold_picks_the_epoch_finding_most_objects(tmp_pa
         from_data(TrainConfig, {"best_by": "loss"}, "cfg.yaml")
 
 
+def test_a_resume_under_another_best_by_starts_the_best_afresh(tmp_path: Path) -> None:
+    """The best metric recorded under one best_by does not hold back best.pt under another after a resume."""
+    from perception.checkpoint import _write
+
+    data = ListDataset(_scenes(2), CLASSES)
+    kw = {"model": TINY_CFG, "lr": 1e-3, "batch_size": 2, "input_size": 64, "augment": False}
+    train(TrainConfig(**kw, epochs=1), data, data, tmp_path, progress=False)
+    last = torch.load(tmp_path / "last.pt", map_location="cpu", weights_only=False)
+    last["metrics"]["best"] = 10.0  # unbeatable by any accuracy or recall
+    _write(tmp_path / "last.pt", last)
+    train(TrainConfig(**kw, epochs=2), data, data, tmp_path, resume=True, progress=False)
+    assert load_checkpoint(tmp_path / "best.pt")["epoch"] == 1  # same best_by: the record stands
+    train(TrainConfig(**kw, epochs=3, best_by="recall_at_threshold"), data, data, tmp_path, resume=True,
+          progress=False)
+    assert load_checkpoint(tmp_path / "best.pt")["epoch"] == 3
+
+
 def test_lr_decay_is_time_based_per_epoch() -> None:
     """The lr after e epochs is lr0 / (1 + decay * e): 1e-4 decays by 8e-5 per epoch as the paper's recipe."""
     assert lr_factor(0, 8e-5) == 1.0
