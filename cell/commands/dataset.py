@@ -187,7 +187,7 @@ def run(cfg: CellConfig, options: SynthOptions, command: str = "") -> int:
     from cell.wiring import description_of, sim_world_spec
     from drivers.sim import SimWorld
     from perception.datasets import make_splits
-    from perception.datasets.synth import IMAGE_RECORDS, write_synthetic
+    from perception.datasets.synth import IMAGE_RECORDS, image_records, write_synthetic
 
     o = options
     if not cfg.is_sim:
@@ -201,8 +201,7 @@ def run(cfg: CellConfig, options: SynthOptions, command: str = "") -> int:
             resume=o.resume, targets=o.targets,
         )
     except KeyboardInterrupt:
-        records = Path(o.out) / IMAGE_RECORDS
-        done = len(records.read_text().splitlines()) if records.is_file() else 0
+        done = len(image_records(Path(o.out) / IMAGE_RECORDS))  # as --resume will count them
         print(f"cell: interrupted: {done} of {o.images} images are written in {o.out}; run the same command with "
               "--resume to render the rest", file=sys.stderr)
         return 130

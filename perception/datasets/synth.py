@@ -32,11 +32,14 @@ from perception.grasp import GraspRect
 
 __all__ = [
     "COLOUR_VARIANTS",
+    "IMAGE_RECORDS",
+    "RUN_RECORD",
     "GraspLabels",
     "LabelledView",
     "SynthStats",
     "camera_matrix",
     "grasp_visible",
+    "image_records",
     "label_grasps",
     "project_grasp",
     "render_labelled",
@@ -327,7 +330,7 @@ def _difference(then: Any, now: Any, path: str) -> str | None:
     return None if then == now else path
 
 
-def _image_records(path: Path) -> list[dict[str, Any]]:
+def image_records(path: Path) -> list[dict[str, Any]]:
     """The well-formed records at the start of `path`; a line cut short by a stop, or damaged, and everything
     after it, is left out (those images are rendered again)."""
     records: list[dict[str, Any]] = []
@@ -373,7 +376,7 @@ def _resume_point(out: Path, run: dict[str, Any], n_images: int) -> list[dict[st
             f"--resume: {out} was rendered with other settings: {what} differs{shown}; resume with the options "
             "and config it was started with"
         )
-    records = _image_records(out / IMAGE_RECORDS)
+    records = image_records(out / IMAGE_RECORDS)
     if len(records) > n_images:
         raise PerceptionError(
             f"--resume: {out} already holds {len(records)} images, more than --images {n_images}; pass --images "
@@ -471,7 +474,7 @@ def write_synthetic(
             )
         targets = sorted(set(targets), key=names.index)
     draw = _SceneDraw(scene_mode, empty_fraction, allowed, getattr(world.spec, "objects", "fixed") == "sampled",
-                      None if targets is None else list(targets))
+                      targets)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     run = _run_record(world, scene_mode=scene_mode, seed=seed, width_px=width_px, height_px=height_px,
