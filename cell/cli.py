@@ -20,7 +20,7 @@ __all__ = ["main"]
 
 log = logging.getLogger("cell")
 
-COMMANDS = ("run", "check", "calibrate", "dataset", "train", "eval", "ablation", "report", "review")
+COMMANDS = ("run", "check", "calibrate", "dataset", "train", "verifier", "eval", "ablation", "report", "review")
 
 
 def _parser() -> argparse.ArgumentParser:

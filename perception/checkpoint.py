@@ -4,7 +4,8 @@ Contents: ``format`` (version), ``state_dict`` (model weights), ``model_config``
 config, see `perception.model.resolve_config`), ``class_names`` (index 0 = background),
 ``metrics``, ``command`` (the command line that trained it), ``seed``, ``epoch``, optionally
 ``detection`` (the calibrated presence threshold, see `perception.calibrate`; a checkpoint without one
-reports every detection) and, for resuming, ``optimizer`` / ``scheduler`` / ``scaler`` state dicts.
+reports every detection), optionally ``verifier`` (a crop verifier, `perception.verifier`) and, for
+resuming, ``optimizer`` / ``scheduler`` / ``scaler`` state dicts.
 Saved atomically (write to a temporary file beside the target, then `os.replace`), loaded with
 ``torch.load(weights_only=True)`` so a checkpoint cannot run code.
 """
@@ -34,7 +35,9 @@ __all__ = [
     "network_and_classes",
     "recorded_training_objects",
     "save_checkpoint",
+    "save_state",
     "store_detection",
+    "with_verifier",
 ]
 
 log = logging.getLogger(__name__)
@@ -129,6 +132,11 @@ def _write(path: str | Path, ckpt: dict[str, Any]) -> Path:
     return path
 
 
+def save_state(path: str | Path, state: dict[str, Any]) -> Path:
+    """Write a plain dict of tensors and primitives (e.g. a run's resumable state) atomically, as a checkpoint."""
+    return _write(path, state)
+
+
 def store_detection(path: str | Path, detection: dict[str, Any]) -> Path:
     """Record a calibrated presence threshold (``detection``, see `save_checkpoint`) in the checkpoint at `path`,
     keeping everything else in it; written atomically. Returns the path."""
@@ -143,6 +151,25 @@ def store_detection(path: str | Path, detection: dict[str, Any]) -> Path:
         ) from exc
     log.info("stored the presence threshold in %s", path)
     return Path(path)
+
+
+def with_verifier(source: str | Path, path: str | Path, verifier: dict[str, Any]) -> Path:
+    """Write the checkpoint at `source` to `path` (atomically) with a crop verifier (``verifier``: ``config``,
+    ``state_dict`` and plain ``metrics``, ``command``, see `perception.verifier`) in place of any it had.
+    Its presence threshold is dropped: it was chosen on another score and must be chosen again."""
+    ckpt = load_checkpoint(source)
+    ckpt.pop("detection", None)
+    ckpt.pop("verifier", None)
+    ckpt["verifier"] = {
+        "config": _plain(verifier["config"]),
+        "state_dict": {k: v.detach().cpu() for k, v in verifier["state_dict"].items()},
+        "metrics": _plain(verifier.get("metrics", {})),
+        "command": str(verifier.get("command", "")),
+    }
+    try:
+        return _write(path, ckpt)
+    except OSError as exc:
+        raise PerceptionError(f"cannot write {str(path)!r} ({exc.strerror or exc}); choose a writable --out") from exc
 
 
 def _plain(value: Any) -> Any:

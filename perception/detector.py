@@ -6,7 +6,9 @@ whose centre lies on its predicted mask. With a ``target`` the attention runs fo
 A checkpoint with a calibrated presence threshold (`perception.calibrate`, chosen on held-out images so
 that a class absent from the image is rarely reported) drops objects whose presence (the mean
 probability of their class over their mask, `Detection.presence`) is below it; a checkpoint without one
-reports every object found, as before calibration existed.
+reports every object found, as before calibration existed. A checkpoint with a crop verifier
+(`perception.verifier`, trained by `cell verifier`) multiplies each presence by the verifier's probability
+of the class, and its threshold is chosen on that product.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from cell.core.errors import PerceptionError
 from perception.checkpoint import model_from_checkpoint, network_and_classes, recorded_training_objects
 from perception.grasp import Detection, GraspRect
 from perception.model import AttentionGraspNet
+from perception.verifier import CropVerifier
 
 __all__ = ["MIN_OBJECT_FRACTION", "Detection", "GraspDetector", "fuse_batchnorm"]
 
@@ -66,6 +69,7 @@ class GraspDetector:
         input_width_px: int | None = None,
         info: dict | None = None,
         presence_threshold: float | None = None,
+        verifier: CropVerifier | None = None,
     ) -> None:
         net, names = network_and_classes(model, class_names, "GraspDetector")
         if not 0.0 <= min_object_fraction < 1.0:
@@ -83,6 +87,16 @@ class GraspDetector:
         if presence_threshold is not None and not 0.0 <= presence_threshold <= 1.0:
             raise PerceptionError(f"presence_threshold must be in [0, 1], got {presence_threshold}")
         self.presence_threshold = None if presence_threshold is None else float(presence_threshold)
+        if verifier is not None:
+            if verifier.n_classes != len(names):
+                raise PerceptionError(
+                    f"the verifier knows {verifier.n_classes} classes, the detector {len(names)}: train it for this "
+                    "checkpoint with `cell verifier`"
+                )
+            if verifier.input == "rgbd" and not self.model.needs_depth:
+                raise PerceptionError("the verifier takes RGB-D crops but the detector's model is RGB")
+            verifier = copy.deepcopy(verifier).to(self.device).eval()
+        self.verifier = verifier
 
     @classmethod
     def from_checkpoint(
@@ -103,6 +117,15 @@ class GraspDetector:
         )
         pre = ckpt.get("preprocess") or {}
         detection = dict(ckpt.get("detection") or {})
+        verifier = None
+        if ckpt.get("verifier"):
+            try:
+                verifier = CropVerifier.from_config(dict(ckpt["verifier"]["config"]))
+                verifier.load_state_dict(ckpt["verifier"]["state_dict"])
+            except (KeyError, TypeError, RuntimeError) as e:
+                raise PerceptionError(
+                    f"{path}: its verifier cannot be loaded ({e}); train it again with `cell verifier`"
+                ) from None
         info = {
             "backbone": ckpt["model_config"].get("backbone"),
             "epoch": ckpt.get("epoch"),
@@ -111,11 +134,12 @@ class GraspDetector:
             "seed": ckpt.get("seed"),
             "training_objects": recorded_training_objects(ckpt),
             "detection": detection,
+            "verifier": {k: v for k, v in (ckpt.get("verifier") or {}).items() if k != "state_dict"},
         }
         return cls(
             model, ckpt["class_names"], device=device, min_object_fraction=min_object_fraction,
             input_width_px=pre.get("input_width_px"), info=info,
-            presence_threshold=detection.get("presence_threshold"),
+            presence_threshold=detection.get("presence_threshold"), verifier=verifier,
         )
 
     def without_threshold(self) -> GraspDetector:
@@ -147,6 +171,8 @@ class GraspDetector:
                 "per 100" if "images" in det and "max_false_per_100_images" in det else ""
             )
             threshold = f"; presence threshold {self.presence_threshold:.3f}{where}"
+        if self.verifier is not None:
+            threshold += "; crop verifier (presence = segmentation x verifier)"
         return (
             f"{self.info.get('backbone', '?')} backbone, {'RGB-D' if self.needs_depth else 'RGB'} input, "
             f"{len(self.object_classes)} classes, epoch {self.info.get('epoch', '?')}{acc}{size}{threshold}"
@@ -235,15 +261,28 @@ class GraspDetector:
         x = self._to_tensor(net_rgb)
         h, w = net_rgb.shape[:2]
         min_px = max(1, round(self.min_object_fraction * h * w))
+        # With a verifier the threshold is on presence x verifier probability (<= presence), so objects below it
+        # on presence alone are dropped before their grasp pass as without one.
         found, labels = self.model.predict(
             x, target_class=class_id, min_object_px=min_px, return_labels=True, top_k=top_k,
             depth_m=depth, min_presence=self.presence_threshold,
         )
+        objects = found[0]
+        verified: list[float | None] = [None] * len(objects)
+        if self.verifier is not None and objects:
+            verified = self.verifier.class_probabilities(
+                net_rgb, None if depth is None else depth[0].cpu().numpy(),
+                [np.asarray(o.mask, bool) for o in objects], [o.class_id for o in objects],
+            )
+        presence = [o.presence if v is None else o.presence * v for o, v in zip(objects, verified, strict=True)]
+        keep = [i for i in range(len(objects))
+                if self.presence_threshold is None or presence[i] >= self.presence_threshold]
         labels_np = labels[0].cpu().numpy()
         if scale == 1.0:
             detections = [
-                Detection(self.class_names[o.class_id], o.score, o.mask, o.grasp, o.alternatives, o.presence)
-                for o in found[0]
+                Detection(self.class_names[objects[i].class_id], objects[i].score, objects[i].mask, objects[i].grasp,
+                          objects[i].alternatives, presence[i], verified[i])
+                for i in keep
             ]
             return detections, labels_np
         inv = 1.0 / scale
@@ -251,9 +290,12 @@ class GraspDetector:
         def up(g: GraspRect) -> GraspRect:
             return GraspRect(g.x * inv, g.y * inv, g.angle_rad, g.opening_px * inv, g.jaw_px * inv)
 
-        for o in found[0]:
+        for i in keep:
+            o = objects[i]
             mask = cv2.resize(np.asarray(o.mask, np.uint8), (W, H), interpolation=cv2.INTER_NEAREST).astype(bool)
             alts = tuple((s, up(g)) for s, g in o.alternatives)
-            detections.append(Detection(self.class_names[o.class_id], o.score, mask, up(o.grasp), alts, o.presence))
+            detections.append(
+                Detection(self.class_names[o.class_id], o.score, mask, up(o.grasp), alts, presence[i], verified[i])
+            )
         labels_full = cv2.resize(labels_np.astype(np.int32), (W, H), interpolation=cv2.INTER_NEAREST)
         return detections, labels_full.astype(labels_np.dtype)

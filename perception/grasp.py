@@ -228,8 +228,11 @@ class Detection:
     # The next-best grasps on the same object as (score, GraspRect), best first (`top_k` > 1).
     alternatives: tuple[tuple[float, GraspRect], ...] = ()
     # How sure the segmentation is that the object is of this class: the mean probability of the class over
-    # its mask, in [0, 1]. The calibrated threshold (`perception.calibrate`) is compared with it.
+    # its mask, in [0, 1], times `verifier_probability` when the checkpoint has a crop verifier. The calibrated
+    # threshold (`perception.calibrate`) is compared with it.
     presence: float = 1.0
+    # The crop verifier's probability of this class (`perception.verifier`); None without a verifier.
+    verifier_probability: float | None = None
 
     def candidates(self) -> list[tuple[float, GraspRect]]:
         """The chosen grasp then the alternatives, as (score, GraspRect)."""

@@ -339,3 +339,93 @@ def test_bad_inputs_are_one_line(argv, message, capsys):
     code = main(argv)
     err = capsys.readouterr().err
     assert code != 0 and message in err and "Traceback" not in err
+
+
+@pytest.fixture(scope="module")
+def rgbd_checkpoint(synth_dir, tmp_path_factory):
+    """A tiny RGB-D checkpoint trained one epoch on synth_dir (128 px wide)."""
+    tmp = tmp_path_factory.mktemp("rgbd")
+    cfg = tmp / "rgbd.yaml"
+    cfg.write_text("model: {backbone: resnet18, width: 0.25, input: rgbd}\nepochs: 1\nlr: 1.0e-3\n"
+                   "batch_size: 4\ninput_size: 64\nval_max_images: 2\n")
+    assert main(["train", "--config", str(cfg), "--data", str(synth_dir), "--out", str(tmp / "run"),
+                 "--no-progress"]) == 0
+    return tmp / "run" / "best.pt"
+
+
+def _verifier_args(ckpt, data, out, *extra):
+    return ["verifier", "--checkpoint", str(ckpt), "--data", str(data), "--out", str(out), "--epochs", "2",
+            "--detections", "3", "--no-progress", *extra]
+
+
+def test_verifier_writes_the_checkpoint_with_its_threshold(rgbd_checkpoint, synth_dir, tmp_path, capsys):
+    """`cell verifier` crops the objects and detections, trains, writes a new checkpoint holding the verifier and
+    the command, chooses its threshold on --choose, and leaves the source checkpoint as it was."""
+    from perception.checkpoint import load_checkpoint
+
+    source = load_checkpoint(rgbd_checkpoint)
+    out = tmp_path / "v" / "verified.pt"
+    assert main(_verifier_args(rgbd_checkpoint, synth_dir, out, "--choose", str(synth_dir))) == 0
+    text = capsys.readouterr().out
+    assert "crops, per class" in text and "epoch 2/2" in text and f"stored in {out}" in text
+    ck = load_checkpoint(out)
+    assert ck["verifier"]["config"]["input"] == "rgbd" and "cell verifier" in ck["verifier"]["command"]
+    assert ck["verifier"]["metrics"]["epoch"] == 2 and sum(ck["verifier"]["metrics"]["per_class_crops"]) > 8
+    assert ck["detection"]["images"] == 8 and ck["detection"]["data"] == f"{synth_dir} (all)"
+    assert ck["state_dict"].keys() == source["state_dict"].keys()
+    assert load_checkpoint(rgbd_checkpoint).get("detection") == source.get("detection")
+    assert not out.with_name(out.name + ".partial").exists()
+    assert main(["eval", "--checkpoint", str(out), "--data", str(synth_dir), "--max-images", "2"]) == 0
+    assert "crop verifier" in capsys.readouterr().out
+
+
+def test_an_interrupted_verifier_resumes_to_the_same_weights(rgbd_checkpoint, synth_dir, tmp_path, monkeypatch,
+                                                             capsys):
+    """Ctrl-C after the first epoch keeps it in OUT.partial and says --resume; the resumed run ends with the weights
+    of a run never stopped. A leftover partial is not overwritten without --resume."""
+    import perception.verifier as verifier
+    from perception.checkpoint import load_checkpoint
+
+    whole = tmp_path / "whole.pt"
+    assert main(_verifier_args(rgbd_checkpoint, synth_dir, whole)) == 0
+    real = verifier.train_verifier
+
+    def stopped(*a, on_epoch, **kw):
+        def then_stop(epoch, metrics, state):
+            on_epoch(epoch, metrics, state)
+            raise KeyboardInterrupt
+
+        return real(*a, on_epoch=then_stop, **kw)
+
+    out = tmp_path / "stopped.pt"
+    monkeypatch.setattr(verifier, "train_verifier", stopped)
+    capsys.readouterr()
+    assert main(_verifier_args(rgbd_checkpoint, synth_dir, out)) == 130
+    assert "run the same command with --resume" in capsys.readouterr().err and not out.exists()
+    monkeypatch.setattr(verifier, "train_verifier", real)
+    assert main(_verifier_args(rgbd_checkpoint, synth_dir, out)) == 1
+    assert "holds an interrupted run" in capsys.readouterr().err
+    assert main(_verifier_args(rgbd_checkpoint, synth_dir, out, "--seed", "1", "--resume")) == 1
+    assert "was run with --seed 0" in capsys.readouterr().err
+    assert main(_verifier_args(rgbd_checkpoint, synth_dir, out, "--resume")) == 0
+    a, b = load_checkpoint(whole)["verifier"]["state_dict"], load_checkpoint(out)["verifier"]["state_dict"]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_verifier_bad_inputs_are_one_line(rgbd_checkpoint, synth_dir, tmp_path, capsys):
+    from tests.perception.writers import write_cornell
+
+    cases = [
+        (_verifier_args(rgbd_checkpoint, synth_dir, rgbd_checkpoint), "--out must differ from --checkpoint"),
+        (_verifier_args(rgbd_checkpoint, synth_dir, tmp_path / "a.pt", "--resume"), "nothing to resume"),
+        (_verifier_args(rgbd_checkpoint, synth_dir, tmp_path / "b.pt", "--epochs", "0"), "at least 1"),
+        (_verifier_args(rgbd_checkpoint, write_cornell(tmp_path / "narrow", size=(48, 64), depth="tiff"),
+                        tmp_path / "c.pt"), "images are 64 px wide, the checkpoint's network input 128 px"),
+        (_verifier_args(tmp_path / "none.pt", synth_dir, tmp_path / "d.pt"), "no checkpoint"),
+    ]
+    (tmp_path / "e.pt.partial").write_bytes(b"not a checkpoint")
+    cases.append((_verifier_args(rgbd_checkpoint, synth_dir, tmp_path / "e.pt", "--resume"), "is damaged"))
+    for argv, message in cases:
+        code = main(argv)
+        err = capsys.readouterr().err
+        assert code == 1 and message in err and "Traceback" not in err, (argv, err)

@@ -1,0 +1,178 @@
+"""The crop verifier: crops around a mask, its depth planes against the network's, training (and resuming it to
+the same weights), and the detector multiplying presence by the verifier's probability before its threshold."""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from cell.core.errors import PerceptionError
+from perception.checkpoint import load_checkpoint, save_checkpoint, store_detection, with_verifier
+from perception.detector import GraspDetector
+from perception.model import build_model, depth_channels
+from perception.verifier import CropSet, CropVerifier, crop_view, depth_planes, majority_label, train_verifier
+
+CLASSES = ["background", "cup", "mouse", "stapler"]
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def test_crop_centres_the_mask_and_scales_it_to_the_crop() -> None:
+    """The crop is a square of margin x the mask's longer side (+6 px) around its centre, scaled to crop_px."""
+    rgb = np.zeros((120, 160, 3), np.uint8)
+    mask = np.zeros((120, 160), bool)
+    mask[40:60, 30:90] = True  # 60 x 20 px, centre (60, 50)
+    rgb[mask] = (200, 10, 10)
+    image, depth, log_side = crop_view(rgb, None, mask, crop_px=48, margin=1.5)
+    side = 60 * 1.5 + 6
+    assert log_side == pytest.approx(math.log(side))
+    m = image[..., 3] > 127
+    ys, xs = np.nonzero(m)
+    assert (xs.min() + xs.max() + 1) / 2 == pytest.approx(24, abs=1) and (ys.min() + ys.max() + 1) / 2 == pytest.approx(
+        24, abs=1)
+    assert xs.max() + 1 - xs.min() == pytest.approx(60 * 48 / side, abs=1.5)
+    assert ys.max() + 1 - ys.min() == pytest.approx(20 * 48 / side, abs=1.5)
+    assert (image[m][:, :3] == (200, 10, 10)).all() and not depth.any()  # RGB crop of an RGB verifier: no depth
+    with pytest.raises(PerceptionError, match="at least one mask pixel"):
+        crop_view(rgb, None, np.zeros_like(mask), crop_px=48, margin=1.5)
+
+
+def test_depth_planes_match_the_networks_depth_channels() -> None:
+    """The verifier's depth is the network's: metres minus the median valid depth over DEPTH_SCALE_M, clipped,
+    0 and invalid where there is no reading."""
+    rng = np.random.default_rng(0)
+    d = (0.6 + 0.05 * rng.random((30, 40))).astype(np.float32)
+    d[rng.random((30, 40)) < 0.1] = np.nan
+    d[0, 0], d[0, 1], d[0, 2], d[5, 5] = np.inf, 0.0, -1.0, 5.0
+    rel, valid = depth_planes(d)
+    net = depth_channels(torch.from_numpy(d)[None]).numpy()[0]
+    assert np.allclose(rel, net[0], atol=1e-5) and np.array_equal(valid, net[1])
+    assert depth_planes(np.full((4, 4), np.nan, np.float32))[1].sum() == 0
+
+
+def test_majority_label_is_background_when_the_mask_lies_mostly_on_the_table() -> None:
+    truth = np.zeros((10, 10), np.uint8)
+    truth[:, :4] = 2
+    truth[:, 4:5] = 3
+    half = np.zeros((10, 10), bool)
+    half[:, :8] = True  # 40 mouse, 10 stapler, 30 table
+    assert majority_label(truth, half, 4) == 2
+    wide = np.ones((10, 10), bool)  # 40 + 10 object pixels against 50 of table
+    assert majority_label(truth, wide, 4) == 0
+
+
+def _shapes(n: int, seed: int) -> CropSet:
+    """Crops of two classes told apart by shape alone: a square (1) and a thin bar (2), random colours."""
+    rng = np.random.default_rng(seed)
+    images, depths, sides, labels = [], [], [], []
+    for i in range(n):
+        cls = 1 + i % 2
+        rgb = rng.integers(0, 60, (64, 64, 3), dtype=np.uint8)
+        mask = np.zeros((64, 64), bool)
+        c, r = rng.integers(24, 40, 2)
+        if cls == 1:
+            mask[r - 8:r + 8, c - 8:c + 8] = True
+        else:
+            mask[r - 2:r + 2, c - 8:c + 8] = True
+        rgb[mask] = rng.integers(80, 255, 3)
+        a, b, s = crop_view(rgb, None, mask, crop_px=16, margin=1.4)
+        images.append(a)
+        depths.append(b)
+        sides.append(s)
+        labels.append(cls)
+    return CropSet(np.stack(images), np.stack(depths), np.asarray(sides, np.float32), np.asarray(labels),
+                   np.zeros(n, bool))
+
+
+def _small() -> CropVerifier:
+    torch.manual_seed(0)
+    return CropVerifier(3, crop_px=16, widths=(8, 8, 16, 16), input="rgb")
+
+
+def test_verifier_learns_shape_and_a_resumed_run_ends_with_the_same_weights() -> None:
+    """Training tells a square from a bar whatever their colours; stopped after an epoch and resumed from the state
+    it handed over, the run ends where the uninterrupted one does."""
+    crops = _shapes(160, seed=1)
+    whole = _small()
+    states = []
+    train_verifier(crops, whole, epochs=6, seed=4, lr=1e-2, batch_size=16,
+                   on_epoch=lambda e, m, st: states.append(copy.deepcopy(st)))
+    held_out = _shapes(40, seed=2)
+    x = torch.from_numpy(held_out.image).permute(0, 3, 1, 2).float() / 255 - 0.5
+    with torch.no_grad():
+        pred = whole(x, torch.from_numpy(held_out.log_side)).argmax(1).numpy()
+    assert (pred == held_out.label).mean() >= 0.9
+
+    resumed = _small()
+    train_verifier(crops, resumed, epochs=6, seed=4, lr=1e-2, batch_size=16, state=states[0])
+    for (k, a), b in zip(whole.state_dict().items(), resumed.state_dict().values(), strict=True):
+        assert torch.equal(a, b), k
+    with pytest.raises(PerceptionError, match="same data, --epochs and --seed"):
+        train_verifier(crops, _small(), epochs=7, seed=4, lr=1e-2, batch_size=16, state=states[0])
+
+
+def _mouse_everywhere() -> torch.nn.Module:
+    torch.manual_seed(0)
+    model = build_model({"n_classes": 4, "backbone": "resnet18", "width": 0.125, "input": "rgbd"}).eval()
+    with torch.no_grad():  # every pixel a mouse, with probability e^2 / (e^2 + 3) = 0.711 everywhere
+        model.seg_head[-1].weight.zero_()
+        model.seg_head[-1].bias.copy_(torch.tensor([0.0, 0.0, 2.0, 0.0]))
+    return model
+
+
+def _sure_of(probabilities: list[float]) -> CropVerifier:
+    """A verifier that gives every crop these class probabilities."""
+    v = CropVerifier(4, input="rgbd")
+    with torch.no_grad():
+        v.head[-1].weight.zero_()
+        v.head[-1].bias.copy_(torch.log(torch.tensor(probabilities)))
+    return v.eval()
+
+
+def test_detector_thresholds_presence_times_the_verifiers_probability(tmp_path) -> None:
+    """With a verifier in the checkpoint a detection's presence is the segmentation's times the verifier's
+    probability of its class, and the stored threshold drops it on that product; writing the verifier in drops
+    the threshold chosen without it."""
+    base = save_checkpoint(tmp_path / "c.pt", model=_mouse_everywhere(), class_names=CLASSES)
+    store_detection(base, {"presence_threshold": 0.5})
+    verifier = _sure_of([0.1, 0.1, 0.6, 0.2])
+    out = with_verifier(base, tmp_path / "v.pt", {"config": verifier.config, "state_dict": verifier.state_dict(),
+                                                   "command": "cell verifier ..."})
+    ck = load_checkpoint(out)
+    assert "detection" not in ck and ck["verifier"]["command"] == "cell verifier ..."
+    assert load_checkpoint(base)["detection"]["presence_threshold"] == 0.5  # the source is left as it was
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    depth = (0.6 + 0.01 * rng.random((48, 64))).astype(np.float32)
+    found = GraspDetector.from_checkpoint(out).detect(rgb, depth_m=depth)
+    p_mouse = math.exp(2) / (math.exp(2) + 3)
+    assert [d.class_name for d in found] == ["mouse"]
+    assert found[0].verifier_probability == pytest.approx(0.6, rel=1e-4)
+    assert found[0].presence == pytest.approx(p_mouse * 0.6, rel=1e-4)
+    store_detection(out, {"presence_threshold": 0.5})  # above 0.711 x 0.6 = 0.427, below 0.711
+    strict = GraspDetector.from_checkpoint(out)
+    assert strict.detect(rgb, depth_m=depth) == [] and "crop verifier" in strict.describe()
+    assert len(strict.without_threshold().detect(rgb, depth_m=depth)) == 1
+    store_detection(out, {"presence_threshold": 0.4})
+    assert len(GraspDetector.from_checkpoint(out).detect(rgb, depth_m=depth)) == 1
+    # Without a verifier the same threshold keeps it: presence alone is 0.711.
+    assert len(GraspDetector.from_checkpoint(base).detect(rgb, depth_m=depth)) == 1
+
+
+def test_a_verifier_that_does_not_fit_the_detector_is_one_line(tmp_path) -> None:
+    base = save_checkpoint(tmp_path / "c.pt", model=_mouse_everywhere(), class_names=CLASSES)
+    wrong = CropVerifier(5, input="rgbd")
+    out = with_verifier(base, tmp_path / "v.pt", {"config": wrong.config, "state_dict": wrong.state_dict()})
+    with pytest.raises(PerceptionError, match="verifier knows 5 classes, the detector 4"):
+        GraspDetector.from_checkpoint(out)
+    ck = load_checkpoint(out)
+    ck["verifier"]["state_dict"] = {}
+    torch.save(ck, out)
+    with pytest.raises(PerceptionError, match="its verifier cannot be loaded"):
+        GraspDetector.from_checkpoint(out)
+    with pytest.raises(PerceptionError, match="verifier input must be one of"):
+        CropVerifier(4, input="depth")
