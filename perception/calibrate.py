@@ -9,7 +9,8 @@ overall, and per class per 100 images that do not hold that class -- the smalles
 true objects as possible are still reported (the recall before and after is recorded beside it).
 
 The score thresholded is a detection's presence (`Detection.presence`): the mean probability the
-segmentation gives its class over its mask. The grasp score cannot serve: on the shipped checkpoint's
+segmentation gives its class over its mask, times the crop verifier's probability of the class when the
+checkpoint has one (`perception.verifier`). The grasp score cannot serve: on the shipped checkpoint's
 held-out scenes false detections (mostly an object in an unseen tint labelled as another class) had
 grasp scores as high as true ones, so a grasp-score threshold meeting the target kept under 10 % of
 the true objects, while the presence of false detections stayed below that of nearly every true one.
