@@ -29,7 +29,7 @@ from cell.core.errors import PerceptionError
 from perception.checkpoint import model_from_checkpoint, network_and_classes, recorded_training_objects
 from perception.grasp import Detection, GraspRect
 from perception.model import AttentionGraspNet
-from perception.verifier import CropVerifier
+from perception.verifier import CropVerifier, verifier_from_entry
 
 __all__ = ["MIN_OBJECT_FRACTION", "Detection", "GraspDetector", "fuse_batchnorm"]
 
@@ -106,10 +106,13 @@ class GraspDetector:
         *,
         expected_class_names: Sequence[str] | None = None,
         min_object_fraction: float = MIN_OBJECT_FRACTION,
+        with_verifier: bool = True,
     ) -> GraspDetector:
         """Load a checkpoint written by `perception.checkpoint.save_checkpoint`.
 
         ``expected_class_names`` (e.g. from the cell config) must equal the checkpoint's list.
+        ``with_verifier=False`` leaves out a crop verifier the checkpoint holds (and the threshold chosen with it):
+        the segmentation's own detections, as `cell verifier` trains a new verifier on.
         """
         model, ckpt = model_from_checkpoint(path, device=device, expected_class_names=expected_class_names)
         log.info(
@@ -118,14 +121,10 @@ class GraspDetector:
         pre = ckpt.get("preprocess") or {}
         detection = dict(ckpt.get("detection") or {})
         verifier = None
-        if ckpt.get("verifier"):
-            try:
-                verifier = CropVerifier.from_config(dict(ckpt["verifier"]["config"]))
-                verifier.load_state_dict(ckpt["verifier"]["state_dict"])
-            except (KeyError, TypeError, RuntimeError) as e:
-                raise PerceptionError(
-                    f"{path}: its verifier cannot be loaded ({e}); train it again with `cell verifier`"
-                ) from None
+        if ckpt.get("verifier") and with_verifier:
+            verifier = verifier_from_entry(ckpt["verifier"], str(path))
+        elif ckpt.get("verifier"):
+            detection = {}  # chosen on presence x verifier, it means nothing for presence alone
         info = {
             "backbone": ckpt["model_config"].get("backbone"),
             "epoch": ckpt.get("epoch"),
@@ -134,7 +133,7 @@ class GraspDetector:
             "seed": ckpt.get("seed"),
             "training_objects": recorded_training_objects(ckpt),
             "detection": detection,
-            "verifier": {k: v for k, v in (ckpt.get("verifier") or {}).items() if k != "state_dict"},
+            "verifier": {k: v for k, v in (ckpt.get("verifier") or {}).items() if k != "state_dict" and with_verifier},
         }
         return cls(
             model, ckpt["class_names"], device=device, min_object_fraction=min_object_fraction,

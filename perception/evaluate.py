@@ -116,8 +116,9 @@ def collect(
     progress: bool = False,
     measure_latency: bool = True,
 ) -> Collected:
-    """Run `det` without its presence threshold on every image of `dataset` (or the first `max_images`)."""
-    raw = det.without_threshold()
+    """Run `det` without its presence threshold on every image of `dataset` (or the first `max_images`), after
+    checking that the dataset's classes (when it names them) are the detector's."""
+    raw = as_detector(det, dataset).without_threshold()
     n_classes = len(det.class_names)
     n = len(dataset) if max_images is None else min(len(dataset), int(max_images))
     if n == 0:

@@ -32,7 +32,8 @@ import torch.nn.functional as nnf
 from torch import nn
 
 from cell.core.errors import PerceptionError
-from perception.model import DEPTH_SCALE_M, INPUTS
+from perception.checkpoint import load_state
+from perception.model import INPUTS, depth_channels
 
 __all__ = [
     "VERIFIER_DEFAULTS",
@@ -41,26 +42,22 @@ __all__ = [
     "crop_view",
     "depth_planes",
     "gather_crops",
+    "majority_label",
     "train_verifier",
+    "verifier_from_entry",
 ]
 
 log = logging.getLogger(__name__)
 
 VERIFIER_DEFAULTS: dict[str, Any] = {"crop_px": 48, "margin": 1.4, "widths": (16, 32, 64, 128), "input": "rgbd"}
-_DEPTH_CLIP = 10.0  # as the network's depth channels (perception.model.depth_channels)
 _MIN_GT_PX = 15  # ground-truth parts smaller than this are not cropped
 
 
 def depth_planes(depth_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(H, W) metres -> (relative depth, validity), float32: the depth minus the image's median valid depth in
-    units of `DEPTH_SCALE_M`, clipped to +-10 and 0 where unknown, as the network's depth channels."""
-    d = np.asarray(depth_m, np.float32)
-    valid = np.isfinite(d) & (d > 0)
-    if not valid.any():
-        return np.zeros_like(d), np.zeros_like(d)
-    med = float(np.median(d[valid]))
-    rel = np.where(valid, np.clip((d - med) / DEPTH_SCALE_M, -_DEPTH_CLIP, _DEPTH_CLIP), 0.0)
-    return rel.astype(np.float32), valid.astype(np.float32)
+    """(H, W) metres -> (relative depth, validity), float32: the network's two depth channels
+    (`perception.model.depth_channels`)."""
+    planes = depth_channels(torch.from_numpy(np.ascontiguousarray(depth_m, np.float32))[None])[0].numpy()
+    return planes[0], planes[1]
 
 
 def crop_view(
@@ -70,29 +67,24 @@ def crop_view(
     *,
     crop_px: int,
     margin: float,
-    rng: np.random.Generator | None = None,
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """One detection's crop: a square `margin` times the mask's bounding box (plus 6 px) around its centre,
-    scaled to crop_px x crop_px. Returns (uint8 (crop_px, crop_px, 4): RGB and the mask at 255, float16
-    (crop_px, crop_px, 2): relative depth and validity, zeros for an RGB verifier, log of the side in
-    pixels). With `rng` the square is jittered in size (0.9-1.15) and position (+-8 % of its side)."""
+    scaled to crop_px x crop_px (bilinear). Returns (uint8 (crop_px, crop_px, 4): RGB and the mask at 255,
+    float16 (crop_px, crop_px, 2): relative depth and validity, zeros for an RGB verifier, log of the side in
+    pixels)."""
     ys, xs = np.nonzero(mask)
     if len(xs) == 0:
         raise PerceptionError("the verifier needs a detection with at least one mask pixel")
     x0, x1, y0, y1 = xs.min(), xs.max() + 1, ys.min(), ys.max() + 1
     cx, cy = (x0 + x1) / 2.0, (y0 + y1) / 2.0
     side = max(x1 - x0, y1 - y0) * margin + 6.0
-    if rng is not None:
-        side *= rng.uniform(0.9, 1.15)
-        cx += rng.uniform(-0.08, 0.08) * side
-        cy += rng.uniform(-0.08, 0.08) * side
     k = crop_px / side
     warp = np.array([[k, 0.0, crop_px / 2 - k * cx], [0.0, k, crop_px / 2 - k * cy]], np.float32)
 
     def cut(a: np.ndarray, interp: int) -> np.ndarray:
         return cv2.warpAffine(a, warp, (crop_px, crop_px), flags=interp, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
-    colour = cut(np.ascontiguousarray(rgb), cv2.INTER_AREA if k < 1 else cv2.INTER_LINEAR)
+    colour = cut(np.ascontiguousarray(rgb), cv2.INTER_LINEAR)
     m = cut(np.asarray(mask, np.uint8) * 255, cv2.INTER_LINEAR)
     image = np.concatenate([colour, m[..., None]], axis=2)
     if planes is None:
@@ -223,8 +215,9 @@ def gather_crops(
     rgbd: bool = True,
     progress: Callable[[str], None] | None = None,
 ) -> CropSet:
-    """Crops of every ground-truth object in `datasets` (samples with masks, at the detector's input width)
-    and of `detector`'s detections (without its threshold) on up to `detections_per_dataset` images of each."""
+    """Crops of every ground-truth part of 15 px or more in `datasets` (samples with masks) and of `detector`'s
+    detections (without its threshold) on up to `detections_per_dataset` images of each, in network-input
+    pixels: an image of another width than the detector's input is resized to it first, as the detector does."""
     rng = np.random.default_rng(seed)
     raw = detector.without_threshold()
     n_classes = len(detector.class_names)
@@ -247,11 +240,12 @@ def gather_crops(
                 raise PerceptionError(f"training the verifier needs masks; image {s.key!r} has none")
             if rgbd and s.depth_m is None:
                 raise PerceptionError(f"an RGB-D verifier needs depth; image {s.key!r} has none")
-            planes = depth_planes(s.depth_m) if rgbd else None
-            for c in np.unique(s.mask):
+            image, truth, depth = _at_width(s.image, s.mask, s.depth_m, detector.input_width_px)
+            planes = depth_planes(depth) if rgbd else None
+            for c in np.unique(truth):
                 if not 0 < c < n_classes:
                     continue
-                n, parts = cv2.connectedComponents((s.mask == c).astype(np.uint8))
+                n, parts = cv2.connectedComponents((truth == c).astype(np.uint8))
                 for j in range(1, n):
                     m = (parts == j).astype(np.uint8)
                     if m.sum() < _MIN_GT_PX:
@@ -262,17 +256,47 @@ def gather_crops(
                     elif u < 0.6:
                         m = cv2.dilate(m, kernel)
                     if m.any():
-                        add(s.image, planes, m.astype(bool), int(c), False)
+                        add(image, planes, m.astype(bool), int(c), False)
             if i in sampled:
-                for d in raw.detect(s.image, depth_m=s.depth_m):
+                for d in raw.detect(image, depth_m=depth if rgbd else None):
                     if d.mask.any():
-                        add(s.image, planes, d.mask, majority_label(s.mask, d.mask, n_classes), True)
+                        add(image, planes, d.mask, majority_label(truth, d.mask, n_classes), True)
         if progress is not None:
             progress(f"dataset {k + 1} of {len(datasets)}: {len(labels)} crops so far")
     if not labels:
         raise PerceptionError("the data holds no object to crop for the verifier (every mask is background)")
     return CropSet(np.stack(images), np.stack(depths), np.asarray(sides, np.float32), np.asarray(labels, np.int64),
                    np.asarray(from_det, bool))
+
+
+def _at_width(
+    image: np.ndarray, mask: np.ndarray, depth_m: np.ndarray | None, width: int | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """A sample resized to `width` px wide as `GraspDetector` resizes a frame (colour by area, mask and depth by
+    nearest: averaging would invent classes and heights at edges); as it is when already that wide or None."""
+    h, w = image.shape[:2]
+    if not width or width == w:
+        return image, mask, depth_m
+    size = (int(width), max(1, round(h * width / w)))
+    image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    mask = cv2.resize(np.asarray(mask), size, interpolation=cv2.INTER_NEAREST)
+    if depth_m is not None:
+        depth_m = cv2.resize(np.asarray(depth_m, np.float32), size, interpolation=cv2.INTER_NEAREST)
+    return image, mask, depth_m
+
+
+def verifier_from_entry(entry: Any, where: str) -> CropVerifier:
+    """The verifier a checkpoint stores under ``verifier`` (``config`` and ``state_dict``); PerceptionError in
+    one line when it cannot be built or loaded."""
+    try:
+        verifier = CropVerifier.from_config(dict(entry["config"]))
+        state = entry["state_dict"]
+    except (KeyError, TypeError, ValueError) as e:
+        raise PerceptionError(f"{where}: its verifier cannot be built ({type(e).__name__}: {e})") from None
+    if not isinstance(state, dict):
+        raise PerceptionError(f"{where}: its verifier has no weights")
+    load_state(verifier, state, where=f"{where}'s verifier")
+    return verifier.eval()
 
 
 def _augment(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -46,6 +47,55 @@ def main(args: argparse.Namespace) -> int:
                resume=args.resume, progress=not args.no_progress, command=command_line(args))
 
 
+_STATE_KEYS = ("state_dict", "optimizer", "scheduler", "generator", "epoch", "epochs", "steps_per_epoch", "metrics")
+
+
+def _run_identity(checkpoint: Path, data: Sequence[str], detections: int, seed: int, epochs: int) -> dict:
+    """What a resumed run must share with the stopped one (the crops' count and labels are compared after
+    cropping): the same source checkpoint file, folders, --detections, --seed and --epochs."""
+    st = checkpoint.stat()
+    return {"source": str(checkpoint.resolve()), "source_bytes": st.st_size, "data": [str(d) for d in data],
+            "detections": detections, "seed": seed, "epochs": epochs}
+
+
+def _read_partial(partial: Path, identity: dict) -> dict:
+    import torch
+
+    from cell.core.errors import PerceptionError
+
+    if not partial.is_file():
+        raise PerceptionError(f"nothing to resume: {str(partial)!r} does not exist; run without --resume")
+    try:
+        state = torch.load(partial, map_location="cpu", weights_only=True)
+    except Exception as exc:  # a damaged file: torch raises many types
+        raise PerceptionError(f"{str(partial)!r} is damaged ({type(exc).__name__}); delete it and run without "
+                              "--resume") from exc
+    if not isinstance(state, dict) or any(k not in state for k in (*_STATE_KEYS, "run")):
+        raise PerceptionError(f"{str(partial)!r} is damaged (not a verifier run's state); delete it and run without "
+                              "--resume")
+    differ = [k for k, v in identity.items() if state["run"].get(k) != v]
+    if differ:
+        was = ", ".join(f"{k} {state['run'].get(k)!r}" for k in differ)
+        raise PerceptionError(f"{str(partial)!r} was run with other settings ({was}); give the same --checkpoint, "
+                              "--data, --detections, --seed and --epochs to resume, or delete it to start afresh")
+    return state
+
+
+def _writable(out: Path) -> None:
+    from cell.core.errors import PerceptionError
+
+    if out.is_dir():
+        raise PerceptionError(f"--out {str(out)!r} is a folder; give the checkpoint file to write")
+    if out.exists():
+        raise PerceptionError(f"--out {str(out)!r} exists; delete it or choose another file (nothing was changed)")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise PerceptionError(f"cannot create the folder of --out {str(out)!r} ({exc.strerror or exc})") from exc
+    if not os.access(out.parent, os.W_OK):
+        raise PerceptionError(f"cannot write into {str(out.parent)!r}; choose a writable --out")
+
+
 def run(
     checkpoint: str | Path,
     data: Sequence[str],
@@ -61,7 +111,8 @@ def run(
     command: str = "",
 ) -> int:
     """Gather crops of `data` with the detector of `checkpoint`, train a verifier, write `out` with it and (with
-    `choose`) its presence threshold. The training state is kept in OUT.partial after every epoch."""
+    `choose`) its presence threshold. The training state is kept in OUT.partial after every epoch. Every setting
+    and folder is checked before anything is cropped or written."""
     import torch
 
     from cell.core.errors import PerceptionError
@@ -69,58 +120,64 @@ def run(
     from perception.checkpoint import save_state, store_detection, with_verifier
     from perception.datasets import open_dataset
     from perception.detector import GraspDetector
-    from perception.evaluate import collect
+    from perception.evaluate import as_detector, collect
     from perception.verifier import CropVerifier, gather_crops, train_verifier
 
     if epochs < 1:
         raise PerceptionError(f"--epochs must be at least 1, got {epochs}")
     if detections < 0:
         raise PerceptionError(f"--detections must be 0 or more, got {detections}")
-    out = Path(out)
-    if out.resolve() == Path(checkpoint).resolve():
+    if max_false_per_100 is not None and (choose is None or not max_false_per_100 >= 0):
+        raise PerceptionError("--max-false-per-100 needs --choose and a value of 0 or more, got "
+                              f"{max_false_per_100}{'' if choose else ' without --choose'}")
+    checkpoint, out = Path(checkpoint), Path(out)
+    if out.resolve() == checkpoint.resolve():
         raise PerceptionError("--out must differ from --checkpoint: the verifier is written to a new checkpoint")
+    _writable(out)
     partial = out.with_name(out.name + ".partial")
+    det = GraspDetector.from_checkpoint(checkpoint, with_verifier=False)  # crops of the segmentation's detections
+    identity = _run_identity(checkpoint, data, detections, seed, epochs)
     state = None
     if resume:
-        if not partial.is_file():
-            raise PerceptionError(f"nothing to resume: {str(partial)!r} does not exist; run without --resume")
-        try:
-            state = torch.load(partial, map_location="cpu", weights_only=True)
-        except Exception as exc:  # a damaged file: torch raises many types
-            raise PerceptionError(f"{str(partial)!r} is damaged ({type(exc).__name__}); run without --resume") from exc
-        if state.get("seed") != seed or state.get("data") != [str(d) for d in data]:
-            raise PerceptionError(
-                f"{str(partial)!r} was run with --seed {state.get('seed')} on {state.get('data')}; give the same "
-                "--data and --seed to resume, or run without --resume"
-            )
+        state = _read_partial(partial, identity)
     elif partial.exists():
         raise PerceptionError(
             f"{str(partial)!r} holds an interrupted run: continue it with --resume, or delete it to start afresh"
         )
-
-    det = GraspDetector.from_checkpoint(checkpoint)
-    det.verifier = None  # the crops are the segmentation's own detections
     rgbd = det.needs_depth
     sets = []
     for d in data:
         ds = open_dataset(d, "all", load_depth=rgbd)
-        width = ds[0].image.shape[1] if len(ds) else None
-        if det.input_width_px and width != det.input_width_px:
-            raise PerceptionError(
-                f"{d}: images are {width} px wide, the checkpoint's network input {det.input_width_px} px; give the "
-                "folders it was trained on (the verifier crops in network-input pixels)"
-            )
+        if len(ds) == 0:
+            raise PerceptionError(f"{d} holds no images")
+        as_detector(det, ds)  # its classes must be the checkpoint's
         sets.append(ds)
+    held_out = None
+    if choose is not None:
+        held_out = open_dataset(choose, "all", load_depth=rgbd)
+        as_detector(det, held_out)
+        if len(held_out) == 0 or (rgbd and held_out[0].depth_m is None):
+            raise PerceptionError(f"--choose {choose}: the threshold needs images with masks"
+                                  + (" and depth" if rgbd else ""))
+
     print(f"cropping the objects of {len(sets)} folders (and the detections on up to {detections} images of each)")
     crops = gather_crops(det, sets, detections_per_dataset=detections, seed=seed, rgbd=rgbd, progress=print)
-    print(f"{len(crops)} crops, per class {crops.counts(len(det.class_names))}")
+    counts = crops.counts(len(det.class_names))
+    identity.update(crops=len(crops), labels=counts)
+    if state is not None and (state["run"].get("crops"), state["run"].get("labels")) != (len(crops), counts):
+        raise PerceptionError(f"the folders now give {len(crops)} crops, the stopped run had "
+                              f"{state['run'].get('crops')}: they changed; delete {str(partial)!r} to start afresh")
+    print(f"{len(crops)} crops ({int(crops.from_detector.sum())} of detections), per class {counts}")
     torch.manual_seed(seed)  # the verifier's first weights: the same command trains the same verifier
     verifier = CropVerifier(len(det.class_names), input="rgbd" if rgbd else "rgb")
 
     def on_epoch(epoch: int, metrics: dict, st: dict) -> None:
-        save_state(partial, {**st, "seed": seed, "data": [str(d) for d in data]})
+        try:
+            save_state(partial, {**st, "run": identity})
+        except OSError as exc:
+            raise PerceptionError(f"cannot write {str(partial)!r} ({exc.strerror or exc})") from exc
         print(f"epoch {epoch}/{epochs}: loss {metrics['loss']:.3f}, accuracy {metrics['train_accuracy'] * 100:.1f}% "
-            f"on augmented crops ({metrics['seconds']:.0f} s)")
+              f"on augmented crops ({metrics['seconds']:.0f} s)")
 
     logging.getLogger("perception.verifier").setLevel(logging.WARNING)
     try:
@@ -129,19 +186,23 @@ def run(
         kept = "its finished epochs are kept in " + repr(str(partial)) if partial.exists() else "no epoch had finished"
         print(f"cell: interrupted; {kept}: run the same command with --resume", file=sys.stderr)
         return 130
+    metrics = {**metrics, "per_class_crops": counts, "detection_crops": int(crops.from_detector.sum())}
     with_verifier(checkpoint, out, {"config": verifier.config, "state_dict": verifier.state_dict(),
-                                    "metrics": {**metrics, "per_class_crops": crops.counts(len(det.class_names))},
-                                    "command": command})
+                                    "metrics": metrics, "command": command})
     partial.unlink(missing_ok=True)
     print(f"wrote {out} (the detector of {checkpoint} with its crop verifier)")
-    if choose is None:
-        print("no --choose: the checkpoint has no presence threshold and reports every detection; choose one with "
-              f"`cell eval --checkpoint {out} --data HELD_OUT --set-threshold`")
+    later = f"choose one with `cell eval --checkpoint {out} --data HELD_OUT --set-threshold`"
+    if held_out is None:
+        print(f"no --choose: the checkpoint has no presence threshold and reports every detection; {later}")
         return 0
-    verified = GraspDetector.from_checkpoint(out)
-    ds = open_dataset(choose, "all", load_depth=rgbd)
-    limit = MAX_FALSE_PER_100_IMAGES if max_false_per_100 is None else max_false_per_100
-    cal = choose_threshold(collect(verified, ds, progress=progress), limit, data=f"{choose} (all)")
-    store_detection(out, cal.to_dict())
+    try:
+        verified = GraspDetector.from_checkpoint(out)
+        limit = MAX_FALSE_PER_100_IMAGES if max_false_per_100 is None else max_false_per_100
+        cal = choose_threshold(collect(verified, held_out, progress=progress), limit, data=f"{choose} (all)")
+        store_detection(out, cal.to_dict())
+    except (PerceptionError, KeyboardInterrupt) as exc:
+        why = "interrupted" if isinstance(exc, KeyboardInterrupt) else str(exc)
+        print(f"cell: {out} is written without a presence threshold ({why}); {later}", file=sys.stderr)
+        return 130 if isinstance(exc, KeyboardInterrupt) else 1
     print(f"stored in {out}: {cal.describe()}")
     return 0

@@ -367,10 +367,12 @@ def test_verifier_writes_the_checkpoint_with_its_threshold(rgbd_checkpoint, synt
     out = tmp_path / "v" / "verified.pt"
     assert main(_verifier_args(rgbd_checkpoint, synth_dir, out, "--choose", str(synth_dir))) == 0
     text = capsys.readouterr().out
-    assert "crops, per class" in text and "epoch 2/2" in text and f"stored in {out}" in text
+    assert "of detections), per class" in text and "epoch 2/2" in text and f"stored in {out}" in text
     ck = load_checkpoint(out)
     assert ck["verifier"]["config"]["input"] == "rgbd" and "cell verifier" in ck["verifier"]["command"]
-    assert ck["verifier"]["metrics"]["epoch"] == 2 and sum(ck["verifier"]["metrics"]["per_class_crops"]) > 8
+    metrics = ck["verifier"]["metrics"]
+    assert metrics["epoch"] == 2 and sum(metrics["per_class_crops"]) > 8
+    assert f"({metrics['detection_crops']} of detections)" in text
     assert ck["detection"]["images"] == 8 and ck["detection"]["data"] == f"{synth_dir} (all)"
     assert ck["state_dict"].keys() == source["state_dict"].keys()
     assert load_checkpoint(rgbd_checkpoint).get("detection") == source.get("detection")
@@ -405,27 +407,53 @@ def test_an_interrupted_verifier_resumes_to_the_same_weights(rgbd_checkpoint, sy
     monkeypatch.setattr(verifier, "train_verifier", real)
     assert main(_verifier_args(rgbd_checkpoint, synth_dir, out)) == 1
     assert "holds an interrupted run" in capsys.readouterr().err
-    assert main(_verifier_args(rgbd_checkpoint, synth_dir, out, "--seed", "1", "--resume")) == 1
-    assert "was run with --seed 0" in capsys.readouterr().err
+    for other, named in ((["--seed", "1"], "seed 0"), (["--detections", "0"], "detections 3")):
+        assert main(_verifier_args(rgbd_checkpoint, synth_dir, out, *other, "--resume")) == 1
+        err = capsys.readouterr().err
+        assert "was run with other settings" in err and named in err, err
     assert main(_verifier_args(rgbd_checkpoint, synth_dir, out, "--resume")) == 0
+    text = capsys.readouterr().out
+    assert "epoch 2/2" in text and "epoch 1/2" not in text  # it went on from the stopped epoch
     a, b = load_checkpoint(whole)["verifier"]["state_dict"], load_checkpoint(out)["verifier"]["state_dict"]
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
-def test_verifier_bad_inputs_are_one_line(rgbd_checkpoint, synth_dir, tmp_path, capsys):
+def test_verifier_bad_inputs_are_one_line_before_anything_is_cropped(rgbd_checkpoint, synth_dir, tmp_path,
+                                                                      monkeypatch, capsys):
+    """Every bad setting or folder is one line and exit 1 before any crop is taken or file written."""
+    import perception.verifier as verifier
     from tests.perception.writers import write_cornell
 
+    def never(*a, **kw):
+        raise AssertionError("cropped before every input was checked")
+
+    monkeypatch.setattr(verifier, "gather_crops", never)
+    (tmp_path / "exists.pt").write_bytes(b"kept")
+    (tmp_path / "folder.pt").mkdir()
+    (tmp_path / "file").write_text("")
+    other_classes = write_cornell(tmp_path / "other", size=(96, 128), depth="tiff")
     cases = [
         (_verifier_args(rgbd_checkpoint, synth_dir, rgbd_checkpoint), "--out must differ from --checkpoint"),
         (_verifier_args(rgbd_checkpoint, synth_dir, tmp_path / "a.pt", "--resume"), "nothing to resume"),
         (_verifier_args(rgbd_checkpoint, synth_dir, tmp_path / "b.pt", "--epochs", "0"), "at least 1"),
-        (_verifier_args(rgbd_checkpoint, write_cornell(tmp_path / "narrow", size=(48, 64), depth="tiff"),
-                        tmp_path / "c.pt"), "images are 64 px wide, the checkpoint's network input 128 px"),
+        (_verifier_args(rgbd_checkpoint, synth_dir, tmp_path / "b.pt", "--max-false-per-100", "2"),
+         "needs --choose"),
+        (_verifier_args(rgbd_checkpoint, other_classes, tmp_path / "c.pt"), "differ from the detector's"),
+        (_verifier_args(rgbd_checkpoint, synth_dir, tmp_path / "c.pt", "--choose", str(other_classes)),
+         "differ from the detector's"),
+        (_verifier_args(rgbd_checkpoint, synth_dir, tmp_path / "c.pt", "--choose", str(tmp_path / "nowhere")),
+         "does not exist"),
         (_verifier_args(tmp_path / "none.pt", synth_dir, tmp_path / "d.pt"), "no checkpoint"),
+        (_verifier_args(rgbd_checkpoint, synth_dir, tmp_path / "exists.pt"), "exists; delete it"),
+        (_verifier_args(rgbd_checkpoint, synth_dir, tmp_path / "folder.pt"), "is a folder"),
+        (_verifier_args(rgbd_checkpoint, synth_dir, tmp_path / "file" / "x.pt"), "cannot create the folder"),
     ]
     (tmp_path / "e.pt.partial").write_bytes(b"not a checkpoint")
     cases.append((_verifier_args(rgbd_checkpoint, synth_dir, tmp_path / "e.pt", "--resume"), "is damaged"))
+    torch.save([1, 2], tmp_path / "f.pt.partial")
+    cases.append((_verifier_args(rgbd_checkpoint, synth_dir, tmp_path / "f.pt", "--resume"), "is damaged"))
     for argv, message in cases:
         code = main(argv)
         err = capsys.readouterr().err
-        assert code == 1 and message in err and "Traceback" not in err, (argv, err)
+        assert code == 1 and message in err and len(err.strip().splitlines()) == 1, (argv, err)
+    assert (tmp_path / "exists.pt").read_bytes() == b"kept" and (tmp_path / "e.pt.partial").is_file()

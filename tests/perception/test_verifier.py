@@ -6,6 +6,7 @@ from __future__ import annotations
 import copy
 import math
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -13,8 +14,17 @@ import torch
 from cell.core.errors import PerceptionError
 from perception.checkpoint import load_checkpoint, save_checkpoint, store_detection, with_verifier
 from perception.detector import GraspDetector
-from perception.model import build_model, depth_channels
-from perception.verifier import CropSet, CropVerifier, crop_view, depth_planes, majority_label, train_verifier
+from perception.model import DEPTH_SCALE_M, build_model, depth_channels
+from perception.verifier import (
+    CropSet,
+    CropVerifier,
+    crop_view,
+    depth_planes,
+    gather_crops,
+    majority_label,
+    train_verifier,
+)
+from tests.perception.writers import write_cornell
 
 CLASSES = ["background", "cup", "mouse", "stapler"]
 
@@ -41,16 +51,17 @@ def test_crop_centres_the_mask_and_scales_it_to_the_crop() -> None:
         crop_view(rgb, None, np.zeros_like(mask), crop_px=48, margin=1.5)
 
 
-def test_depth_planes_match_the_networks_depth_channels() -> None:
-    """The verifier's depth is the network's: metres minus the median valid depth over DEPTH_SCALE_M, clipped,
-    0 and invalid where there is no reading."""
-    rng = np.random.default_rng(0)
-    d = (0.6 + 0.05 * rng.random((30, 40))).astype(np.float32)
-    d[rng.random((30, 40)) < 0.1] = np.nan
-    d[0, 0], d[0, 1], d[0, 2], d[5, 5] = np.inf, 0.0, -1.0, 5.0
+def test_depth_planes_are_heights_over_the_table_in_the_networks_units() -> None:
+    """The verifier's depth is the network's: an object 5 cm above a table at 0.70 m reads -1 (DEPTH_SCALE_M),
+    the table 0, a hole 0 and invalid, a reading far off the table clipped to 10."""
+    d = np.full((20, 30), 0.70, np.float32)
+    d[5:10, 5:10] = 0.65
+    d[0, 0], d[0, 1], d[19, 29] = np.nan, 0.0, 5.0
     rel, valid = depth_planes(d)
+    assert rel[7, 7] == pytest.approx(-0.05 / DEPTH_SCALE_M) and rel[15, 15] == 0.0 and rel[19, 29] == 10.0
+    assert valid[0, 0] == valid[0, 1] == 0.0 and rel[0, 0] == 0.0 and valid[15, 15] == 1.0
     net = depth_channels(torch.from_numpy(d)[None]).numpy()[0]
-    assert np.allclose(rel, net[0], atol=1e-5) and np.array_equal(valid, net[1])
+    assert np.array_equal(rel, net[0]) and np.array_equal(valid, net[1])
     assert depth_planes(np.full((4, 4), np.nan, np.float32))[1].sum() == 0
 
 
@@ -108,9 +119,17 @@ def test_verifier_learns_shape_and_a_resumed_run_ends_with_the_same_weights() ->
     assert (pred == held_out.label).mean() >= 0.9
 
     resumed = _small()
-    train_verifier(crops, resumed, epochs=6, seed=4, lr=1e-2, batch_size=16, state=states[0])
+    epochs_run = []
+    train_verifier(crops, resumed, epochs=6, seed=4, lr=1e-2, batch_size=16, state=states[0],
+                   on_epoch=lambda e, m, st: epochs_run.append(e))
+    assert epochs_run == [2, 3, 4, 5, 6]  # it went on from the state, not from the start
     for (k, a), b in zip(whole.state_dict().items(), resumed.state_dict().values(), strict=True):
         assert torch.equal(a, b), k
+    moved = copy.deepcopy(states[0])
+    moved["state_dict"] = {k: v + 0.01 if v.is_floating_point() else v for k, v in moved["state_dict"].items()}
+    other = _small()
+    train_verifier(crops, other, epochs=6, seed=4, lr=1e-2, batch_size=16, state=moved)
+    assert not torch.equal(other.head[-1].weight, whole.head[-1].weight)  # the state's weights are the start
     with pytest.raises(PerceptionError, match="same data, --epochs and --seed"):
         train_verifier(crops, _small(), epochs=7, seed=4, lr=1e-2, batch_size=16, state=states[0])
 
@@ -163,16 +182,71 @@ def test_detector_thresholds_presence_times_the_verifiers_probability(tmp_path) 
     assert len(GraspDetector.from_checkpoint(base).detect(rgb, depth_m=depth)) == 1
 
 
+def test_the_verifier_sees_the_frame_as_the_network_does(tmp_path) -> None:
+    """A frame wider than the network's input is cropped for the verifier after the resize, at network-input
+    pixels: its probability is the one the verifier gives the resized image, depth and mask."""
+    model = _mouse_everywhere()
+    base = save_checkpoint(tmp_path / "c.pt", model=model, class_names=CLASSES, preprocess={"input_width_px": 64})
+    torch.manual_seed(3)
+    verifier = CropVerifier(4, input="rgbd").eval()  # random weights: its output depends on what it is shown
+    out = with_verifier(base, tmp_path / "v.pt", {"config": verifier.config, "state_dict": verifier.state_dict()})
+    rng = np.random.default_rng(1)
+    rgb = rng.integers(0, 255, (96, 128, 3), dtype=np.uint8)
+    depth = (0.6 + 0.05 * rng.random((96, 128))).astype(np.float32)
+    (found,) = GraspDetector.from_checkpoint(out).detect(rgb, depth_m=depth)
+    assert found.mask.shape == (96, 128)
+    small = cv2.resize(rgb, (64, 48), interpolation=cv2.INTER_AREA)
+    small_depth = cv2.resize(depth, (64, 48), interpolation=cv2.INTER_NEAREST)
+    mask = np.ones((48, 64), bool)  # every pixel a mouse
+    expected = verifier.class_probabilities(small, small_depth, [mask], [2])[0]
+    assert found.verifier_probability == pytest.approx(expected, rel=1e-5)
+    assert verifier.class_probabilities(rgb, depth, [np.ones((96, 128), bool)], [2])[0] != pytest.approx(expected)
+
+
+def test_gather_crops_labels_objects_and_detections_at_network_width(tmp_path) -> None:
+    """Every ground-truth object gives a crop with its class; each detection one with the class under most of
+    its mask (the table when it covers half or more); images wider than the network's input are resized first."""
+    from perception.datasets import open_dataset
+
+    root = write_cornell(tmp_path / "d", n_images=4, size=(48, 128), classes=CLASSES, depth="tiff")
+    ds = open_dataset(root, "all", load_depth=True)
+    path = save_checkpoint(tmp_path / "c.pt", model=_mouse_everywhere(), class_names=CLASSES,
+                           preprocess={"input_width_px": 64})
+    det = GraspDetector.from_checkpoint(path)
+    crops = gather_crops(det, [ds], detections_per_dataset=2, seed=0)
+    truth = [int(ds[i].mask.max()) for i in range(4)]
+    assert crops.label[~crops.from_detector].tolist() == truth
+    # A mouse over the whole frame lies mostly on the table: labelled background, two images sampled.
+    assert crops.label[crops.from_detector].tolist() == [0, 0]
+    full = gather_crops(GraspDetector.from_checkpoint(save_checkpoint(
+        tmp_path / "w.pt", model=_mouse_everywhere(), class_names=CLASSES)), [ds], detections_per_dataset=0, seed=0)
+    assert np.allclose(crops.log_side[~crops.from_detector] - full.log_side, math.log(0.5), atol=0.2)
+    assert crops.image.shape[1:] == (48, 48, 4) and crops.depth.dtype == np.float16 and crops.depth[..., 1].any()
+    no_depth = open_dataset(root, "all", load_depth=False)
+    with pytest.raises(PerceptionError, match="needs depth"):
+        gather_crops(det, [no_depth], detections_per_dataset=0, seed=0)
+
+
 def test_a_verifier_that_does_not_fit_the_detector_is_one_line(tmp_path) -> None:
     base = save_checkpoint(tmp_path / "c.pt", model=_mouse_everywhere(), class_names=CLASSES)
     wrong = CropVerifier(5, input="rgbd")
     out = with_verifier(base, tmp_path / "v.pt", {"config": wrong.config, "state_dict": wrong.state_dict()})
-    with pytest.raises(PerceptionError, match="verifier knows 5 classes, the detector 4"):
-        GraspDetector.from_checkpoint(out)
+    cases = [("verifier knows 5 classes, the detector 4", None)]
     ck = load_checkpoint(out)
     ck["verifier"]["state_dict"] = {}
-    torch.save(ck, out)
-    with pytest.raises(PerceptionError, match="its verifier cannot be loaded"):
-        GraspDetector.from_checkpoint(out)
+    cases.append(("verifier does not fit this architecture", ck))
+    bad = copy.deepcopy(ck)
+    bad["verifier"]["config"]["n_classes"] = "many"
+    cases.append(("its verifier cannot be built", bad))
+    for message, changed in cases:
+        if changed is not None:
+            torch.save(changed, out)
+        with pytest.raises(PerceptionError, match=message) as e:
+            GraspDetector.from_checkpoint(out)
+        assert len(str(e.value).splitlines()) == 1
+    # Without its verifier the checkpoint still loads: the segmentation alone, without the product's threshold.
+    store_detection(out, {"presence_threshold": 0.9})
+    alone = GraspDetector.from_checkpoint(out, with_verifier=False)
+    assert alone.verifier is None and alone.presence_threshold is None
     with pytest.raises(PerceptionError, match="verifier input must be one of"):
         CropVerifier(4, input="depth")
