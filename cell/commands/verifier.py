@@ -133,9 +133,9 @@ def run(
     checkpoint, out = Path(checkpoint), Path(out)
     if out.resolve() == checkpoint.resolve():
         raise PerceptionError("--out must differ from --checkpoint: the verifier is written to a new checkpoint")
+    det = GraspDetector.from_checkpoint(checkpoint, with_verifier=False)  # crops of the segmentation's detections
     _writable(out)
     partial = out.with_name(out.name + ".partial")
-    det = GraspDetector.from_checkpoint(checkpoint, with_verifier=False)  # crops of the segmentation's detections
     identity = _run_identity(checkpoint, data, detections, seed, epochs)
     state = None
     if resume:
