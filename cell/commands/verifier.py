@@ -33,6 +33,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--detections", type=int, default=DEFAULT_DETECTIONS, metavar="N",
                    help=f"images per folder whose detections are cropped too (default {DEFAULT_DETECTIONS})")
     p.add_argument("--seed", type=int, default=0, help="seed of the crop sampling and training (default 0)")
+    p.add_argument("--widths", metavar="A,B,C,D", help="the verifier's four stage widths (default 16,32,64,128)")
     p.add_argument("--max-false-per-100", type=float, metavar="F",
                    help="with --choose: false detections allowed per 100 images (default 1)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run from OUT.partial")
@@ -44,18 +45,32 @@ def main(args: argparse.Namespace) -> int:
 
     return run(args.checkpoint, args.data, args.out, choose=args.choose, epochs=args.epochs,
                detections=args.detections, seed=args.seed, max_false_per_100=args.max_false_per_100,
-               resume=args.resume, progress=not args.no_progress, command=command_line(args))
+               resume=args.resume, progress=not args.no_progress, command=command_line(args),
+               widths=_widths(args.widths))
+
+
+def _widths(text: str | None) -> tuple[int, ...] | None:
+    from cell.core.errors import PerceptionError
+
+    if text is None:
+        return None
+    try:
+        return tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise PerceptionError(f"--widths must be four channel counts such as 16,32,64,128, got {text!r}") from None
 
 
 _STATE_KEYS = ("state_dict", "optimizer", "scheduler", "generator", "epoch", "epochs", "steps_per_epoch", "metrics")
 
 
-def _run_identity(checkpoint: Path, data: Sequence[str], detections: int, seed: int, epochs: int) -> dict:
+def _run_identity(
+    checkpoint: Path, data: Sequence[str], detections: int, seed: int, epochs: int, widths: Sequence[int]
+) -> dict:
     """What a resumed run must share with the stopped one (the crops' count and labels are compared after
-    cropping): the same source checkpoint file, folders, --detections, --seed and --epochs."""
+    cropping): the same source checkpoint file, folders, --detections, --seed, --epochs and --widths."""
     st = checkpoint.stat()
     return {"source": str(checkpoint.resolve()), "source_bytes": st.st_size, "data": [str(d) for d in data],
-            "detections": detections, "seed": seed, "epochs": epochs}
+            "detections": detections, "seed": seed, "epochs": epochs, "widths": list(widths)}
 
 
 def _read_partial(partial: Path, identity: dict) -> dict:
@@ -77,7 +92,8 @@ def _read_partial(partial: Path, identity: dict) -> dict:
     if differ:
         was = ", ".join(f"{k} {state['run'].get(k)!r}" for k in differ)
         raise PerceptionError(f"{str(partial)!r} was run with other settings ({was}); give the same --checkpoint, "
-                              "--data, --detections, --seed and --epochs to resume, or delete it to start afresh")
+                              "--data, --detections, --seed, --epochs and --widths to resume, or delete it to start "
+                              "afresh")
     return state
 
 
@@ -109,6 +125,7 @@ def run(
     resume: bool = False,
     progress: bool = True,
     command: str = "",
+    widths: Sequence[int] | None = None,
 ) -> int:
     """Gather crops of `data` with the detector of `checkpoint`, train a verifier, write `out` with it and (with
     `choose`) its presence threshold. The training state is kept in OUT.partial after every epoch. Every setting
@@ -121,7 +138,7 @@ def run(
     from perception.datasets import open_dataset
     from perception.detector import GraspDetector
     from perception.evaluate import as_detector, collect
-    from perception.verifier import CropVerifier, gather_crops, train_verifier
+    from perception.verifier import VERIFIER_DEFAULTS, CropVerifier, gather_crops, train_verifier
 
     if epochs < 1:
         raise PerceptionError(f"--epochs must be at least 1, got {epochs}")
@@ -130,13 +147,15 @@ def run(
     if max_false_per_100 is not None and (choose is None or not max_false_per_100 >= 0):
         raise PerceptionError("--max-false-per-100 needs --choose and a value of 0 or more, got "
                               f"{max_false_per_100}{'' if choose else ' without --choose'}")
+    widths = tuple(VERIFIER_DEFAULTS["widths"] if widths is None else widths)
+    CropVerifier(2, widths=widths)  # a bad --widths is one line before anything is read
     checkpoint, out = Path(checkpoint), Path(out)
     if out.resolve() == checkpoint.resolve():
         raise PerceptionError("--out must differ from --checkpoint: the verifier is written to a new checkpoint")
     det = GraspDetector.from_checkpoint(checkpoint, with_verifier=False)  # crops of the segmentation's detections
     _writable(out)
     partial = out.with_name(out.name + ".partial")
-    identity = _run_identity(checkpoint, data, detections, seed, epochs)
+    identity = _run_identity(checkpoint, data, detections, seed, epochs, widths)
     state = None
     if resume:
         state = _read_partial(partial, identity)
@@ -169,7 +188,7 @@ def run(
                               f"{state['run'].get('crops')}: they changed; delete {str(partial)!r} to start afresh")
     print(f"{len(crops)} crops ({int(crops.from_detector.sum())} of detections), per class {counts}")
     torch.manual_seed(seed)  # the verifier's first weights: the same command trains the same verifier
-    verifier = CropVerifier(len(det.class_names), input="rgbd" if rgbd else "rgb")
+    verifier = CropVerifier(len(det.class_names), input="rgbd" if rgbd else "rgb", widths=widths)
 
     def on_epoch(epoch: int, metrics: dict, st: dict) -> None:
         try:

@@ -365,11 +365,13 @@ def test_verifier_writes_the_checkpoint_with_its_threshold(rgbd_checkpoint, synt
 
     source = load_checkpoint(rgbd_checkpoint)
     out = tmp_path / "v" / "verified.pt"
-    assert main(_verifier_args(rgbd_checkpoint, synth_dir, out, "--choose", str(synth_dir))) == 0
+    args = _verifier_args(rgbd_checkpoint, synth_dir, out, "--choose", str(synth_dir), "--widths", "8,8,16,24")
+    assert main(args) == 0
     text = capsys.readouterr().out
     assert "of detections), per class" in text and "epoch 2/2" in text and f"stored in {out}" in text
     ck = load_checkpoint(out)
     assert ck["verifier"]["config"]["input"] == "rgbd" and "cell verifier" in ck["verifier"]["command"]
+    assert ck["verifier"]["config"]["widths"] == [8, 8, 16, 24]
     metrics = ck["verifier"]["metrics"]
     assert metrics["epoch"] == 2 and sum(metrics["per_class_crops"]) > 8
     assert f"({metrics['detection_crops']} of detections)" in text
@@ -407,7 +409,8 @@ def test_an_interrupted_verifier_resumes_to_the_same_weights(rgbd_checkpoint, sy
     monkeypatch.setattr(verifier, "train_verifier", real)
     assert main(_verifier_args(rgbd_checkpoint, synth_dir, out)) == 1
     assert "holds an interrupted run" in capsys.readouterr().err
-    for other, named in ((["--seed", "1"], "seed 0"), (["--detections", "0"], "detections 3")):
+    for other, named in ((["--seed", "1"], "seed 0"), (["--detections", "0"], "detections 3"),
+                         (["--widths", "8,8,8,8"], "widths [16, 32, 64, 128]")):
         assert main(_verifier_args(rgbd_checkpoint, synth_dir, out, *other, "--resume")) == 1
         err = capsys.readouterr().err
         assert "was run with other settings" in err and named in err, err
@@ -438,6 +441,8 @@ def test_verifier_bad_inputs_are_one_line_before_anything_is_cropped(rgbd_checkp
         (_verifier_args(rgbd_checkpoint, synth_dir, tmp_path / "b.pt", "--epochs", "0"), "at least 1"),
         (_verifier_args(rgbd_checkpoint, synth_dir, tmp_path / "b.pt", "--max-false-per-100", "2"),
          "needs --choose"),
+        (_verifier_args(rgbd_checkpoint, synth_dir, tmp_path / "b.pt", "--widths", "8,16"), "four channel counts"),
+        (_verifier_args(rgbd_checkpoint, synth_dir, tmp_path / "b.pt", "--widths", "8,x"), "such as 16,32,64,128"),
         (_verifier_args(rgbd_checkpoint, other_classes, tmp_path / "c.pt"), "differ from the detector's"),
         (_verifier_args(rgbd_checkpoint, synth_dir, tmp_path / "c.pt", "--choose", str(other_classes)),
          "differ from the detector's"),
