@@ -206,8 +206,8 @@ class GraspDetector:
         t = torch.from_numpy(np.ascontiguousarray(rgb)).to(self.device)
         return t.permute(2, 0, 1)[None].float().div_(255.0)
 
-    def _depth_tensor(self, depth_m: np.ndarray | None, shape: tuple[int, int], size: tuple[int, int] | None):
-        """The (1, h, w) depth tensor for the network (None for an RGB model); `size` (w, h) resizes."""
+    def _checked_depth(self, depth_m: np.ndarray | None, shape: tuple[int, int]) -> np.ndarray | None:
+        """`depth_m` as float32 metres after checking it fits the image (None for an RGB model)."""
         if not self.needs_depth:
             return None
         if depth_m is None:
@@ -221,11 +221,18 @@ class GraspDetector:
                 f"depth_m must be an (H, W) float array in metres matching the image {tuple(shape)}, got shape "
                 f"{d.shape} dtype {d.dtype}"
             )
-        d = d.astype(np.float32)
-        if size is not None:
-            # Nearest: averaging across an object's edge would invent depths between object and table.
-            d = cv2.resize(d, size, interpolation=cv2.INTER_NEAREST)
-        return torch.from_numpy(np.ascontiguousarray(d))[None].to(self.device)
+        return d.astype(np.float32)
+
+    def at_input_size(self, rgb: np.ndarray, *planes: np.ndarray | None) -> tuple[np.ndarray | None, ...]:
+        """`rgb` and `planes` (a mask, a depth image in float32 metres; None stays None) as the network takes
+        them: resized to the checkpoint's input width when the image has another, colour by area and planes by
+        nearest (averaging would invent classes and heights at edges), else as they are."""
+        h, w = rgb.shape[:2]
+        if not self.input_width_px or self.input_width_px == w:
+            return (rgb, *planes)
+        size = (self.input_width_px, max(1, round(h * self.input_width_px / w)))
+        return (cv2.resize(rgb, size, interpolation=cv2.INTER_AREA),
+                *(None if p is None else cv2.resize(p, size, interpolation=cv2.INTER_NEAREST) for p in planes))
 
     def detect(
         self, rgb: np.ndarray, depth_m: np.ndarray | None = None, target: str | None = None
@@ -249,14 +256,9 @@ class GraspDetector:
         class_id = None if target is None else self.class_id(target)
         self._to_tensor(rgb)  # validates shape and dtype before any resizing
         H, W = rgb.shape[:2]
-        scale = 1.0
-        net_rgb = rgb
-        size = None
-        if self.input_width_px and self.input_width_px != W:
-            scale = self.input_width_px / W
-            size = (self.input_width_px, max(1, round(H * scale)))
-            net_rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
-        depth = self._depth_tensor(depth_m, (H, W), size)
+        net_rgb, net_depth = self.at_input_size(rgb, self._checked_depth(depth_m, (H, W)))
+        scale = net_rgb.shape[1] / W
+        depth = None if net_depth is None else torch.from_numpy(np.ascontiguousarray(net_depth))[None].to(self.device)
         x = self._to_tensor(net_rgb)
         h, w = net_rgb.shape[:2]
         min_px = max(1, round(self.min_object_fraction * h * w))
@@ -270,7 +272,7 @@ class GraspDetector:
         verified: list[float | None] = [None] * len(objects)
         if self.verifier is not None and objects:
             verified = self.verifier.class_probabilities(
-                net_rgb, None if depth is None else depth[0].cpu().numpy(),
+                net_rgb, net_depth,
                 [np.asarray(o.mask, bool) for o in objects], [o.class_id for o in objects],
             )
         presence = [o.presence if v is None else o.presence * v for o, v in zip(objects, verified, strict=True)]

@@ -36,6 +36,7 @@ from perception.checkpoint import load_state
 from perception.model import INPUTS, depth_channels
 
 __all__ = [
+    "TRAINING_STATE_KEYS",
     "VERIFIER_DEFAULTS",
     "CropSet",
     "CropVerifier",
@@ -206,26 +207,26 @@ def majority_label(truth: np.ndarray, mask: np.ndarray, n_classes: int) -> int:
 
 def gather_crops(
     detector: Any,
+    verifier: CropVerifier,
     datasets: Sequence[Any],
     *,
     detections_per_dataset: int,
     seed: int,
-    crop_px: int = VERIFIER_DEFAULTS["crop_px"],
-    margin: float = VERIFIER_DEFAULTS["margin"],
-    rgbd: bool = True,
     progress: Callable[[str], None] | None = None,
 ) -> CropSet:
-    """Crops of every ground-truth part of 15 px or more in `datasets` (samples with masks) and of `detector`'s
-    detections (without its threshold) on up to `detections_per_dataset` images of each, in network-input
-    pixels: an image of another width than the detector's input is resized to it first, as the detector does."""
+    """Crops as `verifier` takes them (its size, margin and input) of every ground-truth part of 15 px or more in
+    `datasets` (samples with masks) and of `detector`'s detections (without its threshold) on up to
+    `detections_per_dataset` images of each, in network-input pixels: an image of another width than the
+    detector's input is resized first, as the detector resizes it (`GraspDetector.at_input_size`)."""
     rng = np.random.default_rng(seed)
+    rgbd = verifier.input == "rgbd"
     raw = detector.without_threshold()
     n_classes = len(detector.class_names)
     kernel = np.ones((3, 3), np.uint8)
     images, depths, sides, labels, from_det = [], [], [], [], []
 
     def add(img: np.ndarray, planes: Any, m: np.ndarray, label: int, det: bool) -> None:
-        a, b, s = crop_view(img, planes, m, crop_px=crop_px, margin=margin)
+        a, b, s = crop_view(img, planes, m, crop_px=verifier.crop_px, margin=verifier.margin)
         images.append(a)
         depths.append(b)
         sides.append(s)
@@ -240,7 +241,8 @@ def gather_crops(
                 raise PerceptionError(f"training the verifier needs masks; image {s.key!r} has none")
             if rgbd and s.depth_m is None:
                 raise PerceptionError(f"an RGB-D verifier needs depth; image {s.key!r} has none")
-            image, truth, depth = _at_width(s.image, s.mask, s.depth_m, detector.input_width_px)
+            depth = None if s.depth_m is None else np.asarray(s.depth_m, np.float32)
+            image, truth, depth = detector.at_input_size(s.image, np.asarray(s.mask), depth)
             planes = depth_planes(depth) if rgbd else None
             for c in np.unique(truth):
                 if not 0 < c < n_classes:
@@ -267,22 +269,6 @@ def gather_crops(
         raise PerceptionError("the data holds no object to crop for the verifier (every mask is background)")
     return CropSet(np.stack(images), np.stack(depths), np.asarray(sides, np.float32), np.asarray(labels, np.int64),
                    np.asarray(from_det, bool))
-
-
-def _at_width(
-    image: np.ndarray, mask: np.ndarray, depth_m: np.ndarray | None, width: int | None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """A sample resized to `width` px wide as `GraspDetector` resizes a frame (colour by area, mask and depth by
-    nearest: averaging would invent classes and heights at edges); as it is when already that wide or None."""
-    h, w = image.shape[:2]
-    if not width or width == w:
-        return image, mask, depth_m
-    size = (int(width), max(1, round(h * width / w)))
-    image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
-    mask = cv2.resize(np.asarray(mask), size, interpolation=cv2.INTER_NEAREST)
-    if depth_m is not None:
-        depth_m = cv2.resize(np.asarray(depth_m, np.float32), size, interpolation=cv2.INTER_NEAREST)
-    return image, mask, depth_m
 
 
 def verifier_from_entry(entry: Any, where: str) -> CropVerifier:
@@ -315,6 +301,10 @@ def _augment(x: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
     rgb = torch.where(grey, rgb.mean(1, keepdim=True).expand_as(rgb), rgb)
     rgb = rgb + 0.03 * torch.randn(rgb.shape, generator=gen)
     return torch.cat([rgb.clamp(0, 1) - 0.5, x[:, 3:]], 1)
+
+
+TRAINING_STATE_KEYS = ("state_dict", "optimizer", "scheduler", "generator", "epoch", "epochs", "steps_per_epoch",
+                       "metrics")  # what `train_verifier` hands on_epoch and takes back as ``state``
 
 
 def train_verifier(
@@ -380,10 +370,8 @@ def train_verifier(
         log.info("verifier epoch %d/%d: loss %.3f, accuracy %.3f on augmented crops (%.0f s)", epoch + 1, epochs,
                  metrics["loss"], metrics["train_accuracy"], metrics["seconds"])
         if on_epoch is not None:
-            on_epoch(epoch + 1, metrics, {
-                "state_dict": verifier.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-                "generator": gen.get_state(), "epoch": epoch + 1, "epochs": epochs, "steps_per_epoch": steps,
-                "metrics": metrics,
-            })
+            values = (verifier.state_dict(), opt.state_dict(), sched.state_dict(), gen.get_state(), epoch + 1,
+                      epochs, steps, metrics)
+            on_epoch(epoch + 1, metrics, dict(zip(TRAINING_STATE_KEYS, values, strict=True)))
     verifier.eval()
     return metrics

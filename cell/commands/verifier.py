@@ -60,9 +60,6 @@ def _widths(text: str | None) -> tuple[int, ...] | None:
         raise PerceptionError(f"--widths must be four channel counts such as 16,32,64,128, got {text!r}") from None
 
 
-_STATE_KEYS = ("state_dict", "optimizer", "scheduler", "generator", "epoch", "epochs", "steps_per_epoch", "metrics")
-
-
 def _run_identity(
     checkpoint: Path, data: Sequence[str], detections: int, seed: int, epochs: int, widths: Sequence[int]
 ) -> dict:
@@ -77,6 +74,7 @@ def _read_partial(partial: Path, identity: dict) -> dict:
     import torch
 
     from cell.core.errors import PerceptionError
+    from perception.verifier import TRAINING_STATE_KEYS
 
     if not partial.is_file():
         raise PerceptionError(f"nothing to resume: {str(partial)!r} does not exist; run without --resume")
@@ -85,7 +83,7 @@ def _read_partial(partial: Path, identity: dict) -> dict:
     except Exception as exc:  # a damaged file: torch raises many types
         raise PerceptionError(f"{str(partial)!r} is damaged ({type(exc).__name__}); delete it and run without "
                               "--resume") from exc
-    if not isinstance(state, dict) or any(k not in state for k in (*_STATE_KEYS, "run")):
+    if not isinstance(state, dict) or any(k not in state for k in (*TRAINING_STATE_KEYS, "run")):
         raise PerceptionError(f"{str(partial)!r} is damaged (not a verifier run's state); delete it and run without "
                               "--resume")
     differ = [k for k, v in identity.items() if state["run"].get(k) != v]
@@ -179,16 +177,16 @@ def run(
             raise PerceptionError(f"--choose {choose}: the threshold needs images with masks"
                                   + (" and depth" if rgbd else ""))
 
+    torch.manual_seed(seed)  # the verifier's first weights: the same command trains the same verifier
+    verifier = CropVerifier(len(det.class_names), input="rgbd" if rgbd else "rgb", widths=widths)
     print(f"cropping the objects of {len(sets)} folders (and the detections on up to {detections} images of each)")
-    crops = gather_crops(det, sets, detections_per_dataset=detections, seed=seed, rgbd=rgbd, progress=print)
+    crops = gather_crops(det, verifier, sets, detections_per_dataset=detections, seed=seed, progress=print)
     counts = crops.counts(len(det.class_names))
     identity.update(crops=len(crops), labels=counts)
     if state is not None and (state["run"].get("crops"), state["run"].get("labels")) != (len(crops), counts):
         raise PerceptionError(f"the folders now give {len(crops)} crops, the stopped run had "
                               f"{state['run'].get('crops')}: they changed; delete {str(partial)!r} to start afresh")
     print(f"{len(crops)} crops ({int(crops.from_detector.sum())} of detections), per class {counts}")
-    torch.manual_seed(seed)  # the verifier's first weights: the same command trains the same verifier
-    verifier = CropVerifier(len(det.class_names), input="rgbd" if rgbd else "rgb", widths=widths)
 
     def on_epoch(epoch: int, metrics: dict, st: dict) -> None:
         try:

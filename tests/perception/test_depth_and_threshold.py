@@ -109,6 +109,25 @@ def test_detector_takes_depth_and_asks_for_it(tmp_path) -> None:
     assert [(d.class_name, d.grasp) for d in a] == [(d.class_name, d.grasp) for d in b]
 
 
+def test_at_input_size_resizes_colour_by_area_and_planes_by_nearest(tmp_path) -> None:
+    """What the network sees of a frame of another width: colour averaged, a mask and depth picked (no class or
+    height invented between an object and the table); a frame already that wide, and None planes, as they are."""
+    save_checkpoint(tmp_path / "c.pt", model=_tiny("resnet18"), class_names=CLASSES, preprocess={"input_width_px": 40})
+    det = GraspDetector.from_checkpoint(tmp_path / "c.pt")
+    rgb = np.zeros((60, 80, 3), np.uint8)
+    rgb[:, 1::2] = 200  # columns alternate 0 / 200: averaged in pairs to 100
+    mask = np.zeros((60, 80), np.uint8)
+    mask[:, 40:] = 3
+    depth = np.where(mask > 0, 0.55, 0.6).astype(np.float32)
+    small, m, d, none = det.at_input_size(rgb, mask, depth, None)
+    assert small.shape == (30, 40, 3) and np.all(small == 100)
+    assert m.shape == d.shape == (30, 40) and set(np.unique(m)) == {0, 3}
+    assert set(np.unique(d)) == {np.float32(0.55), np.float32(0.6)}
+    assert none is None
+    same = det.at_input_size(small, m)
+    assert same[0] is small and same[1] is m
+
+
 # --- the presence threshold ------------------------------------------------------------------------------
 def _det(name: str, presence: float) -> Detection:
     return Detection(name, 0.9, np.zeros((2, 2), bool), GraspRect(1, 1, 0, 4, 2), (), presence)

@@ -213,18 +213,20 @@ def test_gather_crops_labels_objects_and_detections_at_network_width(tmp_path) -
     path = save_checkpoint(tmp_path / "c.pt", model=_mouse_everywhere(), class_names=CLASSES,
                            preprocess={"input_width_px": 64})
     det = GraspDetector.from_checkpoint(path)
-    crops = gather_crops(det, [ds], detections_per_dataset=2, seed=0)
+    verifier = CropVerifier(len(CLASSES), input="rgbd")
+    crops = gather_crops(det, verifier, [ds], detections_per_dataset=2, seed=0)
     truth = [int(ds[i].mask.max()) for i in range(4)]
     assert crops.label[~crops.from_detector].tolist() == truth
     # A mouse over the whole frame lies mostly on the table: labelled background, two images sampled.
     assert crops.label[crops.from_detector].tolist() == [0, 0]
     full = gather_crops(GraspDetector.from_checkpoint(save_checkpoint(
-        tmp_path / "w.pt", model=_mouse_everywhere(), class_names=CLASSES)), [ds], detections_per_dataset=0, seed=0)
+        tmp_path / "w.pt", model=_mouse_everywhere(), class_names=CLASSES)), verifier, [ds], detections_per_dataset=0,
+        seed=0)
     assert np.allclose(crops.log_side[~crops.from_detector] - full.log_side, math.log(0.5), atol=0.2)
     assert crops.image.shape[1:] == (48, 48, 4) and crops.depth.dtype == np.float16 and crops.depth[..., 1].any()
     no_depth = open_dataset(root, "all", load_depth=False)
     with pytest.raises(PerceptionError, match="needs depth"):
-        gather_crops(det, [no_depth], detections_per_dataset=0, seed=0)
+        gather_crops(det, verifier, [no_depth], detections_per_dataset=0, seed=0)
 
 
 def test_a_verifier_that_does_not_fit_the_detector_is_one_line(tmp_path) -> None:
