@@ -28,7 +28,7 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval
 from cell.core.errors import PerceptionError
 from perception.checkpoint import model_from_checkpoint, network_and_classes, recorded_training_objects
 from perception.grasp import Detection, GraspRect
-from perception.model import AttentionGraspNet
+from perception.model import AttentionGraspNet, depth_channels
 from perception.verifier import CropVerifier, verifier_from_entry
 
 __all__ = ["MIN_OBJECT_FRACTION", "Detection", "GraspDetector", "fuse_batchnorm"]
@@ -258,7 +258,10 @@ class GraspDetector:
         H, W = rgb.shape[:2]
         net_rgb, net_depth = self.at_input_size(rgb, self._checked_depth(depth_m, (H, W)))
         scale = net_rgb.shape[1] / W
-        depth = None if net_depth is None else torch.from_numpy(np.ascontiguousarray(net_depth))[None].to(self.device)
+        # The depth's channels once for the network and the verifier (the median is a few ms at 320x240).
+        planes = None
+        if net_depth is not None:
+            planes = depth_channels(torch.from_numpy(np.ascontiguousarray(net_depth))[None])
         x = self._to_tensor(net_rgb)
         h, w = net_rgb.shape[:2]
         min_px = max(1, round(self.min_object_fraction * h * w))
@@ -266,14 +269,14 @@ class GraspDetector:
         # on presence alone are dropped before their grasp pass as without one.
         found, labels = self.model.predict(
             x, target_class=class_id, min_object_px=min_px, return_labels=True, top_k=top_k,
-            depth_m=depth, min_presence=self.presence_threshold,
+            depth_planes=None if planes is None else planes.to(self.device), min_presence=self.presence_threshold,
         )
         objects = found[0]
         verified: list[float | None] = [None] * len(objects)
         if self.verifier is not None and objects:
             verified = self.verifier.class_probabilities(
-                net_rgb, net_depth,
-                [np.asarray(o.mask, bool) for o in objects], [o.class_id for o in objects],
+                net_rgb, net_depth, [np.asarray(o.mask, bool) for o in objects], [o.class_id for o in objects],
+                planes=None if planes is None else (planes[0, 0].numpy(), planes[0, 1].numpy()),
             )
         presence = [o.presence if v is None else o.presence * v for o, v in zip(objects, verified, strict=True)]
         keep = [i for i in range(len(objects))

@@ -361,13 +361,17 @@ class AttentionGraspNet(nn.Module):
         return {k: (list(v) if isinstance(v, list) else v) for k, v in self._config.items()}
 
     # --- forward ----------------------------------------------------------------------------------
-    def encode(self, images: torch.Tensor, depth_m: torch.Tensor | None = None) -> dict[str, Any]:
+    def encode(
+        self, images: torch.Tensor, depth_m: torch.Tensor | None = None, *, depth_planes: torch.Tensor | None = None
+    ) -> dict[str, Any]:
         """Run backbone, fusion and segmentation once (shared by all target classes).
 
         images: (B, 3, H, W) float RGB in [0, 1], any H, W (padded inside to a multiple of 32, with at least
         ``_PAD_MARGIN`` padded columns and rows after the image, as in training).
         depth_m: (B, H, W) or (B, 1, H, W) metres, NaN where unknown; required by an ``rgbd`` model,
-        ignored by an ``rgb`` one. Returns ``seg_logits_padded`` (B, n_classes, Hp, Wp), ``features``
+        ignored by an ``rgb`` one. depth_planes: `depth_channels` of that depth, when the caller has them
+        already (the detector shares them with its verifier), instead of depth_m.
+        Returns ``seg_logits_padded`` (B, n_classes, Hp, Wp), ``features``
         (B, C, Hp/s, Wp/s) at the grasp level (before attention), ``size`` (H, W) and ``padded`` (Hp, Wp).
         """
         if images.ndim != 4 or images.shape[1] != 3:
@@ -378,7 +382,14 @@ class AttentionGraspNet(nn.Module):
         Hp = math.ceil((H + _PAD_MARGIN) / _PAD_MULTIPLE) * _PAD_MULTIPLE
         Wp = math.ceil((W + _PAD_MARGIN) / _PAD_MULTIPLE) * _PAD_MULTIPLE
         x = (images - self.pixel_mean) / self.pixel_std
-        if self.needs_depth:
+        if self.needs_depth and depth_planes is not None:
+            if tuple(depth_planes.shape) != (images.shape[0], 2, H, W):
+                raise PerceptionError(
+                    f"depth_planes must be (B, 2, H, W) = ({images.shape[0]}, 2, {H}, {W}) like the images, "
+                    f"got {tuple(depth_planes.shape)}"
+                )
+            x = torch.cat([x, depth_planes.to(x.dtype)], dim=1)
+        elif self.needs_depth:
             if depth_m is None:
                 raise PerceptionError(
                     "this model takes RGB-D input (model.input: rgbd) and was given no depth; pass depth_m, "
@@ -513,6 +524,7 @@ class AttentionGraspNet(nn.Module):
         top_k: int = 1,
         depth_m: torch.Tensor | None = None,
         min_presence: float | None = None,
+        depth_planes: torch.Tensor | None = None,
     ) -> list[list[ObjectGrasp]] | tuple[list[list[ObjectGrasp]], torch.Tensor]:
         """One best grasp per object, per image (the model must be in eval mode for sensible output).
 
@@ -527,7 +539,7 @@ class AttentionGraspNet(nn.Module):
         """
         if target_class is not None and not 0 < int(target_class) < self.n_classes:
             raise PerceptionError(f"target_class {target_class} is out of range 1..{self.n_classes - 1}")
-        enc = self.encode(images, depth_m)
+        enc = self.encode(images, depth_m, depth_planes=depth_planes)
         H, W = enc["size"]
         Hp, Wp = enc["padded"]
         seg_logits = enc["seg_logits_padded"][:, :, :H, :W]

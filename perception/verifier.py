@@ -165,14 +165,24 @@ class CropVerifier(nn.Module):
 
     @torch.no_grad()
     def class_probabilities(
-        self, rgb: np.ndarray, depth_m: np.ndarray | None, masks: Sequence[np.ndarray], class_ids: Sequence[int]
+        self,
+        rgb: np.ndarray,
+        depth_m: np.ndarray | None,
+        masks: Sequence[np.ndarray],
+        class_ids: Sequence[int],
+        *,
+        planes: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> list[float]:
-        """The probability of class_ids[i] for the object under masks[i] in one image (network-input pixels)."""
+        """The probability of class_ids[i] for the object under masks[i] in one image (network-input pixels).
+        `planes`: the `depth_planes` of depth_m when the caller has them already (then depth_m may be None)."""
         if not masks:
             return []
-        if self.input == "rgbd" and depth_m is None:
-            raise PerceptionError("the checkpoint's verifier takes RGB-D crops; pass the depth image too")
-        planes = depth_planes(depth_m) if self.input == "rgbd" else None
+        if self.input != "rgbd":
+            planes = None
+        elif planes is None:
+            if depth_m is None:
+                raise PerceptionError("the checkpoint's verifier takes RGB-D crops; pass the depth image too")
+            planes = depth_planes(depth_m)
         views = [crop_view(rgb, planes, m, crop_px=self.crop_px, margin=self.margin) for m in masks]
         dev = next(self.parameters()).device
         x = _to_input(np.stack([v[0] for v in views]), np.stack([v[1] for v in views]), self.input == "rgbd")

@@ -66,6 +66,20 @@ def test_rgbd_model_runs_every_backbone_at_odd_sizes_with_nan_depth(backbone: st
     assert not torch.allclose(out["seg_logits"], other["seg_logits"])
 
 
+def test_rgbd_model_takes_its_depth_channels_precomputed() -> None:
+    """encode(depth_planes=depth_channels(depth)) gives what encode(depth) gives; planes of another size are one
+    line."""
+    model = _tiny().eval()
+    x = torch.rand(1, 3, 45, 71)
+    depth = torch.from_numpy(_depth(45, 71, seed=4))[None]
+    with torch.no_grad():
+        a = model.encode(x, depth)["seg_logits_padded"]
+        b = model.encode(x, depth_planes=depth_channels(depth))["seg_logits_padded"]
+    assert torch.equal(a, b)
+    with pytest.raises(PerceptionError, match=r"depth_planes must be \(B, 2, H, W\) = \(1, 2, 45, 71\)"):
+        model.encode(x, depth_planes=torch.zeros(1, 1, 45, 71))
+
+
 def test_rgbd_model_without_depth_says_so_in_one_line() -> None:
     """An rgbd model called without depth, or with depth of another size, raises one PerceptionError line."""
     model = _tiny()

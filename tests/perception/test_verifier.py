@@ -182,6 +182,40 @@ def test_detector_thresholds_presence_times_the_verifiers_probability(tmp_path) 
     assert len(GraspDetector.from_checkpoint(base).detect(rgb, depth_m=depth)) == 1
 
 
+def test_a_frame_s_depth_channels_are_computed_once_for_network_and_verifier(tmp_path, monkeypatch) -> None:
+    """The detector hands the network and the verifier the same depth channels, computed once per frame; the
+    verifier given them gives what it gives from the depth itself."""
+    import perception.detector as detector_module
+    import perception.model as model_module
+    import perception.verifier as verifier_module
+
+    base = save_checkpoint(tmp_path / "c.pt", model=_mouse_everywhere(), class_names=CLASSES)
+    torch.manual_seed(3)
+    verifier = CropVerifier(4, input="rgbd").eval()
+    out = with_verifier(base, tmp_path / "v.pt", {"config": verifier.config, "state_dict": verifier.state_dict()})
+    rng = np.random.default_rng(2)
+    rgb = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    depth = (0.6 + 0.05 * rng.random((48, 64))).astype(np.float32)
+    det = GraspDetector.from_checkpoint(out)
+    calls = []
+
+    def counted(d):
+        calls.append(d.shape)
+        return depth_channels(d)
+
+    def never(d):
+        raise AssertionError("depth channels computed again")
+
+    monkeypatch.setattr(detector_module, "depth_channels", counted)
+    monkeypatch.setattr(model_module, "depth_channels", never)
+    monkeypatch.setattr(verifier_module, "depth_channels", never)
+    (found,) = det.detect(rgb, depth_m=depth)
+    assert calls == [(1, 48, 64)]
+    monkeypatch.undo()
+    expected = verifier.class_probabilities(rgb, depth, [np.ones((48, 64), bool)], [2])[0]
+    assert found.verifier_probability == pytest.approx(expected, rel=1e-6)
+
+
 def test_the_verifier_sees_the_frame_as_the_network_does(tmp_path) -> None:
     """A frame wider than the network's input is cropped for the verifier after the resize, at network-input
     pixels: its probability is the one the verifier gives the resized image, depth and mask."""
