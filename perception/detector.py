@@ -230,7 +230,7 @@ class GraspDetector:
         h, w = rgb.shape[:2]
         if not self.input_width_px or self.input_width_px == w:
             return (rgb, *planes)
-        size = (self.input_width_px, max(1, round(h * self.input_width_px / w)))
+        size = (self.input_width_px, max(1, round(h * (self.input_width_px / w))))
         return (cv2.resize(rgb, size, interpolation=cv2.INTER_AREA),
                 *(None if p is None else cv2.resize(p, size, interpolation=cv2.INTER_NEAREST) for p in planes))
 
@@ -261,7 +261,7 @@ class GraspDetector:
         # The depth's channels once for the network and the verifier (the median is a few ms at 320x240).
         planes = None
         if net_depth is not None:
-            planes = depth_channels(torch.from_numpy(np.ascontiguousarray(net_depth))[None])
+            planes = depth_channels(torch.from_numpy(np.ascontiguousarray(net_depth))[None].to(self.device))
         x = self._to_tensor(net_rgb)
         h, w = net_rgb.shape[:2]
         min_px = max(1, round(self.min_object_fraction * h * w))
@@ -269,14 +269,15 @@ class GraspDetector:
         # on presence alone are dropped before their grasp pass as without one.
         found, labels = self.model.predict(
             x, target_class=class_id, min_object_px=min_px, return_labels=True, top_k=top_k,
-            depth_planes=None if planes is None else planes.to(self.device), min_presence=self.presence_threshold,
+            depth_planes=planes, min_presence=self.presence_threshold,
         )
         objects = found[0]
         verified: list[float | None] = [None] * len(objects)
         if self.verifier is not None and objects:
+            host = None if planes is None else planes[0].cpu().numpy()
             verified = self.verifier.class_probabilities(
-                net_rgb, net_depth, [np.asarray(o.mask, bool) for o in objects], [o.class_id for o in objects],
-                planes=None if planes is None else (planes[0, 0].numpy(), planes[0, 1].numpy()),
+                net_rgb, None, [np.asarray(o.mask, bool) for o in objects], [o.class_id for o in objects],
+                planes=None if host is None else (host[0], host[1]),
             )
         presence = [o.presence if v is None else o.presence * v for o, v in zip(objects, verified, strict=True)]
         keep = [i for i in range(len(objects))

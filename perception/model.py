@@ -370,7 +370,7 @@ class AttentionGraspNet(nn.Module):
         ``_PAD_MARGIN`` padded columns and rows after the image, as in training).
         depth_m: (B, H, W) or (B, 1, H, W) metres, NaN where unknown; required by an ``rgbd`` model,
         ignored by an ``rgb`` one. depth_planes: `depth_channels` of that depth, when the caller has them
-        already (the detector shares them with its verifier), instead of depth_m.
+        already (the detector shares them with its verifier), instead of depth_m (not both).
         Returns ``seg_logits_padded`` (B, n_classes, Hp, Wp), ``features``
         (B, C, Hp/s, Wp/s) at the grasp level (before attention), ``size`` (H, W) and ``padded`` (Hp, Wp).
         """
@@ -382,6 +382,8 @@ class AttentionGraspNet(nn.Module):
         Hp = math.ceil((H + _PAD_MARGIN) / _PAD_MULTIPLE) * _PAD_MULTIPLE
         Wp = math.ceil((W + _PAD_MARGIN) / _PAD_MULTIPLE) * _PAD_MULTIPLE
         x = (images - self.pixel_mean) / self.pixel_std
+        if depth_m is not None and depth_planes is not None:
+            raise PerceptionError("give the model depth_m or its depth_planes, not both")
         if self.needs_depth and depth_planes is not None:
             if tuple(depth_planes.shape) != (images.shape[0], 2, H, W):
                 raise PerceptionError(
@@ -535,7 +537,8 @@ class AttentionGraspNet(nn.Module):
         segmentation; each object keeps its highest-scoring such grasp (and with ``top_k`` > 1 the next
         best ones as `alternatives`, for re-planning when the best is unreachable). Objects with no such
         grasp are left out. Returns, per image, a list of `ObjectGrasp` sorted by descending score;
-        with ``return_labels`` also the predicted segmentation (B, H, W) long.
+        with ``return_labels`` also the predicted segmentation (B, H, W) long. depth_m or depth_planes: as
+        for `encode`.
         """
         if target_class is not None and not 0 < int(target_class) < self.n_classes:
             raise PerceptionError(f"target_class {target_class} is out of range 1..{self.n_classes - 1}")

@@ -78,6 +78,8 @@ def test_rgbd_model_takes_its_depth_channels_precomputed() -> None:
     assert torch.equal(a, b)
     with pytest.raises(PerceptionError, match=r"depth_planes must be \(B, 2, H, W\) = \(1, 2, 45, 71\)"):
         model.encode(x, depth_planes=torch.zeros(1, 1, 45, 71))
+    with pytest.raises(PerceptionError, match="depth_m or its depth_planes, not both"):
+        model.encode(x, depth, depth_planes=depth_channels(depth))
 
 
 def test_rgbd_model_without_depth_says_so_in_one_line() -> None:
@@ -140,6 +142,10 @@ def test_at_input_size_resizes_colour_by_area_and_planes_by_nearest(tmp_path) ->
     assert none is None
     same = det.at_input_size(small, m)
     assert same[0] is small and same[1] is m
+    # The height is rounded as the frame's scale gives it: 480 x (166 / 640) = 124.5 -> 125 px.
+    save_checkpoint(tmp_path / "o.pt", model=_tiny("resnet18"), class_names=CLASSES, preprocess={"input_width_px": 166})
+    (odd,) = GraspDetector.from_checkpoint(tmp_path / "o.pt").at_input_size(np.zeros((480, 640, 3), np.uint8))
+    assert odd.shape == (125, 166, 3)
 
 
 # --- the presence threshold ------------------------------------------------------------------------------

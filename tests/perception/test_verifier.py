@@ -189,14 +189,16 @@ def test_a_frame_s_depth_channels_are_computed_once_for_network_and_verifier(tmp
     import perception.model as model_module
     import perception.verifier as verifier_module
 
-    base = save_checkpoint(tmp_path / "c.pt", model=_mouse_everywhere(), class_names=CLASSES)
+    base = save_checkpoint(tmp_path / "c.pt", model=_mouse_everywhere(), class_names=CLASSES,
+                           preprocess={"input_width_px": 64})
     torch.manual_seed(3)
     verifier = CropVerifier(4, input="rgbd").eval()
     out = with_verifier(base, tmp_path / "v.pt", {"config": verifier.config, "state_dict": verifier.state_dict()})
     rng = np.random.default_rng(2)
-    rgb = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
-    depth = (0.6 + 0.05 * rng.random((48, 64))).astype(np.float32)
+    frame = rng.integers(0, 255, (96, 128, 3), dtype=np.uint8)  # twice the network's input width
+    frame_depth = (0.6 + 0.05 * rng.random((96, 128))).astype(np.float32)
     det = GraspDetector.from_checkpoint(out)
+    rgb, depth = det.at_input_size(frame, frame_depth)
     calls = []
 
     def counted(d):
@@ -209,11 +211,18 @@ def test_a_frame_s_depth_channels_are_computed_once_for_network_and_verifier(tmp
     monkeypatch.setattr(detector_module, "depth_channels", counted)
     monkeypatch.setattr(model_module, "depth_channels", never)
     monkeypatch.setattr(verifier_module, "depth_channels", never)
-    (found,) = det.detect(rgb, depth_m=depth)
+    (found,) = det.detect(frame, depth_m=frame_depth)
     assert calls == [(1, 48, 64)]
     monkeypatch.undo()
     expected = verifier.class_probabilities(rgb, depth, [np.ones((48, 64), bool)], [2])[0]
     assert found.verifier_probability == pytest.approx(expected, rel=1e-6)
+    # An RGB verifier beside an RGB-D network takes no depth.
+    rgb_verifier = CropVerifier(4, input="rgb").eval()
+    out_rgb = with_verifier(base, tmp_path / "r.pt", {"config": rgb_verifier.config,
+                                                       "state_dict": rgb_verifier.state_dict()})
+    (plain,) = GraspDetector.from_checkpoint(out_rgb).detect(frame, depth_m=frame_depth)
+    assert plain.verifier_probability == pytest.approx(
+        rgb_verifier.class_probabilities(rgb, None, [np.ones((48, 64), bool)], [2])[0], rel=1e-6)
 
 
 def test_the_verifier_sees_the_frame_as_the_network_does(tmp_path) -> None:
@@ -258,6 +267,9 @@ def test_gather_crops_labels_objects_and_detections_at_network_width(tmp_path) -
         seed=0)
     assert np.allclose(crops.log_side[~crops.from_detector] - full.log_side, math.log(0.5), atol=0.2)
     assert crops.image.shape[1:] == (48, 48, 4) and crops.depth.dtype == np.float16 and crops.depth[..., 1].any()
+    small = gather_crops(det, CropVerifier(len(CLASSES), crop_px=32, input="rgb"), [ds], detections_per_dataset=0,
+                         seed=0)  # the verifier's size and input: an RGB one's crops hold no depth
+    assert small.image.shape[1:] == (32, 32, 4) and not small.depth.any()
     no_depth = open_dataset(root, "all", load_depth=False)
     with pytest.raises(PerceptionError, match="needs depth"):
         gather_crops(det, verifier, [no_depth], detections_per_dataset=0, seed=0)
