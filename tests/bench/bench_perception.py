@@ -45,7 +45,7 @@ from drivers.sim import OBJECT_CLASSES
 from perception.backbones import build_backbone
 from perception.detector import GraspDetector
 from perception.grasp import GraspRect
-from perception.model import AttentionGraspNet, build_model
+from perception.model import AttentionGraspNet, build_model, depth_channels
 from perception.targets import encode_grasps
 from perception.train import compute_loss
 
@@ -233,6 +233,10 @@ def main() -> int:
     r["detector_detect_480_median_ms"] = _ms(_timed(
         lambda: detector.detect_with_labels(crop, None, TOP_K, depth_m=crop_depth), runs, warmup))
     r["detector_detections"] = sorted(d.class_name for d in detector.detect(rgb, depth))
+    if detector.needs_depth:  # each RGB-D frame pays it once (the network and the verifier share the result)
+        _, net_depth = detector.at_input_size(rgb, depth.astype(np.float32))
+        planes_in = torch.from_numpy(np.ascontiguousarray(net_depth))[None]
+        r["detector_depth_channels_median_ms"] = _ms(_timed(lambda: depth_channels(planes_in), runs, warmup))
 
     r["light_train_step_b1_480_median_ms"] = _ms(_train_step_time(configs["light"], light_train.lr, 1, 480,
                                                                    train_runs, warmup))
@@ -250,7 +254,7 @@ def main() -> int:
     r["baseline"] = base_key
     base = r[f"{base_key}_median_ms"]
     for key in ("light_latency", "vgg16_latency", "mobilenet_v2_latency", "detector_detect", "detector_detect_target",
-                "detector_detect_480", "light_train_step_b1_480", "light_train_step_b8_240"):
+                "detector_detect_480", "detector_depth_channels", "light_train_step_b1_480", "light_train_step_b8_240"):
         if f"{key}_median_ms" in r:
             r[f"{key}_vs_baseline"] = r[f"{key}_median_ms"] / base
 
@@ -303,6 +307,11 @@ def main() -> int:
         row(f"{which} detector, rendered {w}x{h} frame, target {TARGET}", "detector_detect_target_median_ms"),
         row(f"{which} detector, {LATENCY_SIZE_PX}x{LATENCY_SIZE_PX} crop of it, all classes",
             "detector_detect_480_median_ms", "budget 100 ms"),
+    ]
+    if "detector_depth_channels_median_ms" in r:
+        rows.append(row("  of which the frame's depth channels (once a frame)", "detector_depth_channels_median_ms",
+                        f"{net_depth.shape[1]}x{net_depth.shape[0]}"))
+    rows += [
         row("light train step, batch 1 at 480x480", "light_train_step_b1_480_median_ms"),
         row("light train step, batch 8 at 240x240", "light_train_step_b8_240_median_ms"),
     ]
