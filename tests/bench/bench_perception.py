@@ -309,8 +309,8 @@ def main() -> int:
             "detector_detect_480_median_ms", "budget 100 ms"),
     ]
     if "detector_depth_channels_median_ms" in r:
-        rows.append(row("  of which the frame's depth channels (once a frame)", "detector_depth_channels_median_ms",
-                        f"{net_depth.shape[1]}x{net_depth.shape[0]}"))
+        rows.append(row(f"depth channels of the {w}x{h} frame at the network's size, once a frame",
+                        "detector_depth_channels_median_ms", f"{net_depth.shape[1]}x{net_depth.shape[0]}"))
     rows += [
         row("light train step, batch 1 at 480x480", "light_train_step_b1_480_median_ms"),
         row("light train step, batch 8 at 240x240", "light_train_step_b8_240_median_ms"),
