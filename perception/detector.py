@@ -258,7 +258,7 @@ class GraspDetector:
         H, W = rgb.shape[:2]
         net_rgb, net_depth = self.at_input_size(rgb, self._checked_depth(depth_m, (H, W)))
         scale = net_rgb.shape[1] / W
-        # The depth's channels once for the network and the verifier (the median is a few ms at 320x240).
+        # The depth's channels (a median over the frame) once for the network and the verifier.
         planes = None
         if net_depth is not None:
             planes = depth_channels(torch.from_numpy(np.ascontiguousarray(net_depth))[None].to(self.device))

@@ -249,8 +249,9 @@ def gather_crops(
             s = ds[i]
             if not getattr(s, "has_mask", True):
                 raise PerceptionError(f"training the verifier needs masks; image {s.key!r} has none")
-            if rgbd and s.depth_m is None:
-                raise PerceptionError(f"an RGB-D verifier needs depth; image {s.key!r} has none")
+            if (rgbd or raw.needs_depth) and s.depth_m is None:
+                raise PerceptionError(f"an RGB-D {'verifier' if rgbd else 'detector'} needs depth; image {s.key!r} "
+                                      "has none")
             depth = None if s.depth_m is None else np.asarray(s.depth_m, np.float32)
             image, truth, depth = detector.at_input_size(s.image, np.asarray(s.mask), depth)
             planes = depth_planes(depth) if rgbd else None
@@ -270,7 +271,7 @@ def gather_crops(
                     if m.any():
                         add(image, planes, m.astype(bool), int(c), False)
             if i in sampled:
-                for d in raw.detect(image, depth_m=depth if rgbd else None):
+                for d in raw.detect(image, depth_m=depth):
                     if d.mask.any():
                         add(image, planes, d.mask, majority_label(truth, d.mask, n_classes), True)
         if progress is not None:

@@ -267,9 +267,9 @@ def test_gather_crops_labels_objects_and_detections_at_network_width(tmp_path) -
         seed=0)
     assert np.allclose(crops.log_side[~crops.from_detector] - full.log_side, math.log(0.5), atol=0.2)
     assert crops.image.shape[1:] == (48, 48, 4) and crops.depth.dtype == np.float16 and crops.depth[..., 1].any()
-    small = gather_crops(det, CropVerifier(len(CLASSES), crop_px=32, input="rgb"), [ds], detections_per_dataset=0,
+    small = gather_crops(det, CropVerifier(len(CLASSES), crop_px=32, input="rgb"), [ds], detections_per_dataset=2,
                          seed=0)  # the verifier's size and input: an RGB one's crops hold no depth
-    assert small.image.shape[1:] == (32, 32, 4) and not small.depth.any()
+    assert small.image.shape[1:] == (32, 32, 4) and not small.depth.any() and small.from_detector.sum() == 2
     no_depth = open_dataset(root, "all", load_depth=False)
     with pytest.raises(PerceptionError, match="needs depth"):
         gather_crops(det, verifier, [no_depth], detections_per_dataset=0, seed=0)
