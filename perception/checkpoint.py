@@ -159,7 +159,6 @@ def with_verifier(source: str | Path, path: str | Path, verifier: dict[str, Any]
     Its presence threshold is dropped: it was chosen on another score and must be chosen again."""
     ckpt = load_checkpoint(source)
     ckpt.pop("detection", None)
-    ckpt.pop("verifier", None)
     ckpt["verifier"] = {
         "config": _plain(verifier["config"]),
         "state_dict": {k: v.detach().cpu() for k, v in verifier["state_dict"].items()},

@@ -133,7 +133,7 @@ class GraspDetector:
             "seed": ckpt.get("seed"),
             "training_objects": recorded_training_objects(ckpt),
             "detection": detection,
-            "verifier": {k: v for k, v in (ckpt.get("verifier") or {}).items() if k != "state_dict" and with_verifier},
+            "verifier": {} if verifier is None else {k: v for k, v in ckpt["verifier"].items() if k != "state_dict"},
         }
         return cls(
             model, ckpt["class_names"], device=device, min_object_fraction=min_object_fraction,
@@ -283,24 +283,22 @@ class GraspDetector:
         keep = [i for i in range(len(objects))
                 if self.presence_threshold is None or presence[i] >= self.presence_threshold]
         labels_np = labels[0].cpu().numpy()
-        if scale == 1.0:
-            detections = [
-                Detection(self.class_names[objects[i].class_id], objects[i].score, objects[i].mask, objects[i].grasp,
-                          objects[i].alternatives, presence[i], verified[i])
-                for i in keep
-            ]
-            return detections, labels_np
         inv = 1.0 / scale
-        detections = []
+
         def up(g: GraspRect) -> GraspRect:
             return GraspRect(g.x * inv, g.y * inv, g.angle_rad, g.opening_px * inv, g.jaw_px * inv)
 
+        detections = []
         for i in keep:
             o = objects[i]
-            mask = cv2.resize(np.asarray(o.mask, np.uint8), (W, H), interpolation=cv2.INTER_NEAREST).astype(bool)
-            alts = tuple((s, up(g)) for s, g in o.alternatives)
+            mask, grasp, alts = o.mask, o.grasp, o.alternatives
+            if scale != 1.0:  # back to the frame's pixels
+                mask = cv2.resize(np.asarray(mask, np.uint8), (W, H), interpolation=cv2.INTER_NEAREST).astype(bool)
+                grasp, alts = up(grasp), tuple((sc, up(g)) for sc, g in alts)
             detections.append(
-                Detection(self.class_names[o.class_id], o.score, mask, up(o.grasp), alts, presence[i], verified[i])
+                Detection(self.class_names[o.class_id], o.score, mask, grasp, alts, presence[i], verified[i])
             )
+        if scale == 1.0:
+            return detections, labels_np
         labels_full = cv2.resize(labels_np.astype(np.int32), (W, H), interpolation=cv2.INTER_NEAREST)
         return detections, labels_full.astype(labels_np.dtype)
