@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import sys
 from collections.abc import Sequence
@@ -19,6 +20,7 @@ EXAMPLE = (
 
 DEFAULT_EPOCHS = 8
 DEFAULT_DETECTIONS = 600
+DEFAULT_LR = 2e-3
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -34,6 +36,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"images per folder whose detections are cropped too (default {DEFAULT_DETECTIONS})")
     p.add_argument("--seed", type=int, default=0, help="seed of the crop sampling and training (default 0)")
     p.add_argument("--widths", metavar="A,B,C,D", help="the verifier's four stage widths (default 16,32,64,128)")
+    p.add_argument("--continue-verifier", action="store_true",
+                   help="start from the weights of the verifier CKPT holds (its widths and input) instead of new "
+                        "ones, and train it further on --data (folders it has not seen: more data without cropping "
+                        "the old folders again)")
+    p.add_argument("--lr", type=float, default=DEFAULT_LR, metavar="LR",
+                   help=f"peak learning rate of the one-cycle schedule (default {DEFAULT_LR:g}; lower when continuing)")
     p.add_argument("--max-false-per-100", type=float, metavar="F",
                    help="with --choose: false detections allowed per 100 images (default 1)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run from OUT.partial")
@@ -46,7 +54,7 @@ def main(args: argparse.Namespace) -> int:
     return run(args.checkpoint, args.data, args.out, choose=args.choose, epochs=args.epochs,
                detections=args.detections, seed=args.seed, max_false_per_100=args.max_false_per_100,
                resume=args.resume, progress=not args.no_progress, command=command_line(args),
-               widths=_widths(args.widths))
+               widths=_widths(args.widths), continue_verifier=args.continue_verifier, lr=args.lr)
 
 
 def _widths(text: str | None) -> tuple[int, ...] | None:
@@ -61,13 +69,16 @@ def _widths(text: str | None) -> tuple[int, ...] | None:
 
 
 def _run_identity(
-    checkpoint: Path, data: Sequence[str], detections: int, seed: int, epochs: int, widths: Sequence[int]
+    checkpoint: Path, data: Sequence[str], detections: int, seed: int, epochs: int, widths: Sequence[int],
+    continued: bool, lr: float,
 ) -> dict:
     """What a resumed run must share with the stopped one (the crops' count and labels are compared after
-    cropping): the same source checkpoint file, folders, --detections, --seed, --epochs and --widths."""
+    cropping): the same source checkpoint file, folders, --detections, --seed, --epochs, --widths,
+    --continue-verifier and --lr."""
     st = checkpoint.stat()
     return {"source": str(checkpoint.resolve()), "source_bytes": st.st_size, "data": [str(d) for d in data],
-            "detections": detections, "seed": seed, "epochs": epochs, "widths": list(widths)}
+            "detections": detections, "seed": seed, "epochs": epochs, "widths": list(widths),
+            "continue_verifier": continued, "lr": lr}
 
 
 def _read_partial(partial: Path, identity: dict) -> dict:
@@ -124,19 +135,22 @@ def run(
     progress: bool = True,
     command: str = "",
     widths: Sequence[int] | None = None,
+    continue_verifier: bool = False,
+    lr: float = DEFAULT_LR,
 ) -> int:
     """Gather crops of `data` with the detector of `checkpoint`, train a verifier, write `out` with it and (with
-    `choose`) its presence threshold. The training state is kept in OUT.partial after every epoch. Every setting
-    and folder is checked before anything is cropped or written."""
+    `choose`) its presence threshold. With `continue_verifier` the verifier starts from the one `checkpoint`
+    holds. The training state is kept in OUT.partial after every epoch. Every setting and folder is checked
+    before anything is cropped or written."""
     import torch
 
     from cell.core.errors import PerceptionError
     from perception.calibrate import MAX_FALSE_PER_100_IMAGES, choose_threshold
-    from perception.checkpoint import save_state, store_detection, with_verifier
+    from perception.checkpoint import load_checkpoint, save_state, store_detection, with_verifier
     from perception.datasets import open_dataset
     from perception.detector import GraspDetector
     from perception.evaluate import as_detector, collect
-    from perception.verifier import VERIFIER_DEFAULTS, CropVerifier, gather_crops, train_verifier
+    from perception.verifier import VERIFIER_DEFAULTS, CropVerifier, gather_crops, train_verifier, verifier_from_entry
 
     if epochs < 1:
         raise PerceptionError(f"--epochs must be at least 1, got {epochs}")
@@ -145,15 +159,32 @@ def run(
     if max_false_per_100 is not None and (choose is None or not max_false_per_100 >= 0):
         raise PerceptionError("--max-false-per-100 needs --choose and a value of 0 or more, got "
                               f"{max_false_per_100}{'' if choose else ' without --choose'}")
+    if not (math.isfinite(lr) and lr > 0):
+        raise PerceptionError(f"--lr must be a positive learning rate such as {DEFAULT_LR:g}, got {lr}")
+    asked_widths = widths
     widths = tuple(VERIFIER_DEFAULTS["widths"] if widths is None else widths)
     CropVerifier(2, widths=widths)  # a bad --widths is one line before anything is read
     checkpoint, out = Path(checkpoint), Path(out)
     if out.resolve() == checkpoint.resolve():
         raise PerceptionError("--out must differ from --checkpoint: the verifier is written to a new checkpoint")
     det = GraspDetector.from_checkpoint(checkpoint, with_verifier=False)  # crops of the segmentation's detections
+    start, continues = None, []
+    if continue_verifier:
+        entry = load_checkpoint(checkpoint).get("verifier")
+        if not entry:
+            raise PerceptionError(f"--continue-verifier: {str(checkpoint)!r} holds no verifier to continue; train one "
+                                  "first (without --continue-verifier)")
+        start = verifier_from_entry(entry, str(checkpoint))
+        if asked_widths is not None and tuple(asked_widths) != start.widths:
+            raise PerceptionError(f"--widths {','.join(map(str, asked_widths))} differ from the continued verifier's "
+                                  f"{','.join(map(str, start.widths))}; leave --widths out to continue it")
+        if start.input == "rgbd" and not det.needs_depth:
+            raise PerceptionError("--continue-verifier: the verifier takes RGB-D crops but the detector's model is RGB")
+        before = (entry.get("metrics") or {}).get("continues") or []
+        widths, continues = start.widths, [*map(str, before), str(entry.get("command", ""))]
     _writable(out)
     partial = out.with_name(out.name + ".partial")
-    identity = _run_identity(checkpoint, data, detections, seed, epochs, widths)
+    identity = _run_identity(checkpoint, data, detections, seed, epochs, widths, continue_verifier, lr)
     state = None
     if resume:
         state = _read_partial(partial, identity)
@@ -178,7 +209,8 @@ def run(
                                   + (" and depth" if rgbd else ""))
 
     torch.manual_seed(seed)  # the verifier's first weights: the same command trains the same verifier
-    verifier = CropVerifier(len(det.class_names), input="rgbd" if rgbd else "rgb", widths=widths)
+    verifier = start if start is not None else CropVerifier(len(det.class_names), input="rgbd" if rgbd else "rgb",
+                                                            widths=widths)
     print(f"cropping the objects of {len(sets)} folders (and the detections on up to {detections} images of each)")
     crops = gather_crops(det, verifier, sets, detections_per_dataset=detections, seed=seed, progress=print)
     counts = crops.counts(len(det.class_names))
@@ -198,12 +230,14 @@ def run(
 
     logging.getLogger("perception.verifier").setLevel(logging.WARNING)
     try:
-        metrics = train_verifier(crops, verifier, epochs=epochs, seed=seed, state=state, on_epoch=on_epoch)
+        metrics = train_verifier(crops, verifier, epochs=epochs, seed=seed, lr=lr, state=state, on_epoch=on_epoch)
     except KeyboardInterrupt:
         kept = "its finished epochs are kept in " + repr(str(partial)) if partial.exists() else "no epoch had finished"
         print(f"cell: interrupted; {kept}: run the same command with --resume", file=sys.stderr)
         return 130
-    metrics = {**metrics, "per_class_crops": counts, "detection_crops": int(crops.from_detector.sum())}
+    metrics = {**metrics, "per_class_crops": counts, "detection_crops": int(crops.from_detector.sum()), "lr": lr}
+    if continue_verifier:
+        metrics["continues"] = continues  # the commands that trained the weights this run started from, oldest first
     with_verifier(checkpoint, out, {"config": verifier.config, "state_dict": verifier.state_dict(),
                                     "metrics": metrics, "command": command})
     partial.unlink(missing_ok=True)

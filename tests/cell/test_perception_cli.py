@@ -421,6 +421,42 @@ def test_an_interrupted_verifier_resumes_to_the_same_weights(rgbd_checkpoint, sy
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
+def test_a_verifier_continues_from_the_one_the_checkpoint_holds(rgbd_checkpoint, synth_dir, tmp_path, capsys):
+    """--continue-verifier starts from the checkpoint's verifier (its widths, its weights) and records the command
+    that trained them; a new verifier of another seed at the same learning rate starts elsewhere. Bad uses are one
+    line."""
+    from perception.checkpoint import load_checkpoint
+
+    first = tmp_path / "first.pt"
+    assert main(_verifier_args(rgbd_checkpoint, synth_dir, first, "--widths", "8,8,16,24")) == 0
+    was = load_checkpoint(first)["verifier"]
+    tiny = ["--epochs", "1", "--lr", "1e-9"]  # next to no step: the weights stay where they started
+    cont, new = tmp_path / "continued.pt", tmp_path / "new.pt"
+    assert main(_verifier_args(first, synth_dir, cont, "--continue-verifier", *tiny)) == 0
+    assert main(_verifier_args(first, synth_dir, new, "--widths", "8,8,16,24", "--seed", "1", *tiny)) == 0
+    capsys.readouterr()
+    c, n = load_checkpoint(cont)["verifier"], load_checkpoint(new)["verifier"]
+    assert c["config"] == was["config"] and c["metrics"]["continues"] == [was["command"]]
+    assert "continues" not in n["metrics"] and c["metrics"]["lr"] == 1e-9
+    conv = next(k for k in was["state_dict"] if k.endswith("weight") and was["state_dict"][k].ndim == 4)
+    w0 = was["state_dict"][conv]
+    assert torch.allclose(c["state_dict"][conv], w0, atol=1e-5)
+    assert not torch.allclose(n["state_dict"][conv], w0, atol=1e-2)
+    again = tmp_path / "again.pt"
+    assert main(_verifier_args(cont, synth_dir, again, "--continue-verifier", *tiny)) == 0
+    assert load_checkpoint(again)["verifier"]["metrics"]["continues"] == [was["command"], c["command"]]
+    for argv, message in (
+        (_verifier_args(rgbd_checkpoint, synth_dir, tmp_path / "x.pt", "--continue-verifier"), "holds no verifier"),
+        (_verifier_args(first, synth_dir, tmp_path / "x.pt", "--continue-verifier", "--widths", "16,32,64,128"),
+         "differ from the continued verifier's 8,8,16,24"),
+        (_verifier_args(first, synth_dir, tmp_path / "x.pt", "--lr", "0"), "--lr must be a positive"),
+    ):
+        assert main(argv) == 1
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "x.pt").exists()
+
+
 def test_verifier_bad_inputs_are_one_line_before_anything_is_cropped(rgbd_checkpoint, synth_dir, tmp_path,
                                                                       monkeypatch, capsys):
     """Every bad setting or folder is one line and exit 1 before any crop is taken or file written."""
