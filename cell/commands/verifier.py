@@ -10,6 +10,11 @@ import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from perception.detector import GraspDetector
+    from perception.verifier import CropVerifier
 
 HELP = ("train a crop verifier for a detection checkpoint (a second look at each detection's class), then choose "
         "its presence threshold on held-out data")
@@ -121,6 +126,29 @@ def _writable(out: Path) -> None:
         raise PerceptionError(f"cannot write into {str(out.parent)!r}; choose a writable --out")
 
 
+def _to_continue(
+    checkpoint: Path, det: GraspDetector, widths: Sequence[int] | None
+) -> tuple[CropVerifier, list[str]]:
+    """--continue-verifier: the verifier `checkpoint` holds, and the commands that trained it (oldest first);
+    PerceptionError in one line when there is none, or it does not fit --widths or the detector."""
+    from cell.core.errors import PerceptionError
+    from perception.checkpoint import load_checkpoint
+    from perception.verifier import verifier_from_entry
+
+    entry = load_checkpoint(checkpoint).get("verifier")
+    if not entry:
+        raise PerceptionError(f"--continue-verifier: {str(checkpoint)!r} holds no verifier to continue; train one "
+                              "first (without --continue-verifier)")
+    start = verifier_from_entry(entry, str(checkpoint))
+    if widths is not None and tuple(widths) != start.widths:
+        raise PerceptionError(f"--widths {','.join(map(str, widths))} differ from the continued verifier's "
+                              f"{','.join(map(str, start.widths))}; leave --widths out to continue it")
+    if start.input == "rgbd" and not det.needs_depth:
+        raise PerceptionError("--continue-verifier: the verifier takes RGB-D crops but the detector's model is RGB")
+    before = (entry.get("metrics") or {}).get("continues") or []
+    return start, [*map(str, before), str(entry.get("command", ""))]
+
+
 def run(
     checkpoint: str | Path,
     data: Sequence[str],
@@ -146,11 +174,11 @@ def run(
 
     from cell.core.errors import PerceptionError
     from perception.calibrate import MAX_FALSE_PER_100_IMAGES, choose_threshold
-    from perception.checkpoint import load_checkpoint, save_state, store_detection, with_verifier
+    from perception.checkpoint import save_state, store_detection, with_verifier
     from perception.datasets import open_dataset
     from perception.detector import GraspDetector
     from perception.evaluate import as_detector, collect
-    from perception.verifier import VERIFIER_DEFAULTS, CropVerifier, gather_crops, train_verifier, verifier_from_entry
+    from perception.verifier import VERIFIER_DEFAULTS, CropVerifier, gather_crops, train_verifier
 
     if epochs < 1:
         raise PerceptionError(f"--epochs must be at least 1, got {epochs}")
@@ -168,20 +196,9 @@ def run(
     if out.resolve() == checkpoint.resolve():
         raise PerceptionError("--out must differ from --checkpoint: the verifier is written to a new checkpoint")
     det = GraspDetector.from_checkpoint(checkpoint, with_verifier=False)  # crops of the segmentation's detections
-    start, continues = None, []
-    if continue_verifier:
-        entry = load_checkpoint(checkpoint).get("verifier")
-        if not entry:
-            raise PerceptionError(f"--continue-verifier: {str(checkpoint)!r} holds no verifier to continue; train one "
-                                  "first (without --continue-verifier)")
-        start = verifier_from_entry(entry, str(checkpoint))
-        if asked_widths is not None and tuple(asked_widths) != start.widths:
-            raise PerceptionError(f"--widths {','.join(map(str, asked_widths))} differ from the continued verifier's "
-                                  f"{','.join(map(str, start.widths))}; leave --widths out to continue it")
-        if start.input == "rgbd" and not det.needs_depth:
-            raise PerceptionError("--continue-verifier: the verifier takes RGB-D crops but the detector's model is RGB")
-        before = (entry.get("metrics") or {}).get("continues") or []
-        widths, continues = start.widths, [*map(str, before), str(entry.get("command", ""))]
+    start, continues = _to_continue(checkpoint, det, asked_widths) if continue_verifier else (None, [])
+    if start is not None:
+        widths = start.widths
     _writable(out)
     partial = out.with_name(out.name + ".partial")
     identity = _run_identity(checkpoint, data, detections, seed, epochs, widths, continue_verifier, lr)
