@@ -35,7 +35,10 @@ mostly one class taken for another on a real object (a spectacle case called a m
 stapler called a spectacle case), with presences as high as the thin classes' true objects. A logistic
 regression over some twenty of the features above (fit on another held-out set's detections) gained 4-7
 points on the multi-object sets but let 1.33 false detections per 100 images through on two of them, so
-it was not kept either: the model's class separation, not the score, sets the gap.
+it was not kept either: the model's class separation, not the score, sets the gap. With a crop verifier,
+fusing the segmentation's mean class distribution over the mask with the verifier's (their product,
+normalised over the classes) instead of multiplying the detected class's two probabilities lost 1.9
+points on the set the threshold is chosen on while gaining 4.8 on the other, so the product stays.
 
 `cell train` chooses it on its validation split at the end of training and stores it in the best
 checkpoint (``detection``); `cell eval --set-threshold` chooses it on another data set and stores it.
