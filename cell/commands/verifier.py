@@ -102,12 +102,14 @@ def _read_partial(partial: Path, identity: dict) -> dict:
     if not isinstance(state, dict) or any(k not in state for k in (*TRAINING_STATE_KEYS, "run")):
         raise PerceptionError(f"{str(partial)!r} is damaged (not a verifier run's state); delete it and run without "
                               "--resume")
-    differ = [k for k, v in identity.items() if state["run"].get(k) != v]
+    # A run stopped before --continue-verifier and --lr existed trained a new verifier at the default rate.
+    run = {"continue_verifier": False, "lr": DEFAULT_LR, "continues": [], **state["run"]}
+    differ = [k for k, v in identity.items() if run.get(k) != v]
     if differ:
-        was = ", ".join(f"{k} {state['run'].get(k)!r}" for k in differ)
+        was = ", ".join(f"{k} {run.get(k)!r}" for k in differ)
         raise PerceptionError(f"{str(partial)!r} was run with other settings ({was}); give the same --checkpoint, "
-                              "--data, --detections, --seed, --epochs and --widths to resume, or delete it to start "
-                              "afresh")
+                              "--data, --detections, --seed, --epochs, --widths, --continue-verifier and --lr to "
+                              "resume, or delete it to start afresh")
     return state
 
 
@@ -136,16 +138,20 @@ def _to_continue(
     from perception.verifier import verifier_from_entry
 
     entry = load_checkpoint(checkpoint).get("verifier")
-    if not entry:
+    if not entry or not isinstance(entry, dict):
         raise PerceptionError(f"--continue-verifier: {str(checkpoint)!r} holds no verifier to continue; train one "
                               "first (without --continue-verifier)")
     start = verifier_from_entry(entry, str(checkpoint))
     if widths is not None and tuple(widths) != start.widths:
-        raise PerceptionError(f"--widths {','.join(map(str, widths))} differ from the continued verifier's "
-                              f"{','.join(map(str, start.widths))}; leave --widths out to continue it")
+        raise PerceptionError(f"--continue-verifier: --widths {','.join(map(str, widths))} differ from the continued "
+                              f"verifier's {','.join(map(str, start.widths))}; leave --widths out to continue it")
+    if start.n_classes != len(det.class_names):
+        raise PerceptionError(f"--continue-verifier: the verifier knows {start.n_classes} classes, the detector "
+                              f"{len(det.class_names)}; train a new one (without --continue-verifier)")
     if start.input == "rgbd" and not det.needs_depth:
         raise PerceptionError("--continue-verifier: the verifier takes RGB-D crops but the detector's model is RGB")
-    before = (entry.get("metrics") or {}).get("continues") or []
+    metrics = entry.get("metrics")
+    before = metrics.get("continues") or [] if isinstance(metrics, dict) else []
     return start, [*map(str, before), str(entry.get("command", ""))]
 
 
@@ -202,6 +208,7 @@ def run(
     _writable(out)
     partial = out.with_name(out.name + ".partial")
     identity = _run_identity(checkpoint, data, detections, seed, epochs, widths, continue_verifier, lr)
+    identity["continues"] = continues  # which verifier a continued run started from, beyond the file's size
     state = None
     if resume:
         state = _read_partial(partial, identity)

@@ -410,7 +410,7 @@ def test_an_interrupted_verifier_resumes_to_the_same_weights(rgbd_checkpoint, sy
     assert main(_verifier_args(rgbd_checkpoint, synth_dir, out)) == 1
     assert "holds an interrupted run" in capsys.readouterr().err
     for other, named in ((["--seed", "1"], "seed 0"), (["--detections", "0"], "detections 3"),
-                         (["--widths", "8,8,8,8"], "widths [16, 32, 64, 128]")):
+                         (["--widths", "8,8,8,8"], "widths [16, 32, 64, 128]"), (["--lr", "1e-3"], "lr 0.002")):
         assert main(_verifier_args(rgbd_checkpoint, synth_dir, out, *other, "--resume")) == 1
         err = capsys.readouterr().err
         assert "was run with other settings" in err and named in err, err
@@ -445,7 +445,13 @@ def test_a_verifier_continues_from_the_one_the_checkpoint_holds(rgbd_checkpoint,
     again = tmp_path / "again.pt"
     assert main(_verifier_args(cont, synth_dir, again, "--continue-verifier", *tiny)) == 0
     assert load_checkpoint(again)["verifier"]["metrics"]["continues"] == [was["command"], c["command"]]
+    from perception.checkpoint import with_verifier
+    from perception.verifier import CropVerifier
+
+    odd = CropVerifier(3, widths=(8, 8, 16, 24))
+    with_verifier(rgbd_checkpoint, tmp_path / "odd.pt", {"config": odd.config, "state_dict": odd.state_dict()})
     for argv, message in (
+        (_verifier_args(tmp_path / "odd.pt", synth_dir, tmp_path / "x.pt", "--continue-verifier"), "knows 3 classes"),
         (_verifier_args(rgbd_checkpoint, synth_dir, tmp_path / "x.pt", "--continue-verifier"), "holds no verifier"),
         (_verifier_args(first, synth_dir, tmp_path / "x.pt", "--continue-verifier", "--widths", "16,32,64,128"),
          "differ from the continued verifier's 8,8,16,24"),
@@ -455,6 +461,50 @@ def test_a_verifier_continues_from_the_one_the_checkpoint_holds(rgbd_checkpoint,
         err = capsys.readouterr().err
         assert message in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_an_interrupted_continued_verifier_resumes_to_the_same_weights(rgbd_checkpoint, synth_dir, tmp_path,
+                                                                        monkeypatch, capsys):
+    """A continued run stopped after its first epoch resumes to the weights of one never stopped; a partial
+    written before --continue-verifier and --lr existed resumes as the plain run at the default rate it was."""
+    import perception.verifier as verifier
+    from perception.checkpoint import load_checkpoint, save_state
+
+    first = tmp_path / "first.pt"
+    assert main(_verifier_args(rgbd_checkpoint, synth_dir, first, "--widths", "8,8,16,24", "--epochs", "1")) == 0
+    cont = ["--continue-verifier", "--lr", "5e-4"]
+    whole, out = tmp_path / "whole.pt", tmp_path / "stopped.pt"
+    assert main(_verifier_args(first, synth_dir, whole, *cont)) == 0
+    real = verifier.train_verifier
+
+    def stopped(*a, on_epoch, **kw):
+        def then_stop(epoch, metrics, state):
+            on_epoch(epoch, metrics, state)
+            raise KeyboardInterrupt
+
+        return real(*a, on_epoch=then_stop, **kw)
+
+    monkeypatch.setattr(verifier, "train_verifier", stopped)
+    assert main(_verifier_args(first, synth_dir, out, *cont)) == 130
+    monkeypatch.setattr(verifier, "train_verifier", real)
+    capsys.readouterr()
+    assert main(_verifier_args(first, synth_dir, out, "--resume")) == 1  # not the stopped run's settings
+    assert "continue_verifier True" in capsys.readouterr().err
+    assert main(_verifier_args(first, synth_dir, out, *cont, "--resume")) == 0
+    a, b = load_checkpoint(whole)["verifier"], load_checkpoint(out)["verifier"]
+    assert b["metrics"]["continues"] == [load_checkpoint(first)["verifier"]["command"]]
+    assert all(torch.equal(a["state_dict"][k], b["state_dict"][k]) for k in a["state_dict"])
+
+    legacy = tmp_path / "legacy.pt"
+    monkeypatch.setattr(verifier, "train_verifier", stopped)
+    assert main(_verifier_args(rgbd_checkpoint, synth_dir, legacy, "--widths", "8,8,16,24")) == 130
+    monkeypatch.setattr(verifier, "train_verifier", real)
+    partial = legacy.with_name(legacy.name + ".partial")
+    state = torch.load(partial, weights_only=True)
+    for key in ("continue_verifier", "lr", "continues"):
+        del state["run"][key]
+    save_state(partial, state)
+    assert main(_verifier_args(rgbd_checkpoint, synth_dir, legacy, "--widths", "8,8,16,24", "--resume")) == 0
 
 
 def test_verifier_bad_inputs_are_one_line_before_anything_is_cropped(rgbd_checkpoint, synth_dir, tmp_path,
