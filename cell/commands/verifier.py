@@ -46,7 +46,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "ones, and train it further on --data (folders it has not seen: more data without cropping "
                         "the old folders again)")
     p.add_argument("--lr", type=float, default=DEFAULT_LR, metavar="LR",
-                   help=f"peak learning rate of the one-cycle schedule (default {DEFAULT_LR:g}; lower when continuing)")
+                   help=f"peak learning rate of the one-cycle schedule (default {DEFAULT_LR:g})")
     p.add_argument("--max-false-per-100", type=float, metavar="F",
                    help="with --choose: false detections allowed per 100 images (default 1)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run from OUT.partial")
@@ -75,15 +75,15 @@ def _widths(text: str | None) -> tuple[int, ...] | None:
 
 def _run_identity(
     checkpoint: Path, data: Sequence[str], detections: int, seed: int, epochs: int, widths: Sequence[int],
-    continued: bool, lr: float,
+    continued: bool, lr: float, continues: Sequence[str],
 ) -> dict:
     """What a resumed run must share with the stopped one (the crops' count and labels are compared after
     cropping): the same source checkpoint file, folders, --detections, --seed, --epochs, --widths,
-    --continue-verifier and --lr."""
+    --continue-verifier (and the verifier it started from) and --lr."""
     st = checkpoint.stat()
     return {"source": str(checkpoint.resolve()), "source_bytes": st.st_size, "data": [str(d) for d in data],
             "detections": detections, "seed": seed, "epochs": epochs, "widths": list(widths),
-            "continue_verifier": continued, "lr": lr}
+            "continue_verifier": continued, "lr": lr, "continues": list(continues)}
 
 
 def _read_partial(partial: Path, identity: dict) -> dict:
@@ -207,8 +207,7 @@ def run(
         widths = start.widths
     _writable(out)
     partial = out.with_name(out.name + ".partial")
-    identity = _run_identity(checkpoint, data, detections, seed, epochs, widths, continue_verifier, lr)
-    identity["continues"] = continues  # which verifier a continued run started from, beyond the file's size
+    identity = _run_identity(checkpoint, data, detections, seed, epochs, widths, continue_verifier, lr, continues)
     state = None
     if resume:
         state = _read_partial(partial, identity)
