@@ -358,6 +358,18 @@ def _verifier_args(ckpt, data, out, *extra):
             "--detections", "3", "--no-progress", *extra]
 
 
+def _stopping_after_first_epoch(train):
+    """`train_verifier` that stops like Ctrl-C once its first epoch's state is saved."""
+    def stopped(*a, on_epoch, **kw):
+        def then_stop(epoch, metrics, state):
+            on_epoch(epoch, metrics, state)
+            raise KeyboardInterrupt
+
+        return train(*a, on_epoch=then_stop, **kw)
+
+    return stopped
+
+
 def test_verifier_writes_the_checkpoint_with_its_threshold(rgbd_checkpoint, synth_dir, tmp_path, capsys):
     """`cell verifier` crops the objects and detections, trains, writes a new checkpoint holding the verifier and
     the command, chooses its threshold on --choose, and leaves the source checkpoint as it was."""
@@ -393,13 +405,7 @@ def test_an_interrupted_verifier_resumes_to_the_same_weights(rgbd_checkpoint, sy
     whole = tmp_path / "whole.pt"
     assert main(_verifier_args(rgbd_checkpoint, synth_dir, whole)) == 0
     real = verifier.train_verifier
-
-    def stopped(*a, on_epoch, **kw):
-        def then_stop(epoch, metrics, state):
-            on_epoch(epoch, metrics, state)
-            raise KeyboardInterrupt
-
-        return real(*a, on_epoch=then_stop, **kw)
+    stopped = _stopping_after_first_epoch(real)
 
     out = tmp_path / "stopped.pt"
     monkeypatch.setattr(verifier, "train_verifier", stopped)
@@ -476,13 +482,7 @@ def test_an_interrupted_continued_verifier_resumes_to_the_same_weights(rgbd_chec
     whole, out = tmp_path / "whole.pt", tmp_path / "stopped.pt"
     assert main(_verifier_args(first, synth_dir, whole, *cont)) == 0
     real = verifier.train_verifier
-
-    def stopped(*a, on_epoch, **kw):
-        def then_stop(epoch, metrics, state):
-            on_epoch(epoch, metrics, state)
-            raise KeyboardInterrupt
-
-        return real(*a, on_epoch=then_stop, **kw)
+    stopped = _stopping_after_first_epoch(real)
 
     monkeypatch.setattr(verifier, "train_verifier", stopped)
     assert main(_verifier_args(first, synth_dir, out, *cont)) == 130
