@@ -88,13 +88,7 @@ class GraspDetector:
             raise PerceptionError(f"presence_threshold must be in [0, 1], got {presence_threshold}")
         self.presence_threshold = None if presence_threshold is None else float(presence_threshold)
         if verifier is not None:
-            if verifier.n_classes != len(names):
-                raise PerceptionError(
-                    f"the verifier knows {verifier.n_classes} classes, the detector {len(names)}: train it for this "
-                    "checkpoint with `cell verifier`"
-                )
-            if verifier.input == "rgbd" and not self.model.needs_depth:
-                raise PerceptionError("the verifier takes RGB-D crops but the detector's model is RGB")
+            verifier.check_fits(len(names), self.model.needs_depth)
             verifier = copy.deepcopy(verifier).to(self.device).eval()
         self.verifier = verifier
 

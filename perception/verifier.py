@@ -145,6 +145,17 @@ class CropVerifier(nn.Module):
             nn.Linear(d + 1, 128), nn.ReLU(inplace=True), nn.Dropout(0.2), nn.Linear(128, n_classes)
         )
 
+    def check_fits(self, n_classes: int, detector_takes_depth: bool) -> None:
+        """PerceptionError in one line unless this verifier can serve a detector of `n_classes` classes (an RGB-D
+        verifier needs a detector that takes depth, whose frames come with it)."""
+        if self.n_classes != n_classes:
+            raise PerceptionError(
+                f"the verifier knows {self.n_classes} classes, the detector {n_classes}: train it for this "
+                "checkpoint with `cell verifier`"
+            )
+        if self.input == "rgbd" and not detector_takes_depth:
+            raise PerceptionError("the verifier takes RGB-D crops but the detector's model is RGB")
+
     @property
     def config(self) -> dict[str, Any]:
         return {"n_classes": self.n_classes, "crop_px": self.crop_px, "margin": self.margin,

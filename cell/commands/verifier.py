@@ -145,11 +145,10 @@ def _to_continue(
     if widths is not None and tuple(widths) != start.widths:
         raise PerceptionError(f"--continue-verifier: --widths {','.join(map(str, widths))} differ from the continued "
                               f"verifier's {','.join(map(str, start.widths))}; leave --widths out to continue it")
-    if start.n_classes != len(det.class_names):
-        raise PerceptionError(f"--continue-verifier: the verifier knows {start.n_classes} classes, the detector "
-                              f"{len(det.class_names)}; train a new one (without --continue-verifier)")
-    if start.input == "rgbd" and not det.needs_depth:
-        raise PerceptionError("--continue-verifier: the verifier takes RGB-D crops but the detector's model is RGB")
+    try:
+        start.check_fits(len(det.class_names), det.needs_depth)
+    except PerceptionError as exc:
+        raise PerceptionError(f"--continue-verifier: {exc} (without --continue-verifier)") from None
     metrics = entry.get("metrics")
     before = metrics.get("continues") or [] if isinstance(metrics, dict) else []
     return start, [*map(str, before), str(entry.get("command", ""))]
