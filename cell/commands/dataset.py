@@ -59,6 +59,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     fam.add_argument("--instance-seeds", metavar="FIRST:END",
                      help="family instances come from seeds in [FIRST, END): keep a test set's range apart from "
                           "training's for novel instances (default 0:100000)")
+    fam.add_argument("--family-shapes", choices=("base", "all"),
+                     help="the shape variants of sampled instances: base (default), or all, which adds standing "
+                          "lipsticks and waiter's-friend corkscrews")
     fam.add_argument("--randomise", action="store_true",
                      help="randomise the table, lights, camera pose and intrinsics, with 0-4 clutter objects")
     fam.add_argument("--clutter", metavar="MIN:MAX", help="non-class clutter objects per scene, e.g. 0:4 (background)")
@@ -91,6 +94,7 @@ def main(args: argparse.Namespace) -> int:
         out=args.out, images=args.images, scene=args.scene, seed=args.seed, width_px=args.width,
         height_px=args.height, variants=_variants(args.variants), splits=not args.no_splits,
         objects=args.objects, instance_seeds=_pair(args.instance_seeds, "--instance-seeds", int),
+        family_shapes=args.family_shapes,
         randomise=args.randomise, clutter=_pair(args.clutter, "--clutter", int),
         hue_range_deg=_pair(args.hue_range, "--hue-range", float),
         light_kelvin=_pair(args.light_kelvin, "--light-kelvin", float),
@@ -115,6 +119,7 @@ class SynthOptions(ConfigSection):
     # Object families and randomisation (None: the config's sim section).
     objects: Literal["fixed", "sampled"] | None = None
     instance_seeds: tuple[int, int] | None = None
+    family_shapes: Literal["base", "all"] | None = None
     randomise: bool = False  # everything in sim.randomise on (SimRandomisation.everything)
     clutter: tuple[int, int] | None = None
     hue_range_deg: tuple[float, float] | None = None
@@ -163,10 +168,11 @@ def synth_world_spec(spec, options: SynthOptions):
     }
     options_of = {"clutter": "--clutter", "hue_range_deg": "--hue-range", "table_textures": "--table-textures",
                   "light_kelvin": "--light-kelvin",
-                  "object_textures": "--object-textures", "objects": "--objects", "instance_seeds": "--instance-seeds"}
+                  "object_textures": "--object-textures", "objects": "--objects", "instance_seeds": "--instance-seeds",
+                  "family_shapes": "--family-shapes"}
     try:
         r = dataclasses.replace(r, **{k: v for k, v in changes.items() if v is not None})
-        top = {"objects": o.objects, "instance_seeds": o.instance_seeds}
+        top = {"objects": o.objects, "instance_seeds": o.instance_seeds, "family_shapes": o.family_shapes}
         return dataclasses.replace(spec, randomise=r, **{k: v for k, v in top.items() if v is not None})
     except FieldError as e:
         key = e.key.split(".")[-1].split("[")[0]

@@ -180,6 +180,9 @@ class SimWorldSpec(ConfigSection):
     # [instance_seeds[0], instance_seeds[1]) (keep a training set's and a test set's ranges apart).
     objects: str = field(default="fixed", metadata={"choices": ("fixed", "sampled")})
     instance_seeds: tuple[int, int] = field(default=(0, 100_000), metadata={"min": 0, "length": 2})
+    # The shape variants sampled instances draw from: "base" (what the family checkpoint was trained on) or
+    # "all", which adds a standing lipstick and a waiter's-friend corkscrew (drivers.sim.families.MORE_VARIANTS).
+    family_shapes: str = field(default="base", metadata={"choices": ("base", "all")})
     randomise: SimRandomisation = field(default_factory=SimRandomisation)
 
     def validate(self) -> None:

@@ -43,7 +43,7 @@ from drivers.sim.objects import (
 )
 from drivers.sim.textures import OBJECT_TEXTURES, Texture, sample_colour
 
-__all__ = ["CLUTTER_RANGES", "RANGES", "VARIANTS", "sample_clutter", "sample_object"]
+__all__ = ["CLUTTER_RANGES", "FAMILY_SHAPES", "MORE_VARIANTS", "RANGES", "VARIANTS", "sample_clutter", "sample_object"]
 
 # The default gripper, as the label generator sees it: each jaw stands this far off the object when
 # opened for a grasp (half the 20 mm opening margin), its pad is this thick, its plate this wide.
@@ -138,6 +138,12 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     "tape": ("bare", "cored"),
     "spectacle-case": ("stadium", "box", "ellipsoid", "capsule"),
 }
+# Shape variants drawn only with the "all" shape set (`sim.family_shapes`, `cell dataset synth --family-shapes`):
+# a lipstick standing on its end (capped, or open with its bullet showing) and a waiter's-friend corkscrew (a
+# flat body with a folded lever, the worm folded out sideways). The "base" set is what the family checkpoint
+# was trained on; it draws exactly as before, so every folder rendered from its seeds comes out the same.
+MORE_VARIANTS: dict[str, tuple[str, ...]] = {"lipstick": ("standing",), "corkscrew": ("lever",)}
+FAMILY_SHAPES = ("base", "all")
 CLUTTER_RANGES: dict[str, tuple[float, float]] = {
     "box_half_m": (0.01, 0.045),
     "box_half_height_m": (0.005, 0.04),
@@ -157,10 +163,11 @@ class _Draw:
     """The geometry stream of one instance: draws named parameters within the family's ranges and
     records them (an instance's `params`)."""
 
-    def __init__(self, rng: np.random.Generator, family: str) -> None:
+    def __init__(self, rng: np.random.Generator, family: str, shapes: str = "base") -> None:
         self.rng = rng
         self.ranges = RANGES[family]
         self.params: dict[str, float | str] = {}
+        self.shapes = VARIANTS[family] + (MORE_VARIANTS.get(family, ()) if shapes == "all" else ())
 
     def __call__(self, key: str, lo: float | None = None, hi: float | None = None) -> float:
         r_lo, r_hi = self.ranges[key]
@@ -444,9 +451,11 @@ def _toothbrush(d: _Draw, p: _Painter) -> tuple[tuple[Part, ...], list[GraspLabe
 def _corkscrew(d: _Draw, p: _Painter) -> tuple[tuple[Part, ...], list[GraspLabel]]:
     length, r = d("handle_length_m"), d("handle_radius_m")
     lw, rw = d("worm_length_m"), d("worm_radius_m")
-    shape = d.variant(VARIANTS["corkscrew"])
+    shape = d.variant(d.shapes)
     wood = p.finish()
     steel = p.metal()
+    if shape == "lever":
+        return _waiters_friend(d, length, r, lw, rw, wood, steel, p)
     if shape == "capsule":
         handle = Part("capsule", (r, length / 2 - r), (0.0, 0.0, r), ALONG_X, **wood)
         x_max = length / 2 - 0.5 * r
@@ -472,11 +481,40 @@ def _corkscrew(d: _Draw, p: _Painter) -> tuple[tuple[Part, ...], list[GraspLabel
     return tuple(parts), _across(xs, LOW_TCP_Z_M, width)
 
 
+def _waiters_friend(
+    d: _Draw, length: float, r: float, lw: float, rw: float, body: dict, steel: dict, p: _Painter
+) -> tuple[tuple[Part, ...], list[GraspLabel]]:
+    """A waiter's-friend corkscrew lying flat: a flat body (wider than thick), its lever folded along the top at
+    one end, the worm folded out sideways from a hinge off the middle and resting its tip on the table."""
+    hw = r * float(d.rng.uniform(0.75, 0.95))  # half the body's width
+    ht = r * float(d.rng.uniform(0.4, 0.55))  # half its thickness
+    x_worm = length * float(d.rng.uniform(-0.15, 0.15))
+    lever = length * float(d.rng.uniform(0.3, 0.45))
+    lever_h = float(d.rng.uniform(0.0015, 0.003))
+    side = 1.0 if d.chance(0.5) else -1.0  # the end the lever folds onto
+    parts = [
+        Part("box", (length / 2, hw, ht), (0.0, 0.0, ht), **body),
+        Part("box", (lever / 2, 0.7 * hw, lever_h), (side * (length - lever) / 2, 0.0, 2 * ht + lever_h), **steel),
+    ]
+    run = math.sqrt(max(lw**2 - (ht - rw) ** 2, 1e-6))
+    parts.append(rod_part((x_worm, 0.8 * hw, ht), (x_worm, 0.8 * hw + run, rw), rw, **steel))
+    if d.chance(0.5):  # the hinge's rivet, proud of the top
+        parts.append(Part("cylinder", (0.7 * rw, 0.0008), (x_worm, 0.4 * hw, 2 * ht + 0.0008), contact="none",
+                          **p.metal()))
+    # Either side of the worm's hinge, the pads on the body alone.
+    clear = rw + _PLATE_HALF_M + 0.004
+    x_end = length / 2 - 0.006
+    xs = [*positions_along(-x_end, x_worm - clear), *positions_along(x_worm + clear, x_end)]
+    return tuple(parts), _across(xs, LOW_TCP_Z_M, 2 * hw)
+
+
 def _lipstick(d: _Draw, p: _Painter) -> tuple[tuple[Part, ...], list[GraspLabel]]:
     r, lc, lp = d("radius_m"), d("case_length_m"), d("cap_length_m")
-    shape = d.variant(VARIANTS["lipstick"])
+    shape = d.variant(d.shapes)
     case = p.metal() if p.rng.random() < 0.3 else p.finish()
     cap = p.finish()
+    if shape == "standing":
+        return _standing_lipstick(d, r, lc, lp, case, cap, p)
     x0 = -(lc + lp) / 2
     if shape == "round":
         parts = [
@@ -495,6 +533,39 @@ def _lipstick(d: _Draw, p: _Painter) -> tuple[tuple[Part, ...], list[GraspLabel]
         )
     xs = positions_along(x0 + 0.006, -x0 - 0.006)
     return tuple(parts), _across(xs, LOW_TCP_Z_M, 2 * r)
+
+
+def _standing_lipstick(
+    d: _Draw, r: float, lc: float, lp: float, case: dict, cap: dict, p: _Painter
+) -> tuple[tuple[Part, ...], list[GraspLabel]]:
+    """A lipstick standing on its end, round or square, capped or open with its bullet showing; grasped
+    across its case from above."""
+    square = d.chance(0.3)
+    capped = d.chance(0.5)
+    d.params["section"] = "square" if square else "round"
+    d.params["cap"] = "on" if capped else "off"
+    if square:
+        parts = [Part("box", (r, r, lc / 2), (0.0, 0.0, lc / 2), **case)]
+    else:
+        parts = [Part("cylinder", (r, lc / 2), (0.0, 0.0, lc / 2), **case)]
+    if capped:
+        h = lc + lp
+        shell = ("box", (r, r, lp / 2)) if square else ("cylinder", (r, lp / 2))
+        parts.append(Part(*shell, (0.0, 0.0, lc + lp / 2), **cap))
+    else:  # the bullet: a narrower stick with a rounded tip, in the lipstick's own colour
+        rb, lb = 0.72 * r, float(d.rng.uniform(0.012, 0.022))
+        tip = p.finish(textured=False)
+        parts += [
+            Part("cylinder", (rb, lb / 2), (0.0, 0.0, lc + lb / 2), **tip),
+            Part("ellipsoid", (rb, rb, 0.8 * rb), (0.0, 0.0, lc + lb), **tip),
+        ]
+        h = lc + lb + 0.8 * rb
+    tcp_z = _tcp_z(h)
+    if square:
+        grasps = [top_down_grasp(0.0, 0.0, tcp_z, a, 2 * r) for a in (0.0, math.pi / 2)]
+    else:
+        grasps = _round_body(tcp_z, 2 * r)
+    return tuple(parts), grasps
 
 
 def _screwdriver(d: _Draw, p: _Painter) -> tuple[tuple[Part, ...], list[GraspLabel]]:
@@ -655,14 +726,18 @@ def sample_object(
     seed: int,
     hue_range_deg: tuple[float, float] = (0.0, 360.0),
     textures: tuple[str, ...] = OBJECT_TEXTURES,
+    shapes: str = "base",
 ) -> ObjectModel:
     """Instance `seed` of family `name`: shape from the seed alone, colours inside `hue_range_deg`
-    (wrapping at 360) with textures of the kinds in `textures`. Deterministic by its arguments."""
+    (wrapping at 360) with textures of the kinds in `textures`, its shape variants from the set `shapes`
+    ("base", or "all" with `MORE_VARIANTS`). Deterministic by its arguments."""
     if name not in _FAMILIES:
         raise ConfigError(f"unknown sim object {name!r}; one of {', '.join(OBJECT_NAMES)}")
+    if shapes not in FAMILY_SHAPES:
+        raise ConfigError(f"unknown family shape set {shapes!r}; one of {', '.join(FAMILY_SHAPES)}")
     _check_looks(hue_range_deg, tuple(textures))
     cid = OBJECT_NAMES.index(name) + 1
-    d = _Draw(np.random.default_rng([int(seed), cid, 0]), name)
+    d = _Draw(np.random.default_rng([int(seed), cid, 0]), name, shapes)
     p = _Painter(np.random.default_rng([int(seed), cid, 1]), hue_range_deg, tuple(textures))
     parts, grasps = _FAMILIES[name](d, p)
     mass = d("mass_kg")
@@ -670,6 +745,8 @@ def sample_object(
     variant = str(d.params.get("variant", ""))
     condim = 6 if variant in _ROLLS.get(name, ()) else 4
     key = f"{name}#{seed}|hue {hue_range_deg[0]:g}-{hue_range_deg[1]:g}|{','.join(textures)}"
+    if shapes != "base":
+        key += f"|shapes {shapes}"
     return ObjectModel(
         name,
         cid,

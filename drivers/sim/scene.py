@@ -215,7 +215,10 @@ def sample_scene(
     if spec.objects == "sampled":
         inst = np.random.default_rng([seed, _STREAM_INSTANCES])
         s0, s1 = spec.instance_seeds
-        models = [sample_object(n, int(inst.integers(s0, s1)), r.hue_range_deg, r.object_textures) for n in names]
+        models = [
+            sample_object(n, int(inst.integers(s0, s1)), r.hue_range_deg, r.object_textures, spec.family_shapes)
+            for n in names
+        ]
     fixtures = [fixture_outline(fx) for fx in spec.fixtures]
     poses = _place_scene(models, rng, spec, fixtures)
     # Large instances drawn together can crowd the region: the scene keeps fewer of its drawn distractors

@@ -269,6 +269,7 @@ def _spec_lines(spec: Any) -> str:
         return ""
     return (
         f"objects: {spec.objects}\ninstance_seeds: {spec.instance_seeds[0]}:{spec.instance_seeds[1]}\n"
+        f"family_shapes: {spec.family_shapes}\n"
         f"randomise: table={r.table} lights={r.lights} camera_pose={r.camera_pose} intrinsics={r.intrinsics} "
         f"clutter={r.clutter[0]}:{r.clutter[1]}\nhue_range_deg: {r.hue_range_deg[0]:g}:{r.hue_range_deg[1]:g}\n"
         f"table_textures: {','.join(r.table_textures)}\nobject_textures: {','.join(r.object_textures)}\n"
@@ -363,12 +364,14 @@ def _resume_point(out: Path, run: dict[str, Any], n_images: int) -> list[dict[st
     if not isinstance(before, dict):
         detail = before if isinstance(before, Exception) else "not a JSON object"
         raise PerceptionError(f"{run_file} cannot be read ({detail}); render again into an empty --out folder")
+    if isinstance(before.get("world"), dict):  # a render from before sim.family_shapes drew the base shapes
+        before["world"].setdefault("family_shapes", "base")
     differs = _difference(before, run, "")
     if differs:
         top = differs.split(".")[0]
         if top == "world":
             what = f"the simulated world's {differs[len('world.'):]} (set by --config, --objects, --instance-seeds, " \
-                   "--randomise or the look options)"
+                   "--family-shapes, --randomise or the look options)"
         else:
             what = _RUN_OPTIONS.get(top, top)
         shown = "" if top in ("world", "robot") else f" ({before.get(top)!r} then, {run.get(top)!r} now)"

@@ -152,6 +152,35 @@ def test_synth_resume_refuses_other_settings_and_grows_a_finished_render(tmp_pat
     assert len((out / "objects.txt").read_text().splitlines()) == 4
 
 
+def test_synth_family_shapes_are_recorded_and_an_older_record_resumes_as_the_base_set(tmp_path, capsys):
+    """--family-shapes all draws the added variants (standing lipsticks here) and says so in synth.txt; a run
+    record written before the option existed resumes as the base set it drew, and --family-shapes all on it is
+    refused, naming the setting."""
+    from drivers.sim.families import sample_object
+
+    out, more = tmp_path / "base", tmp_path / "all"
+    args = ["--scene", "single", "--seed", "5", "--width", "64", "--height", "48", "--objects", "sampled",
+            "--targets", "lipstick", "--no-splits"]
+
+    def synth(folder, images, *extra):
+        return main(["dataset", "synth", "--out", str(folder), "--images", str(images), *args, *extra])
+
+    assert synth(out, 2) == 0 and "family_shapes: base" in (out / "synth.txt").read_text()
+    record = out / "synth-run.json"
+    run = json.loads(record.read_text())
+    del run["world"]["family_shapes"]
+    record.write_text(json.dumps(run))
+    capsys.readouterr()
+    assert synth(out, 3, "--resume") == 0 and "resumed after the 2 images" in capsys.readouterr().out
+    assert synth(out, 4, "--resume", "--family-shapes", "all") == 1
+    err = capsys.readouterr().err
+    assert "family_shapes" in err and "--family-shapes" in err and "Traceback" not in err, err
+    assert synth(more, 6, "--family-shapes", "all") == 0 and "family_shapes: all" in (more / "synth.txt").read_text()
+    seeds = [int(line.split("#")[1]) for line in (more / "objects.txt").read_text().split()[1::2]]
+    assert "standing" in {sample_object("lipstick", s, shapes="all").variant for s in seeds}
+    assert {sample_object("lipstick", s).variant for s in seeds} <= {"round", "square"}
+
+
 def test_synth_resume_refuses_a_folder_it_did_not_write(synth_dir, tmp_path, capsys):
     """A folder with images but no run record (copied, or from an older render), or with a damaged one, cannot be
     resumed: one line, nothing touched."""

@@ -22,7 +22,14 @@ from cell.core.validate import from_data  # noqa: E402
 from cell.robot.description import aubo_i5  # noqa: E402
 from drivers.sim import OBJECT_CLASSES, OBJECT_NAMES, Scene, SimWorld, SimWorldSpec, sample_scene  # noqa: E402
 from drivers.sim.config import SimRandomisation, camera_pose  # noqa: E402
-from drivers.sim.families import CLUTTER_RANGES, RANGES, VARIANTS, sample_clutter, sample_object  # noqa: E402
+from drivers.sim.families import (  # noqa: E402
+    CLUTTER_RANGES,
+    MORE_VARIANTS,
+    RANGES,
+    VARIANTS,
+    sample_clutter,
+    sample_object,
+)
 from drivers.sim.objects import MAX_GRASP_WIDTH_M, ObjectModel  # noqa: E402
 from drivers.sim.scene import CLEARANCE_M, fixture_outline, footprint_corners  # noqa: E402
 from drivers.sim.textures import TABLE_TEXTURES, Texture, hue_in_range  # noqa: E402
@@ -169,6 +176,62 @@ def test_named_variants_have_their_shapes() -> None:
         assert p["base_length_m"] * p["arm_share"] < p["base_length_m"]
     shapes = {m.variant: {p.shape for p in m.parts} for m in _instances("spectacle-case")}
     assert "capsule" in shapes["capsule"] and "ellipsoid" in shapes["ellipsoid"] and shapes["box"] == {"box"}
+
+
+def _digest(models: list[ObjectModel]) -> str:
+    import hashlib
+
+    def plain(v):
+        return [plain(x) for x in v] if isinstance(v, (tuple, list)) else round(float(v), 9)
+
+    text = repr([(m.key, [(k, v if isinstance(v, str) else plain(v)) for k, v in m.params],
+                  [(p.shape, plain(p.size_m), plain(p.pos_m)) for p in m.parts], len(m.grasps)) for m in models])
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def test_the_base_shape_set_draws_as_it_always_has() -> None:
+    """The folders the family checkpoint was trained and tested on are rendered again from their seeds:
+    the base set's instances must not change when variants are added to the "all" set (the digest of eight
+    instances a family, taken from the code before the "all" set was added)."""
+    models = [sample_object(n, s) for n in OBJECT_NAMES for s in range(8)]
+    assert _digest(models) == "c55898fcf9e33ee37ed13dac5777b1de74b8d49319d71a0e922a74f64bd03488"
+    assert [m.key for m in models] == [sample_object(m.name, m.seed, shapes="base").key for m in models]
+
+
+def _more(name: str, variant: str, n: int = 12) -> list[ObjectModel]:
+    out = [m for m in (sample_object(name, s, shapes="all") for s in range(300)) if m.variant == variant]
+    return out[:n]
+
+
+def test_the_all_shape_set_adds_standing_lipsticks_and_waiters_friend_corkscrews() -> None:
+    """With shapes "all" a lipstick may stand on its end (round or square, capped or open with a narrower
+    bullet) and a corkscrew may be a flat waiter's friend with its worm folded out; both are new instances
+    (another key), within the family's ranges, and every label lies on the geometry."""
+    drawn = {n: {sample_object(n, s, shapes="all").variant for s in range(120)} for n in MORE_VARIANTS}
+    assert drawn == {n: set(VARIANTS[n] + MORE_VARIANTS[n]) for n in MORE_VARIANTS}
+    standing = _more("lipstick", "standing")
+    looks = {(dict(m.params)["section"], dict(m.params)["cap"]) for m in standing}
+    assert looks == {("round", "on"), ("round", "off"), ("square", "on"), ("square", "off")}
+    for m in standing:
+        lo, hi = m.bounds_m()
+        r = dict(m.params)["radius_m"]
+        assert lo[2] == pytest.approx(0.0) and hi[2] > 3 * r and max(hi[:2] - lo[:2]) == pytest.approx(2 * r)
+        assert m.condim == 4 and m.key.endswith("|shapes all")
+        assert len(m.grasps) >= 2 and all(g.width_m == pytest.approx(2 * r) for g in m.grasps)
+        _check_grasps_on_geometry(m)
+        if dict(m.params)["cap"] == "off":  # the bullet is narrower than the case
+            assert min(p.size_m[0] for p in m.parts) < r
+    for m in _more("corkscrew", "lever"):
+        lo, hi = m.bounds_m()
+        p = dict(m.params)
+        body = m.parts[0]
+        assert body.shape == "box" and body.size_m[1] > body.size_m[2]  # wider than thick
+        assert hi[1] - lo[1] > 2 * body.size_m[1] + 0.04  # the worm folded out sideways
+        assert lo[2] >= -0.001 and hi[2] < 0.04 and m.condim == 4  # a tilted capsule's box bound dips a little
+        assert len(m.grasps) >= 4 and RANGES["corkscrew"]["handle_length_m"][0] <= p["handle_length_m"]
+        _check_grasps_on_geometry(m)
+    with pytest.raises(ConfigError, match="family shape set 'more'"):
+        sample_object("cup", 1, shapes="more")
 
 
 @pytest.mark.parametrize("name", OBJECT_NAMES)
@@ -391,6 +454,30 @@ def test_sampled_world_resets_renders_and_rests(sampled_world: SimWorld) -> None
             assert poses[p.name][2, 2] > 0.99, p.name
     w.reset(Scene.single("cup", 0.45, 0.0))
     assert w.object_model("cup").seed is None and w.object_model("cup").key == "cup"
+
+
+def test_standing_lipsticks_and_waiters_friends_rest_where_placed() -> None:
+    """In a world drawing the "all" shape set, a scene holding a standing lipstick and a waiter's-friend
+    corkscrew settles with both where they were put: the lipstick still upright, the corkscrew flat, and the
+    masks where their geometry projects."""
+    spec = SimWorldSpec(objects="sampled", family_shapes="all")
+    scene = next(
+        sc for sc in (sample_scene(spec, "multi", target="lipstick", n_distractors=(4, 4), seed=s) for s in range(400))
+        if "corkscrew" in sc.names
+        and {p.name: p.object.variant for p in sc.objects if p.name in ("lipstick", "corkscrew")}
+        == {"lipstick": "standing", "corkscrew": "lever"}
+    )
+    w = SimWorld(DESC, spec)
+    try:
+        w.reset(scene, arm_q_rad=spec.initial_arm_q_rad, settle_s=1.0)
+        masks = _render(w, rgb=False, depth=False, masks=True).masks
+        poses = w.object_poses()
+        for k, p in enumerate(scene.objects, start=1):
+            _mask_inside_projection(w, masks, p.object, poses[p.name], k)
+            assert np.linalg.norm(poses[p.name][:2, 3] - p.T_world_object[:2, 3]) < 0.006, p.name
+            assert poses[p.name][2, 2] > 0.99, p.name
+    finally:
+        w.close()
 
 
 def test_a_rebuilt_world_renders_like_a_fresh_one(sampled_world: SimWorld) -> None:
