@@ -45,6 +45,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="start from the weights of the verifier CKPT holds (its widths and input) instead of new "
                         "ones, and train it further on --data (folders it has not seen: more data without cropping "
                         "the old folders again)")
+    p.add_argument("--verifier-of", metavar="CKPT",
+                   help="with --continue-verifier: continue the verifier this checkpoint holds instead of "
+                        "--checkpoint's (one trained beside an earlier network, continued on this one's detections)")
     p.add_argument("--lr", type=float, default=DEFAULT_LR, metavar="LR",
                    help=f"peak learning rate of the one-cycle schedule (default {DEFAULT_LR:g})")
     p.add_argument("--max-false-per-100", type=float, metavar="F",
@@ -59,7 +62,8 @@ def main(args: argparse.Namespace) -> int:
     return run(args.checkpoint, args.data, args.out, choose=args.choose, epochs=args.epochs,
                detections=args.detections, seed=args.seed, max_false_per_100=args.max_false_per_100,
                resume=args.resume, progress=not args.no_progress, command=command_line(args),
-               widths=_widths(args.widths), continue_verifier=args.continue_verifier, lr=args.lr)
+               widths=_widths(args.widths), continue_verifier=args.continue_verifier, lr=args.lr,
+               verifier_of=args.verifier_of)
 
 
 def _widths(text: str | None) -> tuple[int, ...] | None:
@@ -75,7 +79,7 @@ def _widths(text: str | None) -> tuple[int, ...] | None:
 
 def _run_identity(
     checkpoint: Path, data: Sequence[str], detections: int, seed: int, epochs: int, widths: Sequence[int],
-    continued: bool, lr: float, continues: Sequence[str],
+    continued: bool, lr: float, continues: Sequence[str], verifier_of: Path | None = None,
 ) -> dict:
     """What a resumed run must share with the stopped one (the crops' count and labels are compared after
     cropping): the same source checkpoint file, folders, --detections, --seed, --epochs, --widths,
@@ -83,7 +87,8 @@ def _run_identity(
     st = checkpoint.stat()
     return {"source": str(checkpoint.resolve()), "source_bytes": st.st_size, "data": [str(d) for d in data],
             "detections": detections, "seed": seed, "epochs": epochs, "widths": list(widths),
-            "continue_verifier": continued, "lr": lr, "continues": list(continues)}
+            "continue_verifier": continued, "lr": lr, "continues": list(continues),
+            "verifier_of": None if verifier_of is None else str(verifier_of.resolve())}
 
 
 def _read_partial(partial: Path, identity: dict) -> dict:
@@ -103,13 +108,13 @@ def _read_partial(partial: Path, identity: dict) -> dict:
         raise PerceptionError(f"{str(partial)!r} is damaged (not a verifier run's state); delete it and run without "
                               "--resume")
     # A run stopped before --continue-verifier and --lr existed trained a new verifier at the default rate.
-    run = {"continue_verifier": False, "lr": DEFAULT_LR, "continues": [], **state["run"]}
+    run = {"continue_verifier": False, "lr": DEFAULT_LR, "continues": [], "verifier_of": None, **state["run"]}
     differ = [k for k, v in identity.items() if run.get(k) != v]
     if differ:
         was = ", ".join(f"{k} {run.get(k)!r}" for k in differ)
         raise PerceptionError(f"{str(partial)!r} was run with other settings ({was}); give the same --checkpoint, "
-                              "--data, --detections, --seed, --epochs, --widths, --continue-verifier and --lr to "
-                              "resume, or delete it to start afresh")
+                              "--data, --detections, --seed, --epochs, --widths, --continue-verifier, --verifier-of "
+                              "and --lr to resume, or delete it to start afresh")
     return state
 
 
@@ -170,11 +175,12 @@ def run(
     widths: Sequence[int] | None = None,
     continue_verifier: bool = False,
     lr: float = DEFAULT_LR,
+    verifier_of: str | Path | None = None,
 ) -> int:
     """Gather crops of `data` with the detector of `checkpoint`, train a verifier, write `out` with it and (with
     `choose`) its presence threshold. With `continue_verifier` the verifier starts from the one `checkpoint`
-    holds. The training state is kept in OUT.partial after every epoch. Every setting and folder is checked
-    before anything is cropped or written."""
+    holds, or the one `verifier_of` holds. The training state is kept in OUT.partial after every epoch. Every
+    setting and folder is checked before anything is cropped or written."""
     import torch
 
     from cell.core.errors import PerceptionError
@@ -201,12 +207,18 @@ def run(
     if out.resolve() == checkpoint.resolve():
         raise PerceptionError("--out must differ from --checkpoint: the verifier is written to a new checkpoint")
     det = GraspDetector.from_checkpoint(checkpoint, with_verifier=False)  # crops of the segmentation's detections
-    start, continues = _to_continue(checkpoint, det, asked_widths) if continue_verifier else (None, [])
+    if verifier_of is not None:
+        if not continue_verifier:
+            raise PerceptionError("--verifier-of names the verifier to continue: give --continue-verifier with it")
+        verifier_of = Path(verifier_of)
+    source = checkpoint if verifier_of is None else verifier_of
+    start, continues = _to_continue(source, det, asked_widths) if continue_verifier else (None, [])
     if start is not None:
         widths = start.widths
     _writable(out)
     partial = out.with_name(out.name + ".partial")
-    identity = _run_identity(checkpoint, data, detections, seed, epochs, widths, continue_verifier, lr, continues)
+    identity = _run_identity(checkpoint, data, detections, seed, epochs, widths, continue_verifier, lr, continues,
+                             verifier_of)
     state = None
     if resume:
         state = _read_partial(partial, identity)

@@ -498,6 +498,33 @@ def test_a_verifier_continues_from_the_one_the_checkpoint_holds(rgbd_checkpoint,
     assert not (tmp_path / "x.pt").exists()
 
 
+def test_a_verifier_of_another_checkpoint_continues_on_this_ones_network(rgbd_checkpoint, synth_dir, tmp_path,
+                                                                           capsys):
+    """--continue-verifier --verifier-of OTHER starts from OTHER's verifier and writes it beside --checkpoint's
+    network (a retrained segmentation keeps the verifier trained for its predecessor); without
+    --continue-verifier, or naming a missing file, it is one line and writes nothing."""
+    from perception.checkpoint import load_checkpoint
+
+    first = tmp_path / "first.pt"
+    assert main(_verifier_args(rgbd_checkpoint, synth_dir, first, "--widths", "8,8,16,24", "--epochs", "1")) == 0
+    was = load_checkpoint(first)["verifier"]
+    out = tmp_path / "carried.pt"
+    assert main(_verifier_args(rgbd_checkpoint, synth_dir, out, "--continue-verifier", "--verifier-of", str(first),
+                               "--epochs", "1", "--lr", "1e-9")) == 0
+    got, net = load_checkpoint(out), load_checkpoint(rgbd_checkpoint)
+    assert got["verifier"]["config"] == was["config"] and got["verifier"]["metrics"]["continues"] == [was["command"]]
+    assert all(torch.equal(got["state_dict"][k], v) for k, v in net["state_dict"].items())
+    conv = next(k for k in was["state_dict"] if k.endswith("weight") and was["state_dict"][k].ndim == 4)
+    assert torch.allclose(got["verifier"]["state_dict"][conv], was["state_dict"][conv], atol=1e-5)
+    capsys.readouterr()
+    for extra, message in ((["--verifier-of", str(first)], "give --continue-verifier with it"),
+                           (["--continue-verifier", "--verifier-of", str(tmp_path / "none.pt")], "no checkpoint at")):
+        assert main(_verifier_args(rgbd_checkpoint, synth_dir, tmp_path / "x.pt", *extra)) == 1
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "x.pt").exists()
+
+
 def test_an_interrupted_continued_verifier_resumes_to_the_same_weights(rgbd_checkpoint, synth_dir, tmp_path,
                                                                         monkeypatch, capsys):
     """A continued run stopped after its first epoch resumes to the weights of one never stopped; a partial
