@@ -2,6 +2,8 @@
 # cell/checkpoints/families-rgbd.pt`) at the same learning rate with another seed, on three folders of the "all"
 # shape set (standing lipsticks, waiter's-friend corkscrews: `cell dataset synth --family-shapes all`) beside three
 # base-set folders of new scenes, so that the network learns the added shapes without losing the others.
+# Not shipped: after its first epoch, with the shipped verifier continued on its detections (cell verifier
+# --verifier-of), 76.4 % on fam-val-all-mixed at 1 false detection per 100 images (shipped 82.3 %); stopped for time.
 model:
   backbone: resnet18
   width: 0.5
