@@ -60,8 +60,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                      help="family instances come from seeds in [FIRST, END): keep a test set's range apart from "
                           "training's for novel instances (default 0:100000)")
     fam.add_argument("--family-shapes", choices=("base", "all"),
-                     help="the shape variants of sampled instances: base (default), or all, which adds standing "
-                          "lipsticks and waiter's-friend corkscrews")
+                     help="with --objects sampled, the shape variants instances draw from: base (default), or all, "
+                          "which adds standing lipsticks and waiter's-friend corkscrews")
     fam.add_argument("--randomise", action="store_true",
                      help="randomise the table, lights, camera pose and intrinsics, with 0-4 clutter objects")
     fam.add_argument("--clutter", metavar="MIN:MAX", help="non-class clutter objects per scene, e.g. 0:4 (background)")

@@ -88,7 +88,8 @@ def _run_identity(
     return {"source": str(checkpoint.resolve()), "source_bytes": st.st_size, "data": [str(d) for d in data],
             "detections": detections, "seed": seed, "epochs": epochs, "widths": list(widths),
             "continue_verifier": continued, "lr": lr, "continues": list(continues),
-            "verifier_of": None if verifier_of is None else str(verifier_of.resolve())}
+            "verifier_of": None if verifier_of is None else str(verifier_of.resolve()),
+            "verifier_of_bytes": None if verifier_of is None else verifier_of.stat().st_size}
 
 
 def _read_partial(partial: Path, identity: dict) -> dict:
@@ -108,7 +109,8 @@ def _read_partial(partial: Path, identity: dict) -> dict:
         raise PerceptionError(f"{str(partial)!r} is damaged (not a verifier run's state); delete it and run without "
                               "--resume")
     # A run stopped before --continue-verifier and --lr existed trained a new verifier at the default rate.
-    run = {"continue_verifier": False, "lr": DEFAULT_LR, "continues": [], "verifier_of": None, **state["run"]}
+    run = {"continue_verifier": False, "lr": DEFAULT_LR, "continues": [], "verifier_of": None,
+           "verifier_of_bytes": None, **state["run"]}
     differ = [k for k, v in identity.items() if run.get(k) != v]
     if differ:
         was = ", ".join(f"{k} {run.get(k)!r}" for k in differ)
@@ -134,7 +136,7 @@ def _writable(out: Path) -> None:
 
 
 def _to_continue(
-    checkpoint: Path, det: GraspDetector, widths: Sequence[int] | None
+    checkpoint: Path, det: GraspDetector, widths: Sequence[int] | None, option: str = "--continue-verifier"
 ) -> tuple[CropVerifier, list[str]]:
     """--continue-verifier: the verifier `checkpoint` holds, and the commands that trained it (oldest first);
     PerceptionError in one line when there is none, or it does not fit --widths or the detector."""
@@ -142,18 +144,24 @@ def _to_continue(
     from perception.checkpoint import load_checkpoint
     from perception.verifier import verifier_from_entry
 
-    entry = load_checkpoint(checkpoint).get("verifier")
+    ckpt = load_checkpoint(checkpoint)
+    entry = ckpt.get("verifier")
     if not entry or not isinstance(entry, dict):
-        raise PerceptionError(f"--continue-verifier: {str(checkpoint)!r} holds no verifier to continue; train one "
-                              "first (without --continue-verifier)")
+        fix = "train one first (without --continue-verifier)" if option == "--continue-verifier" else \
+            "name a checkpoint that holds one"
+        raise PerceptionError(f"{option}: {str(checkpoint)!r} holds no verifier to continue; {fix}")
+    names = ckpt.get("class_names")
+    if isinstance(names, (list, tuple)) and list(names) != list(det.class_names):
+        raise PerceptionError(f"{option}: {str(checkpoint)!r} knows the classes {', '.join(map(str, names))}, "
+                              f"--checkpoint {', '.join(det.class_names)}: its verifier would score the wrong classes")
     start = verifier_from_entry(entry, str(checkpoint))
     if widths is not None and tuple(widths) != start.widths:
-        raise PerceptionError(f"--continue-verifier: --widths {','.join(map(str, widths))} differ from the continued "
+        raise PerceptionError(f"{option}: --widths {','.join(map(str, widths))} differ from the continued "
                               f"verifier's {','.join(map(str, start.widths))}; leave --widths out to continue it")
     try:
         start.check_fits(len(det.class_names), det.needs_depth)
     except PerceptionError as exc:
-        raise PerceptionError(f"--continue-verifier: {exc} (without --continue-verifier)") from None
+        raise PerceptionError(f"{option}: {exc} (without --continue-verifier)") from None
     metrics = entry.get("metrics")
     before = metrics.get("continues") or [] if isinstance(metrics, dict) else []
     return start, [*map(str, before), str(entry.get("command", ""))]
@@ -211,8 +219,12 @@ def run(
         if not continue_verifier:
             raise PerceptionError("--verifier-of names the verifier to continue: give --continue-verifier with it")
         verifier_of = Path(verifier_of)
+        if not verifier_of.is_file():
+            raise PerceptionError(f"--verifier-of {str(verifier_of)!r}: no checkpoint file there; name a checkpoint "
+                                  "that holds a verifier")
+    option = "--continue-verifier" if verifier_of is None else "--verifier-of"
     source = checkpoint if verifier_of is None else verifier_of
-    start, continues = _to_continue(source, det, asked_widths) if continue_verifier else (None, [])
+    start, continues = _to_continue(source, det, asked_widths, option) if continue_verifier else (None, [])
     if start is not None:
         widths = start.widths
     _writable(out)

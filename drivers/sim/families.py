@@ -539,7 +539,8 @@ def _standing_lipstick(
     d: _Draw, r: float, lc: float, lp: float, case: dict, cap: dict, p: _Painter
 ) -> tuple[tuple[Part, ...], list[GraspLabel]]:
     """A lipstick standing on its end, round or square, capped or open with its bullet showing; grasped
-    across its case from above."""
+    across its body from above, 30 mm below its top when it stands taller than 60 mm as every tall object is
+    (a capped one then mostly by its cap: case and cap are one rigid body here)."""
     square = d.chance(0.3)
     capped = d.chance(0.5)
     d.params["section"] = "square" if square else "round"

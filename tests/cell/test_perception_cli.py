@@ -502,23 +502,36 @@ def test_a_verifier_of_another_checkpoint_continues_on_this_ones_network(rgbd_ch
                                                                            capsys):
     """--continue-verifier --verifier-of OTHER starts from OTHER's verifier and writes it beside --checkpoint's
     network (a retrained segmentation keeps the verifier trained for its predecessor); without
-    --continue-verifier, or naming a missing file, it is one line and writes nothing."""
-    from perception.checkpoint import load_checkpoint
+    --continue-verifier, naming a missing file, one without a verifier or one of other classes, it is one line
+    and writes nothing."""
+    from perception.checkpoint import load_checkpoint, save_state
 
     first = tmp_path / "first.pt"
     assert main(_verifier_args(rgbd_checkpoint, synth_dir, first, "--widths", "8,8,16,24", "--epochs", "1")) == 0
-    was = load_checkpoint(first)["verifier"]
+    earlier = load_checkpoint(first)  # its network made another: the written file must not take it
+    earlier["state_dict"] = {k: v + 1.0 if v.is_floating_point() else v for k, v in earlier["state_dict"].items()}
+    save_state(first, earlier)
+    was = earlier["verifier"]
     out = tmp_path / "carried.pt"
     assert main(_verifier_args(rgbd_checkpoint, synth_dir, out, "--continue-verifier", "--verifier-of", str(first),
                                "--epochs", "1", "--lr", "1e-9")) == 0
     got, net = load_checkpoint(out), load_checkpoint(rgbd_checkpoint)
     assert got["verifier"]["config"] == was["config"] and got["verifier"]["metrics"]["continues"] == [was["command"]]
     assert all(torch.equal(got["state_dict"][k], v) for k, v in net["state_dict"].items())
+    key = next(k for k, v in net["state_dict"].items() if v.is_floating_point())
+    assert not torch.equal(got["state_dict"][key], earlier["state_dict"][key])
     conv = next(k for k in was["state_dict"] if k.endswith("weight") and was["state_dict"][k].ndim == 4)
     assert torch.allclose(got["verifier"]["state_dict"][conv], was["state_dict"][conv], atol=1e-5)
     capsys.readouterr()
+    swapped = load_checkpoint(first)
+    names = list(swapped["class_names"])
+    swapped["class_names"] = [names[0], names[2], names[1], *names[3:]]
+    save_state(tmp_path / "swapped.pt", swapped)
     for extra, message in ((["--verifier-of", str(first)], "give --continue-verifier with it"),
-                           (["--continue-verifier", "--verifier-of", str(tmp_path / "none.pt")], "no checkpoint at")):
+                           (["--continue-verifier", "--verifier-of", str(tmp_path / "none.pt")], "no checkpoint file"),
+                           (["--continue-verifier", "--verifier-of", str(rgbd_checkpoint)], "holds no verifier"),
+                           (["--continue-verifier", "--verifier-of", str(tmp_path / "swapped.pt")],
+                            "would score the wrong classes")):
         assert main(_verifier_args(rgbd_checkpoint, synth_dir, tmp_path / "x.pt", *extra)) == 1
         err = capsys.readouterr().err
         assert message in err and len(err.strip().splitlines()) == 1, err
