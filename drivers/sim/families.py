@@ -496,8 +496,9 @@ def _waiters_friend(
         Part("box", (length / 2, hw, ht), (0.0, 0.0, ht), **body),
         Part("box", (lever / 2, 0.7 * hw, lever_h), (side * (length - lever) / 2, 0.0, 2 * ht + lever_h), **steel),
     ]
-    run = math.sqrt(max(lw**2 - (ht - rw) ** 2, 1e-6))
-    parts.append(rod_part((x_worm, 0.8 * hw, ht), (x_worm, 0.8 * hw + run, rw), rw, **steel))
+    z_hinge = max(ht, rw)  # a body thinner than the worm: the hinge sits high enough to keep it above the table
+    run = math.sqrt(max(lw**2 - (z_hinge - rw) ** 2, 1e-6))
+    parts.append(rod_part((x_worm, 0.8 * hw, z_hinge), (x_worm, 0.8 * hw + run, rw), rw, **steel))
     if d.chance(0.5):  # the hinge's rivet, proud of the top
         parts.append(Part("cylinder", (0.7 * rw, 0.0008), (x_worm, 0.4 * hw, 2 * ht + 0.0008), contact="none",
                           **p.metal()))
@@ -748,6 +749,8 @@ def sample_object(
     key = f"{name}#{seed}|hue {hue_range_deg[0]:g}-{hue_range_deg[1]:g}|{','.join(textures)}"
     if shapes != "base":
         key += f"|shapes {shapes}"
+    # Only a family with variants of its own in the set draws another instance from the same seed.
+    shape_set = shapes if shapes != "base" and name in MORE_VARIANTS else ""
     return ObjectModel(
         name,
         cid,
@@ -761,6 +764,7 @@ def sample_object(
         variant,
         key,
         tuple(d.params.items()),
+        shape_set,
     )
 
 

@@ -196,11 +196,18 @@ class ObjectModel:
     key: str = ""
     # A family instance's drawn parameters, as (name, value) pairs (the family's `RANGES` keys, variant).
     params: tuple[tuple[str, float | str], ...] = ()
+    # The shape set a family instance was drawn from when that set gives its family other variants ("all"
+    # for a lipstick or a corkscrew, `families.MORE_VARIANTS`); "" when the seed draws the base set's instance.
+    shape_set: str = ""
 
     @property
     def identity(self) -> str:
-        """The object's identity for object-wise splits: its name, or name#seed for a family instance."""
-        return self.name if self.seed is None else f"{self.name}#{self.seed}"
+        """The object's identity for object-wise splits: its name, name#seed for a family instance, or
+        name#seed/<set> for one drawn from a shape set that gives its family other variants (the same seed
+        draws another object there)."""
+        if self.seed is None:
+            return self.name
+        return f"{self.name}#{self.seed}" + (f"/{self.shape_set}" if self.shape_set else "")
 
     def bounds_m(self) -> tuple[np.ndarray, np.ndarray]:
         """Axis-aligned bounds of the whole object in its own frame: (lower (3,), upper (3,))."""

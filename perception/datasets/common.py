@@ -152,7 +152,8 @@ SYNTH_INFO = "synth.txt"
 
 
 # Object ids for object-wise splits (objects.txt): a fixed Table V model in colour variant v is
-# "name@tint<v>", a family instance "name#<instance seed>" (`ObjectModel.identity`). Data and checkpoints
+# "name@tint<v>", a family instance "name#<instance seed>" ("name#<seed>/all" where the "all" shape set draws
+# another object from the seed: `ObjectModel.identity`). Data and checkpoints
 # written before the tint had its own spelling named it "name#<v>" (v one digit: the variants are 0-4),
 # which a family instance of seed v shares: such a dataset's ids are re-read as tints (`read_object_ids`),
 # and such a checkpoint's "name#<v>" is taken as either (`with_tint_spellings`), ambiguous as it was

@@ -443,7 +443,8 @@ def write_synthetic(
     name@tint<variant>).
 
     Scenes come from `world.spec`: with `sim.objects: sampled` each object is a family instance (its
-    identity in `objects.txt` is name#instance-seed, and it wears no tint), and `sim.randomise` adds
+    identity in `objects.txt` is name#instance-seed, name#instance-seed/all for a lipstick or corkscrew of
+    the "all" shape set, and it wears no tint), and `sim.randomise` adds
     clutter and randomised looks. ``empty_fraction``: the share of images holding none of the classes
     (their objects.txt entry is "none"). ``targets``: the classes a scene's target (its only object, or the
     one among distractors) is drawn from, uniformly (default all ten), e.g. to render more views of the

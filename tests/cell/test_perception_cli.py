@@ -176,7 +176,10 @@ def test_synth_family_shapes_are_recorded_and_an_older_record_resumes_as_the_bas
     err = capsys.readouterr().err
     assert "family_shapes" in err and "--family-shapes" in err and "Traceback" not in err, err
     assert synth(more, 6, "--family-shapes", "all") == 0 and "family_shapes: all" in (more / "synth.txt").read_text()
-    seeds = [int(line.split("#")[1]) for line in (more / "objects.txt").read_text().split()[1::2]]
+    ids = (more / "objects.txt").read_text().split()[1::2]
+    # A lipstick or corkscrew of the "all" set is another object than the base set's of its seed, and says so.
+    assert all(i.endswith("/all") == i.startswith(("lipstick#", "corkscrew#")) for i in ids), ids
+    seeds = [int(i.split("#")[1].removesuffix("/all")) for i in ids]
     assert "standing" in {sample_object("lipstick", s, shapes="all").variant for s in seeds}
     assert {sample_object("lipstick", s).variant for s in seeds} <= {"round", "square"}
 

@@ -234,6 +234,34 @@ def test_the_all_shape_set_adds_standing_lipsticks_and_waiters_friend_corkscrews
         sample_object("cup", 1, shapes="more")
 
 
+def _capsule_bottom_m(part) -> float:
+    """The exact lowest point of a capsule part: its lower segment end less its radius."""
+    _, x, y, _ = part.quat
+    axis_z = 1.0 - 2.0 * (x * x + y * y)  # z of the part's local z axis
+    return part.pos_m[2] - abs(axis_z) * part.size_m[1] - part.size_m[0]
+
+
+def test_a_waiters_friends_worm_never_starts_below_the_table() -> None:
+    """However thin its body, a waiter's friend's worm runs from its hinge down to its tip on the table and
+    no part of it lies below the table (a body thinner than the worm raises the hinge)."""
+    levers = [m for m in (sample_object("corkscrew", s, shapes="all") for s in range(1500)) if m.variant == "lever"]
+    thin = [m for m in levers if m.parts[0].size_m[2] < next(p for p in m.parts if p.shape == "capsule").size_m[0]]
+    assert len(levers) > 200 and thin  # the draw includes bodies thinner than the worm
+    for m in levers:
+        worm = next(p for p in m.parts if p.shape == "capsule")
+        assert _capsule_bottom_m(worm) == pytest.approx(0.0, abs=1e-9), m.seed  # its tip rests on the table
+
+
+def test_a_seed_drawing_another_instance_in_the_all_set_has_another_identity() -> None:
+    """A lipstick or corkscrew of the "all" set is another object than the base set's of the same seed, and
+    says so in its identity (object-wise splits and a checkpoint's training objects keep them apart); a
+    family the set leaves as it is keeps the base identity, being the same object."""
+    for name in MORE_VARIANTS:
+        base, more = sample_object(name, 42), sample_object(name, 42, shapes="all")
+        assert base.identity == f"{name}#42" and more.identity == f"{name}#42/all"
+    assert sample_object("cup", 42, shapes="all").identity == sample_object("cup", 42).identity == "cup#42"
+
+
 @pytest.mark.parametrize("name", OBJECT_NAMES)
 def test_every_instances_grasps_lie_on_its_geometry(name: str) -> None:
     """For every label of every instance: the object spans the label's width between the opened jaws,
