@@ -356,6 +356,44 @@ def test_ablation_trains_each_row_and_writes_the_table(synth_dir, tmp_path, caps
     assert all(torch.equal(ck["state_dict"][k], given[k]) for k in shared)
 
 
+def test_ablation_over_seeds_tabulates_means_and_the_attentions_paired_effect(synth_dir, tmp_path, capsys):
+    """`cell ablation --seeds` trains every row once per training seed into <variant>/seed<N> on the same
+    split, records each seed's figures, their mean and standard deviation, and prints the attention's effect
+    paired seed by seed; a seed named twice is one line."""
+    from perception.checkpoint import load_checkpoint
+
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text("model: {backbone: mobilenet_v2, width: 0.25}\nepochs: 1\nlr: 1.0e-3\nbatch_size: 4\n"
+                   "input_size: 64\nval_max_images: 2\nseed: 7\n")
+    out = tmp_path / "seeds"
+    argv = ["ablation", "--config", str(cfg), "--data", str(synth_dir), "--test", str(synth_dir), "--out", str(out),
+            "--variants", "baseline_f3", "attention_f3", "--device", "cpu"]
+    assert main([*argv, "--seeds", "3", "3"]) != 0
+    err = capsys.readouterr().err
+    assert "--seeds names a seed twice" in err and "Traceback" not in err and not out.exists()
+    assert main([*argv, "--seeds", "3", "4"]) == 0
+    printed = capsys.readouterr().out
+    table = json.loads((out / "table.json").read_text())
+    name = str(synth_dir)
+    for row in table:
+        assert row["seeds"] == [3, 4] and set(row["tests_by_seed"]) == {"3", "4"}
+        for key in ("image_accuracy_percent", "pair_accuracy_percent", "miou_percent"):
+            vals = [row["tests_by_seed"][s][name][key] for s in ("3", "4")]
+            assert row["tests"][name][key] == pytest.approx(sum(vals) / 2)
+            assert row["tests"][name][f"{key}_sd"] == pytest.approx(abs(vals[0] - vals[1]) / 2**0.5)
+        weights = []
+        for seed in (3, 4):
+            ck = load_checkpoint(out / row["variant"] / f"seed{seed}" / "best.pt")
+            assert ck["seed"] == seed and ck["command"].endswith(f"'seed {seed}'")
+            weights.append(next(v for k, v in ck["state_dict"].items() if k.startswith("grasp_head.")))
+        assert not torch.equal(*weights)  # the seed reached the training
+    rows = {r["variant"]: r for r in table}
+    gains = [rows["attention_f3"]["tests_by_seed"][s][name]["pair_accuracy_percent"]
+             - rows["baseline_f3"]["tests_by_seed"][s][name]["pair_accuracy_percent"] for s in ("3", "4")]
+    assert "mean +- standard deviation over the seeds 3 4" in printed
+    assert f"baseline_f3 -> attention_f3, A pairs: mean {sum(gains) / 2:+.2f}" in printed
+
+
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
