@@ -144,6 +144,10 @@ VARIANTS: dict[str, tuple[str, ...]] = {
 # was trained on; it draws exactly as before, so every folder rendered from its seeds comes out the same.
 MORE_VARIANTS: dict[str, tuple[str, ...]] = {"lipstick": ("standing",), "corkscrew": ("lever",)}
 FAMILY_SHAPES = ("base", "all")
+# The revision of what a seed draws with a set other than "base" (the base set never changes). A render's run
+# record keeps it, so a folder drawn by an earlier revision is not resumed with images of another. 2: a
+# waiter's friend's worm hinge raised above a thin body, and instances named apart from the base set's.
+SHAPE_SET_REVISION = 2
 CLUTTER_RANGES: dict[str, tuple[float, float]] = {
     "box_half_m": (0.01, 0.045),
     "box_half_height_m": (0.005, 0.04),
@@ -749,8 +753,13 @@ def sample_object(
     key = f"{name}#{seed}|hue {hue_range_deg[0]:g}-{hue_range_deg[1]:g}|{','.join(textures)}"
     if shapes != "base":
         key += f"|shapes {shapes}"
-    # Only a family with variants of its own in the set draws another instance from the same seed.
-    shape_set = shapes if shapes != "base" and name in MORE_VARIANTS else ""
+    # The set's longer variant list draws from the same stream: a seed landing on the base set's variant draws
+    # the base set's very instance, which keeps its identity; any other is another object, named apart.
+    shape_set = ""
+    if shapes != "base" and name in MORE_VARIANTS:
+        base = sample_object(name, seed, hue_range_deg, textures)
+        if (base.parts, base.params) != (parts, tuple(d.params.items())):
+            shape_set = shapes
     return ObjectModel(
         name,
         cid,

@@ -196,15 +196,14 @@ class ObjectModel:
     key: str = ""
     # A family instance's drawn parameters, as (name, value) pairs (the family's `RANGES` keys, variant).
     params: tuple[tuple[str, float | str], ...] = ()
-    # The shape set a family instance was drawn from when that set gives its family other variants ("all"
-    # for a lipstick or a corkscrew, `families.MORE_VARIANTS`); "" when the seed draws the base set's instance.
+    # The shape set a family instance was drawn from when it is not the base set's instance of its seed ("all"
+    # for a lipstick or corkscrew drawn another way, `families.MORE_VARIANTS`); "" for the base set's instance.
     shape_set: str = ""
 
     @property
     def identity(self) -> str:
         """The object's identity for object-wise splits: its name, name#seed for a family instance, or
-        name#seed/<set> for one drawn from a shape set that gives its family other variants (the same seed
-        draws another object there)."""
+        name#seed/<set> for one a shape set draws otherwise than the base set does from that seed."""
         if self.seed is None:
             return self.name
         return f"{self.name}#{self.seed}" + (f"/{self.shape_set}" if self.shape_set else "")

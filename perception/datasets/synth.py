@@ -302,14 +302,19 @@ def _run_record(world: Any, *, scene_mode: str, seed: int, width_px: int, height
                 allowed: list[int], empty_fraction: float, arm_q_rad: np.ndarray | None,
                 targets: list[str] | None) -> dict[str, Any]:
     """The settings that decide what image i of a render is (everything but the image count)."""
+    from drivers.sim.families import SHAPE_SET_REVISION  # rendering only (see DESIGN)
+
     robot = json.dumps(_canonical(getattr(world, "description", None)), sort_keys=True)
-    return {
+    record = {
         "scene": scene_mode, "seed": int(seed), "targets": targets, "width": int(width_px), "height": int(height_px),
         "max_opening_m": float(max_opening_m), "variants": list(allowed), "empty_fraction": float(empty_fraction),
         "arm_q_rad": None if arm_q_rad is None else [round(float(q), 9) for q in np.asarray(arm_q_rad).ravel()],
         "world": _canonical(world.spec),
         "robot": hashlib.sha256(robot.encode()).hexdigest()[:16],
     }
+    if getattr(world.spec, "family_shapes", "base") != "base":  # the base set draws as it always has
+        record["shape_set_revision"] = SHAPE_SET_REVISION
+    return record
 
 
 # How a setting that differs is named to the user (the command-line option, or what sets it).
@@ -366,7 +371,14 @@ def _resume_point(out: Path, run: dict[str, Any], n_images: int) -> list[dict[st
         raise PerceptionError(f"{run_file} cannot be read ({detail}); render again into an empty --out folder")
     if isinstance(before.get("world"), dict):  # a render from before sim.family_shapes drew the base shapes
         before["world"].setdefault("family_shapes", "base")
-    differs = _difference(before, run, "")
+    rev = "shape_set_revision"  # compared once every setting is the same: then the drawing itself differs
+    differs = _difference({k: v for k, v in before.items() if k != rev}, {k: v for k, v in run.items() if k != rev}, "")
+    if not differs and before.get(rev) != run.get(rev):
+        raise PerceptionError(
+            f"--resume: {out} was drawn by an earlier revision of the {run['world']['family_shapes']!r} shape set "
+            f"({before.get(rev) or 1} then, {run.get(rev)} now: some seeds draw other objects or names), so images "
+            "added now would not match it; keep it as it is and render more into a new --out folder"
+        )
     if differs:
         top = differs.split(".")[0]
         if top == "world":

@@ -177,11 +177,23 @@ def test_synth_family_shapes_are_recorded_and_an_older_record_resumes_as_the_bas
     assert "family_shapes" in err and "--family-shapes" in err and "Traceback" not in err, err
     assert synth(more, 6, "--family-shapes", "all") == 0 and "family_shapes: all" in (more / "synth.txt").read_text()
     ids = (more / "objects.txt").read_text().split()[1::2]
-    # A lipstick or corkscrew of the "all" set is another object than the base set's of its seed, and says so.
-    assert all(i.endswith("/all") == i.startswith(("lipstick#", "corkscrew#")) for i in ids), ids
     seeds = [int(i.split("#")[1].removesuffix("/all")) for i in ids]
     assert "standing" in {sample_object("lipstick", s, shapes="all").variant for s in seeds}
     assert {sample_object("lipstick", s).variant for s in seeds} <= {"round", "square"}
+    # A lipstick the "all" set draws otherwise than the base set does from its seed is named apart.
+    assert ids == [sample_object("lipstick", s, shapes="all").identity for s in seeds] and any("/" in i for i in ids)
+    # A folder drawn by an earlier revision of the "all" set is not grown with images of this one.
+    record = more / "synth-run.json"
+    run = json.loads(record.read_text())
+    assert run.pop("shape_set_revision") >= 2
+    assert "shape_set_revision" not in json.loads((out / "synth-run.json").read_text())  # not for the base set
+    record.write_text(json.dumps(run))
+    capsys.readouterr()
+    assert synth(more, 7, "--resume", "--family-shapes", "all") == 1
+    err = capsys.readouterr().err
+    assert "earlier revision of the 'all' shape set" in err and "new --out folder" in err, err
+    assert "Traceback" not in err
+    assert len((more / "objects.txt").read_text().splitlines()) == 6  # nothing recorded is touched
 
 
 def test_synth_resume_refuses_a_folder_it_did_not_write(synth_dir, tmp_path, capsys):
@@ -368,9 +380,11 @@ def test_ablation_over_seeds_tabulates_means_and_the_attentions_paired_effect(sy
     out = tmp_path / "seeds"
     argv = ["ablation", "--config", str(cfg), "--data", str(synth_dir), "--test", str(synth_dir), "--out", str(out),
             "--variants", "baseline_f3", "attention_f3", "--device", "cpu"]
-    assert main([*argv, "--seeds", "3", "3"]) != 0
-    err = capsys.readouterr().err
-    assert "--seeds names a seed twice" in err and "Traceback" not in err and not out.exists()
+    for bad in (["3", "3"], ["3", "-1"]):
+        assert main([*argv, "--seeds", *bad]) != 0
+        err = capsys.readouterr().err
+        assert "name each training seed once, as an integer >= 0" in err and "Traceback" not in err, err
+        assert not out.exists()  # refused before any row trains
     assert main([*argv, "--seeds", "3", "4"]) == 0
     printed = capsys.readouterr().out
     table = json.loads((out / "table.json").read_text())

@@ -253,12 +253,18 @@ def test_a_waiters_friends_worm_never_starts_below_the_table() -> None:
 
 
 def test_a_seed_drawing_another_instance_in_the_all_set_has_another_identity() -> None:
-    """A lipstick or corkscrew of the "all" set is another object than the base set's of the same seed, and
-    says so in its identity (object-wise splits and a checkpoint's training objects keep them apart); a
-    family the set leaves as it is keeps the base identity, being the same object."""
+    """A lipstick or corkscrew the "all" set draws otherwise than the base set does from its seed (an added shape,
+    or another base variant) is another object and says so in its identity (object-wise splits and a checkpoint's
+    training objects keep them apart); where the set draws the base set's very instance, and for every family it
+    leaves as it is, the identity is the base one, being the same object."""
     for name in MORE_VARIANTS:
-        base, more = sample_object(name, 42), sample_object(name, 42, shapes="all")
-        assert base.identity == f"{name}#42" and more.identity == f"{name}#42/all"
+        kinds = set()
+        for seed in range(60):
+            base, more = sample_object(name, seed), sample_object(name, seed, shapes="all")
+            same = (base.parts, base.params) == (more.parts, more.params)
+            assert more.identity == (f"{name}#{seed}" if same else f"{name}#{seed}/all"), (name, seed)
+            kinds.add((same, more.variant in MORE_VARIANTS[name]))
+        assert kinds == {(True, False), (False, False), (False, True)}, kinds  # all three cases were drawn
     assert sample_object("cup", 42, shapes="all").identity == sample_object("cup", 42).identity == "cup#42"
 
 
