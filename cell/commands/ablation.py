@@ -59,8 +59,6 @@ def main(args: argparse.Namespace) -> int:
     from cell.commands.train import load_train_config
 
     cfg = load_train_config(args.config, args.epochs)
-    if args.seeds is not None and len(set(args.seeds)) != len(args.seeds):
-        raise ConfigError(f"--seeds names a seed twice ({' '.join(map(str, args.seeds))}): name each once")
     return run(cfg, args.data, args.test, args.out, variants=args.variants, device=args.device, resume=args.resume,
                init=args.init, init_part=args.init_part, command=command_line(args), seeds=args.seeds)
 
@@ -98,6 +96,8 @@ def run(
     from perception.model import resolve_config
     from perception.train import LAST, check_start, train
 
+    if seeds is not None and (len(set(seeds)) != len(seeds) or any(s < 0 for s in seeds)):
+        raise ConfigError(f"--seeds {' '.join(map(str, seeds))}: name each training seed once, as an integer >= 0")
     logging.getLogger("perception.train").setLevel(logging.INFO)  # a line per epoch while a row trains
     out = Path(out)
     wanted = set(variants or [r[0] for r in ROWS])
@@ -137,7 +137,7 @@ def run(
     out.mkdir(parents=True, exist_ok=True)
     (out / "table.json").write_text(json.dumps(table, indent=1))
     _print_table(table, list(test_sets))
-    if seeds:
+    if seeds and len(seeds) > 1:
         _print_attention_effect(table, list(test_sets))
     return 0
 
@@ -198,7 +198,7 @@ def _print_table(table: list[dict], tests: list[str]) -> None:
         print(f"{r['row']:<26} {r['paper_cornell_percent']:6.2f}%{cells}")
 
 
-def attention_effect(table: list[dict], tests: list[str]) -> list[dict]:
+def _attention_effect(table: list[dict], tests: list[str]) -> list[dict]:
     """For each pair of rows that differ only by the attention (`ATTENTION_PAIRS`, both in `table`) and each test
     set: the gain in image-wise and per-pair accuracy, seed by seed (the same training seed on both sides), and
     its mean."""
@@ -217,8 +217,8 @@ def attention_effect(table: list[dict], tests: list[str]) -> list[dict]:
 
 
 def _print_attention_effect(table: list[dict], tests: list[str]) -> None:
-    """The attention's effect, paired seed by seed (`attention_effect`), one line per row pair, test and figure."""
-    effects = attention_effect(table, tests)
+    """The attention's effect, paired seed by seed (`_attention_effect`), one line per row pair, test and figure."""
+    effects = _attention_effect(table, tests)
     if not effects:
         return
     print("attention's effect, same seed with and without it (points; positive: the attention helps):")
