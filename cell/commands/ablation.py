@@ -37,7 +37,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="held-out dataset every variant is evaluated on (repeatable: e.g. single-object and "
                         "multi-object scenes; image-wise, per-pair and mIoU columns for each)")
     p.add_argument("--out", required=True, metavar="DIR",
-                   help="one sub-folder per variant (with --seeds, one per seed in it), plus table.json")
+                   help="one sub-folder per variant (with --seeds, one per seed in it), plus table.json (and, "
+                        "over several seeds, attention-effect.json: the paired gains)")
     p.add_argument("--epochs", type=int, help="override the config's epochs for every variant")
     p.add_argument("--seeds", type=int, nargs="+", metavar="N",
                    help="train every row once per training seed, into <out>/<variant>/seed<N> (the data split stays "
@@ -138,7 +139,9 @@ def run(
     (out / "table.json").write_text(json.dumps(table, indent=1))
     _print_table(table, list(test_sets))
     if seeds and len(seeds) > 1:
-        _print_attention_effect(table, list(test_sets))
+        effects = _attention_effect(table, list(test_sets))
+        (out / "attention-effect.json").write_text(json.dumps(effects, indent=1))
+        _print_attention_effect(effects, list(test_sets))
     return 0
 
 
@@ -216,9 +219,8 @@ def _attention_effect(table: list[dict], tests: list[str]) -> list[dict]:
     return out
 
 
-def _print_attention_effect(table: list[dict], tests: list[str]) -> None:
+def _print_attention_effect(effects: list[dict], tests: list[str]) -> None:
     """The attention's effect, paired seed by seed (`_attention_effect`), one line per row pair, test and figure."""
-    effects = _attention_effect(table, tests)
     if not effects:
         return
     print("attention's effect, same seed with and without it (points; positive: the attention helps):")

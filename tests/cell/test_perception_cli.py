@@ -406,6 +406,10 @@ def test_ablation_over_seeds_tabulates_means_and_the_attentions_paired_effect(sy
              - rows["baseline_f3"]["tests_by_seed"][s][name]["pair_accuracy_percent"] for s in ("3", "4")]
     assert "mean +- standard deviation over the seeds 3 4" in printed
     assert f"baseline_f3 -> attention_f3, A pairs: mean {sum(gains) / 2:+.2f}" in printed
+    [effect] = [e for e in json.loads((out / "attention-effect.json").read_text())
+                if e["figure"] == "pair_accuracy_percent"]  # fusion_c3 and both_c3 were not trained
+    assert (effect["without"], effect["with"], effect["test"]) == ("baseline_f3", "attention_f3", name)
+    assert effect["gains"] == pytest.approx(gains) and effect["seeds_gaining"] == sum(g > 0 for g in gains)
 
 
 @pytest.mark.parametrize(
