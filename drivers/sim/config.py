@@ -18,6 +18,10 @@ from cell.core.geometry import look_at
 from cell.core.validate import ConfigSection, FieldError
 from cell.robot.config import BoxConfig
 
+# The shape sets family instances draw from (drivers.sim.families.MORE_VARIANTS says what "all" adds). Kept
+# here, with the config that names them, so that families and the config share one spelling.
+FAMILY_SHAPES = ("base", "all")
+
 __all__ = [
     "MAX_CLUTTER",
     "SimArmConfig",
@@ -182,7 +186,7 @@ class SimWorldSpec(ConfigSection):
     instance_seeds: tuple[int, int] = field(default=(0, 100_000), metadata={"min": 0, "length": 2})
     # The shape variants sampled instances draw from: "base" (what the family checkpoint was trained on) or
     # "all", which adds a standing lipstick and a waiter's-friend corkscrew (drivers.sim.families.MORE_VARIANTS).
-    family_shapes: str = field(default="base", metadata={"choices": ("base", "all")})
+    family_shapes: str = field(default="base", metadata={"choices": FAMILY_SHAPES})
     randomise: SimRandomisation = field(default_factory=SimRandomisation)
 
     def validate(self) -> None:

@@ -23,6 +23,7 @@ from collections.abc import Callable
 import numpy as np
 
 from cell.core.errors import ConfigError
+from drivers.sim.config import FAMILY_SHAPES
 from drivers.sim.objects import (
     ALONG_X,
     ALONG_Y,
@@ -143,7 +144,6 @@ VARIANTS: dict[str, tuple[str, ...]] = {
 # flat body with a folded lever, the worm folded out sideways). The "base" set is what the family checkpoint
 # was trained on; it draws exactly as before, so every folder rendered from its seeds comes out the same.
 MORE_VARIANTS: dict[str, tuple[str, ...]] = {"lipstick": ("standing",), "corkscrew": ("lever",)}
-FAMILY_SHAPES = ("base", "all")
 # The revision of what a seed draws with a set other than "base" (the base set never changes). A render's run
 # record keeps it, so a folder drawn by an earlier revision is not resumed with images of another. 2: a
 # waiter's friend's worm hinge raised above a thin body, and instances named apart from the base set's.

@@ -1,5 +1,7 @@
 """The perception commands end to end on tiny data: synth -> inspect -> train -> eval, and bad input."""
 
+import argparse
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -194,6 +196,25 @@ def test_synth_family_shapes_are_recorded_and_an_older_record_resumes_as_the_bas
     assert "earlier revision of the 'all' shape set" in err and "new --out folder" in err, err
     assert "Traceback" not in err
     assert len((more / "objects.txt").read_text().splitlines()) == 6  # nothing recorded is touched
+
+
+def test_synth_object_and_shape_choices_are_the_sim_configs():
+    """`cell dataset synth` spells --objects and --family-shapes without importing the simulator; they must
+    stay the sim config's choices (which drivers.sim.families draws from)."""
+    from cell.commands import dataset
+    from drivers.sim.config import FAMILY_SHAPES, SimWorldSpec
+    from drivers.sim.families import sample_object
+
+    parser = argparse.ArgumentParser()
+    dataset.add_arguments(parser)
+    actions = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    synth = actions.choices["synth"]
+    choices = {a.dest: tuple(a.choices) for a in synth._actions if a.choices}
+    fields = {f.name: f.metadata.get("choices") for f in dataclasses.fields(SimWorldSpec)}
+    assert choices["objects"] == fields["objects"] == ("fixed", "sampled")
+    assert choices["family_shapes"] == fields["family_shapes"] == FAMILY_SHAPES
+    for shapes in FAMILY_SHAPES:  # every choice draws
+        assert sample_object("cup", seed=3, shapes=shapes).name.startswith("cup")
 
 
 def test_synth_resume_refuses_a_folder_it_did_not_write(synth_dir, tmp_path, capsys):
