@@ -9,12 +9,16 @@ What this follows, and where it comes from (the README's AUBO table lists every 
   wire, so none is sent unless `devices.arm.login` asks for one (and a "method not found" answer to it is
   not a refusal).
 - Methods are namespaced by robot (`rob1.RobotState.getJointPositions`, `rob1.MotionControl.servoJoint`);
-  their return codes are the SDK's (0 OK, 1 BAD_STATE, 2 QUEUE_FULL, 3 BUSY, ..., -13 not in servo mode).
+  their return codes are the SDK's AuboErrorCodes (`type_def.h`): positive values are warnings, negative
+  ones errors (the negated name, e.g. -13 = -AUBO_REQUEST_IGNORE, servoJoint's "not in servo mode").
 - Streaming (SDK, AUBO's ROS 2 driver): `setServoModeSelect(mode)` (the deprecated `setServoMode(true)`
-  only where the controller does not know the former), `isServoModeEnabled` polled before the first
-  point, `servoJoint` per sample; QUEUE_FULL means "wait ~5 ms and send the same point again".
+  only where the controller does not know the former), then `getServoModeSelect` polled until it reads
+  the mode (the deprecated `isServoModeEnabled` only where the controller does not know it), `servoJoint`
+  per sample; QUEUE_FULL means "wait ~5 ms and send the same point again". Leaving: `stopJoint` and an
+  `isSteady` wait if the stream was cut short, `setServoModeSelect(0)`, then the mode must read 0.
 - Completion of `moveJoint`: `getExecId` is polled until it is no longer -1, then until it is -1 again;
-  `isSteady` is the settle check.
+  `isSteady` is the settle check. Its 13 (AUBO_REQUEST_IGNORE: "too short, no need to stop there") is
+  success only where the arm already stands at the goal.
 
 None of this has run against a real controller yet; see the README.
 
@@ -56,25 +60,66 @@ log = logging.getLogger(__name__)
 
 DOF = 6
 
-# Return codes of the SDK's AuboErrorCodes; -13 is servoJoint's "not in servo mode".
+# Return codes: the SDK's AuboErrorCodes (`type_def.h`: "positive values are warnings, negative values
+# errors, 0 neither"). The API headers write the errors as negated names: -AUBO_BAD_STATE (-1),
+# -AUBO_TIMEOUT (-4), -AUBO_INVL_ARGUMENT (-5), -AUBO_REQUEST_IGNORE (-13, servoJoint's "not in servo
+# mode"). The names keep the SDK's spelling (IMPLETEMENT, UNKOWN) so that they can be searched for.
 OK = 0
 BAD_STATE = 1
 QUEUE_FULL = 2
-NOT_IN_SERVO_MODE = -13
-CODE_NAMES: dict[int, str] = {
-    0: "OK",
-    1: "BAD_STATE",
-    2: "QUEUE_FULL",
-    3: "BUSY",
-    4: "TIMEOUT",
-    5: "INVL_ARGUMENT",
-    6: "NOT_IMPLEMENTED",
-    7: "NO_ACCESS",
-    8: "CONN_REFUSED",
-    9: "CONN_RESET",
-    10: "INPROGRESS",
-    -13: "not in servo mode",
+BUSY = 3
+REQUEST_IGNORE = 13
+NOT_IN_SERVO_MODE = -REQUEST_IGNORE
+_AUBO_ERROR_CODES: dict[int, str] = {
+    0: "AUBO_OK",
+    1: "AUBO_BAD_STATE",
+    2: "AUBO_QUEUE_FULL",
+    3: "AUBO_BUSY",
+    4: "AUBO_TIMEOUT",
+    5: "AUBO_INVL_ARGUMENT",
+    6: "AUBO_NOT_IMPLETEMENT",
+    7: "AUBO_NO_ACCESS",
+    8: "AUBO_CONN_REFUSED",
+    9: "AUBO_CONN_RESET",
+    10: "AUBO_INPROGRESS",
+    11: "AUBO_EIO",
+    12: "AUBO_NOBUFFS",
+    13: "AUBO_REQUEST_IGNORE",
+    14: "AUBO_ALGORITHM_PLAN_FAILED",
+    15: "AUBO_VERSION_INCOMPAT",
+    16: "AUBO_DIMENSION_ERR",
+    17: "AUBO_SINGULAR_ERR",
+    18: "AUBO_POS_BOUND_ERR",
+    19: "AUBO_INIT_POS_ERR",
+    20: "AUBO_ELP_SETTING_ERR",
+    21: "AUBO_TRAJ_GEN_FAIL",
+    22: "AUBO_TRAJ_SELF_COLLISION",
+    23: "AUBO_IK_NO_CONVERGE",
+    24: "AUBO_IK_OUT_OF_RANGE",
+    25: "AUBO_IK_CONFIG_DISMATCH",
+    26: "AUBO_IK_JACOBIAN_FAILED",
+    27: "AUBO_IK_NO_SOLU",
+    28: "AUBO_IK_UNKOWN_ERROR",
+    99999: "AUBO_ERR_UNKOWN",
 }
+CODE_NAMES: dict[int, str] = {
+    **_AUBO_ERROR_CODES,
+    **{-code: f"-{name}" for code, name in _AUBO_ERROR_CODES.items() if code},
+}
+# What motion_control.h says a code means where moveJoint and servoJoint document it.
+CODE_MEANINGS: dict[int, str] = {
+    1: "safety mode not Normal, ReducedMode or Recovery",
+    2: "planning queue full",
+    3: "the previous command is still executing",
+    13: "request ignored: the move is too short to need",
+    -1: "robot mode not Running, or the controller's motion thread is gone",
+    -4: "the call timed out inside the controller",
+    -5: "invalid argument: q too short, or a position or speed beyond its limit",
+    -13: "request ignored; from servoJoint: not in servo mode",
+}
+# moveJoint's positive codes that the header files as warnings but describes as reasons the move was not
+# taken: awaiting it would only time out, or (BUSY) wait out the previous move and report a wrong goal.
+_MOVE_NOT_TAKEN = (BAD_STATE, QUEUE_FULL, BUSY)
 
 NO_MOTION = -1  # getExecId's answer when nothing is executing
 SERVO_MODE_OFF = 0  # setServoModeSelect's argument that leaves servo mode
@@ -84,8 +129,12 @@ LOGIN_METHOD = "login"  # not documented on the wire; sent only when devices.arm
 
 
 def describe_code(code: Any) -> str:
-    """`2 (QUEUE_FULL)`: a return code with its SDK name."""
-    return f"{code} ({CODE_NAMES.get(code, 'unknown code') if isinstance(code, int) else 'not a code'})"
+    """`2 (AUBO_QUEUE_FULL: planning queue full)`: a return code with its SDK name and documented meaning."""
+    if isinstance(code, bool) or not isinstance(code, int):
+        return f"{code} (not a code)"
+    name = CODE_NAMES.get(code, "unknown code")
+    meaning = CODE_MEANINGS.get(code)
+    return f"{code} ({name}: {meaning})" if meaning else f"{code} ({name})"
 
 
 @dataclass(frozen=True)
@@ -106,11 +155,15 @@ class AuboConfig(ConfigSection):
     user: str = "aubo"  # used only with login: true
     password_env: str = "CELL_AUBO_PASSWORD"  # name of the environment variable holding the password
     call_timeout_s: float = field(default=2.0, metadata={"gt": 0.0, "max": 60.0})
-    servo_mode: int = field(default=1, metadata={"min": 1, "max": 6})  # setServoModeSelect's mode
+    # setServoModeSelect's mode, the SDK's 0..7 (1 and 6 truncating planned servo, 2..4 pass-through, 5 and
+    # 7 planned through every point); 0 leaves servo mode, so validate() refuses it as a streaming mode.
+    servo_mode: int = field(default=1, metadata={"min": 0, "max": 7})
+    # Bounds the wait for getServoModeSelect to read the requested mode, on entering and on leaving.
     servo_enable_timeout_s: float = field(default=1.0, metadata={"gt": 0.0, "max": 30.0})
     servo_period_s: float = field(default=0.005, metadata={"min": 1e-4, "max": 1.0})  # shortest accepted
-    servo_lookahead_s: float = field(default=0.1, metadata={"min": 0.0, "max": 1.0})
-    servo_gain: float = field(default=200.0, metadata={"min": 0.0, "max": 10000.0})
+    # servoJoint's lookahead_time and gain, within the ranges its header documents.
+    servo_lookahead_s: float = field(default=0.1, metadata={"min": 0.03, "max": 0.2})
+    servo_gain: float = field(default=200.0, metadata={"min": 100.0, "max": 200.0})
     queue_full_wait_s: float = field(default=0.005, metadata={"gt": 0.0, "max": 0.1})
     queue_full_retries: int = field(default=200, metadata={"min": 0, "max": 100000})  # per sample
     reconnect_attempts: int = field(default=3, metadata={"min": 0, "max": 100})
@@ -125,6 +178,11 @@ class AuboConfig(ConfigSection):
     stop_acc_rad_s2: float = field(default=10.0, metadata={"min": 0.1, "max": 100.0})
 
     def validate(self) -> None:
+        if self.servo_mode == SERVO_MODE_OFF:
+            raise ConfigError(
+                f"devices.arm.servo_mode: expected a streaming mode 1..7, found {SERVO_MODE_OFF}, which is "
+                f"setServoModeSelect's 'leave servo mode'; the default is {AuboConfig.servo_mode}"
+            )
         if self.login and not self.password_env.strip():
             raise ConfigError(
                 "devices.arm.password_env: expected the name of an environment variable when "
@@ -426,6 +484,7 @@ class AuboArm(Arm):
         self._abort = threading.Event()
         self._session = 0  # counts (re)connections: a servo stream must not span two of them
         self._legacy_servo_api = False  # this controller knows setServoMode but not setServoModeSelect
+        self._legacy_servo_query = False  # it knows isServoModeEnabled but not getServoModeSelect
         self.queue_full_resends = 0  # servoJoint points sent again after QUEUE_FULL, since construction
 
     @property
@@ -623,6 +682,11 @@ class AuboArm(Arm):
 
     def _require_can_move(self, what: str) -> None:
         mode = self.safety_mode()
+        if mode is SafetyMode.UNDEFINED:
+            raise DeviceError(
+                f"cannot {what}: the controller reports safety mode {mode.value} (its safety state is not "
+                f"determined yet, e.g. while it starts up); wait until the pendant shows Normal, then retry"
+            )
         if not mode.can_move:
             raise DeviceError(
                 f"cannot {what}: the controller is in safety mode {mode.value}; clear it at the pendant "
@@ -655,7 +719,13 @@ class AuboArm(Arm):
         `acc_rad_s2` and `vel_rad_s` bound the leading joint, so they must not exceed the smallest joint
         limit in the robot config. Returns `samples_sent=1` (the one moveJoint command) and the measured
         final position; ends early with `completed=False, reason="aborted"` after `abort()`/`stop()`.
-        Raises `DeviceError` when the move is refused, times out or ends away from the goal.
+
+        Return codes (motion_control.h: positive warnings, negative errors): 13 (AUBO_REQUEST_IGNORE, a
+        move too short to need) is success with `samples_sent=0` when the arm already stands within
+        `devices.arm.goal_tolerance_rad` of the goal; 1, 2 and 3 (BAD_STATE, QUEUE_FULL, BUSY) mean the
+        move was not taken; other positive codes are logged as warnings and the move is awaited.
+        Raises `DeviceError` when the move is refused, ignored away from the goal, fails with a negative
+        code, times out or ends away from the goal.
         """
         self._require_connected()
         cfg = self._config
@@ -677,8 +747,14 @@ class AuboArm(Arm):
         code = self._command(
             "MotionControl.moveJoint", q.tolist(), float(acc_rad_s2), float(vel_rad_s), 0.0, 0.0
         )
-        if code != OK:
+        if code == REQUEST_IGNORE:
+            return self._ignored_move(q, t0)
+        if code < 0:
+            raise DeviceError(f"moveJoint failed with error code {describe_code(code)} ({self._safety_note()})")
+        if code in _MOVE_NOT_TAKEN:
             raise DeviceError(f"moveJoint refused with code {describe_code(code)} ({self._safety_note()})")
+        if code != OK:
+            log.warning("moveJoint answered warning code %s; awaiting the move", describe_code(code))
         aborted = self._wait_motion(q, t0)
         if not aborted:
             self._wait_steady("the end of moveJoint")
@@ -693,6 +769,24 @@ class AuboArm(Arm):
                 f"(devices.arm.goal_tolerance_rad = {cfg.goal_tolerance_rad}); {self._safety_note()}"
             )
         return ExecutionResult(True, 1, duration, final)
+
+    def _ignored_move(self, goal: np.ndarray, t0: float) -> ExecutionResult:
+        """moveJoint answered 13: fine where the arm already stands at the goal, a failure anywhere else."""
+        cfg = self._config
+        final = self.joint_positions()
+        error = np.abs(final - goal)
+        if error.max() > cfg.goal_tolerance_rad:
+            raise DeviceError(
+                f"moveJoint answered {describe_code(REQUEST_IGNORE)}, but the arm is {error.max():.4f} rad from "
+                f"the goal at joint {int(error.argmax()) + 1} (devices.arm.goal_tolerance_rad = "
+                f"{cfg.goal_tolerance_rad}): the controller did not move it; move through an intermediate "
+                f"point or raise devices.arm.goal_tolerance_rad ({self._safety_note()})"
+            )
+        log.info(
+            "moveJoint answered %s: the arm is already %.4f rad from the goal", describe_code(REQUEST_IGNORE),
+            error.max(),
+        )
+        return ExecutionResult(True, 0, time.monotonic() - t0, final)
 
     def _exec_id(self) -> int:
         return _expect_code("getExecId", self._query("MotionControl.getExecId"))
@@ -809,6 +903,7 @@ class AuboArm(Arm):
         reason = ""
         failure: DeviceError | None = None
         finished = False
+        settle_error: Exception | None = None
         leave_error: Exception | None = None
         t0 = time.monotonic()
         try:
@@ -840,21 +935,32 @@ class AuboArm(Arm):
         finally:
             if not finished:
                 self._stop_for("stopping an interrupted trajectory")
+                # Servo mode is left only once the arm stands: the stop ramp still runs in it.
+                settle_error = self._settle_after_stop()
             leave_error = self._leave_servo_mode()
         final_q = self._final_positions()
         duration = time.monotonic() - t0
         resends = self.queue_full_resends - resends_before
+        cleanup = "".join(
+            f"; {what}: {error}"
+            for what, error in (("after stopJoint", settle_error), ("leaving servo mode failed too", leave_error))
+            if error is not None
+        )
         if failure is not None:
             reason = str(failure)
             result = ExecutionResult(False, sent, duration, final_q, reason)
             log.warning("trajectory %r interrupted after %d of %d samples: %s", label, sent, n, reason)
             raise TrajectoryInterruptedError(
-                f"trajectory {label!r}: {reason}; {sent} of {n} samples reached the controller", result
+                f"trajectory {label!r}: {reason}; {sent} of {n} samples reached the controller{cleanup}", result
             ) from failure
         if leave_error is not None:
             raise DeviceError(
                 f"trajectory {label!r} ran ({sent} of {n} samples) but leaving servo mode failed: "
                 f"{leave_error}"
+            )
+        if settle_error is not None:
+            raise DeviceError(
+                f"trajectory {label!r} was {reason or 'stopped'} after {sent} of {n} samples, but {settle_error}"
             )
         log.info(
             "trajectory %r: %d of %d samples in %.3f s (%d resent after QUEUE_FULL) %s",
@@ -863,15 +969,15 @@ class AuboArm(Arm):
         return ExecutionResult(finished, sent, duration, final_q, reason)
 
     def _enter_servo_mode(self) -> None:
-        """setServoModeSelect(mode) (setServoMode(true) on a controller without it), then wait until
-        isServoModeEnabled says so: a point sent before that is answered -13."""
+        """setServoModeSelect(mode) (setServoMode(true) on a controller without it), then wait until the
+        controller reports the mode: a point sent before that is answered -13."""
         cfg = self._config
-        method = "MotionControl.setServoModeSelect"
+        request = f"setServoModeSelect({cfg.servo_mode})"
         if self._legacy_servo_api:
-            method, code = "MotionControl.setServoMode", self._command("MotionControl.setServoMode", True)
+            request, code = "setServoMode(true)", self._command("MotionControl.setServoMode", True)
         else:
             try:
-                code = self._command(method, cfg.servo_mode)
+                code = self._command("MotionControl.setServoModeSelect", cfg.servo_mode)
             except JsonRpcError as exc:
                 if exc.code != METHOD_NOT_FOUND:
                     raise
@@ -879,22 +985,89 @@ class AuboArm(Arm):
                     "the controller does not know setServoModeSelect; using the deprecated setServoMode(true)"
                 )
                 self._legacy_servo_api = True
-                method, code = "MotionControl.setServoMode", self._command("MotionControl.setServoMode", True)
+                request, code = "setServoMode(true)", self._command("MotionControl.setServoMode", True)
         if code != OK:
-            raise DeviceError(f"{method.split('.')[-1]} returned {describe_code(code)} ({self._safety_note()})")
+            raise DeviceError(f"{request} returned {describe_code(code)} ({self._safety_note()})")
+        self._wait_servo_mode(on=True, request=request)
+
+    def _leave_servo_mode(self) -> Exception | None:
+        """setServoModeSelect(0) (setServoMode(false) on a controller without it), then wait until the
+        controller reports servo mode off; the error, logged, or None. Never raises: it runs in clean-up."""
+        if self._legacy_servo_api:
+            request, method, arg = "setServoMode(false)", "MotionControl.setServoMode", False
+        else:
+            request, method, arg = (
+                f"setServoModeSelect({SERVO_MODE_OFF})", "MotionControl.setServoModeSelect", SERVO_MODE_OFF
+            )
+        error = self._best_effort("leaving servo mode", method, arg)
+        if error is not None:
+            return error
+        try:
+            self._wait_servo_mode(on=False, request=request)
+        except DeviceError as exc:
+            log.warning("leaving servo mode: %s", exc)
+            return exc
+        return None
+
+    def _read_servo_mode(self) -> int | bool:
+        """getServoModeSelect's mode number; isServoModeEnabled's bool on a controller without the former
+        (the header marks isServoModeEnabled deprecated in favour of getServoModeSelect)."""
+        if not self._legacy_servo_query:
+            try:
+                raw = self._query("MotionControl.getServoModeSelect")
+            except JsonRpcError as exc:
+                if exc.code != METHOD_NOT_FOUND:
+                    raise
+                log.warning(
+                    "the controller does not know getServoModeSelect; polling the deprecated isServoModeEnabled"
+                )
+                self._legacy_servo_query = True
+            else:
+                return _expect_code("getServoModeSelect", raw)
+        return _expect_bool("isServoModeEnabled", self._query("MotionControl.isServoModeEnabled"))
+
+    def _wait_servo_mode(self, *, on: bool, request: str) -> None:
+        """Poll until the controller reports servo mode on (the configured mode) or off (0), at most
+        `devices.arm.servo_enable_timeout_s`; raise `DeviceError` naming what it read otherwise."""
+        cfg = self._config
+        if not on:
+            wanted: int | None = SERVO_MODE_OFF
+        elif self._legacy_servo_api:
+            wanted = None  # setServoMode(true) picks the mode itself: any mode but 0 will do
+        else:
+            wanted = cfg.servo_mode
         deadline = time.monotonic() + cfg.servo_enable_timeout_s
-        while not _expect_bool("isServoModeEnabled", self._query("MotionControl.isServoModeEnabled")):
+        while True:
+            raw = self._read_servo_mode()
+            if isinstance(raw, bool):
+                reached = raw == on
+                reading = f"isServoModeEnabled read {str(raw).lower()}, not {str(on).lower()},"
+            else:
+                reached = raw == wanted if wanted is not None else raw != SERVO_MODE_OFF
+                expected = wanted if wanted is not None else f"a mode other than {SERVO_MODE_OFF}"
+                reading = f"getServoModeSelect read {raw}, not {expected},"
+            if reached:
+                return
             if time.monotonic() > deadline:
+                consequence = (
+                    "no point was sent"
+                    if on
+                    else "the controller may still be in servo mode: check the pendant before moving the arm"
+                )
                 raise DeviceError(
-                    f"{method.split('.')[-1]} was accepted but isServoModeEnabled stayed false for "
-                    f"{cfg.servo_enable_timeout_s} s (devices.arm.servo_enable_timeout_s); {self._safety_note()}"
+                    f"{request} was accepted but {reading} for {cfg.servo_enable_timeout_s} s "
+                    f"(devices.arm.servo_enable_timeout_s); {consequence} ({self._safety_note()})"
                 )
             time.sleep(cfg.poll_period_s)
 
-    def _leave_servo_mode(self) -> Exception | None:
-        if self._legacy_servo_api:
-            return self._best_effort("leaving servo mode", "MotionControl.setServoMode", False)
-        return self._best_effort("leaving servo mode", "MotionControl.setServoModeSelect", SERVO_MODE_OFF)
+    def _settle_after_stop(self) -> Exception | None:
+        """Wait for isSteady after stopJoint (at most `devices.arm.settle_timeout_s`); the error or None."""
+        try:
+            self._wait_steady("stopJoint on the interrupted trajectory")
+        except DeviceError as exc:
+            log.warning("after stopping an interrupted trajectory: %s", exc)
+            return exc
+        return None
 
     def _servo_point(self, q: np.ndarray, period_s: float, index: int) -> bool:
         """Send one sample, again after each QUEUE_FULL; False when aborted while waiting for the queue."""

@@ -7,16 +7,22 @@ so that a mistake in the driver shows up as a failing test instead of being mirr
   newline (`reply_newline`) or sent in small pieces (`reply_chunk_bytes`) to exercise a client's reader;
 - `getRobotNames` sets up a session; `login` exists only when the fake is given a `password` (the wire
   protocol documents none), otherwise it is answered "method not found" (-32601) like any unknown method;
-- `RobotState.getSafetyModeType` answers the mode's name as a string ("Normal", "ProtectiveStop", ...);
+- `RobotState.getSafetyModeType` answers the mode's name as a string ("Undefined", "Normal",
+  "ProtectiveStop", ...: SafetyModeType's names, Undefined being its 0);
 - `getExecId` is -1 until a `moveJoint` has started (after `exec_start_delay_s`) and -1 again once it ends;
-- `setServoModeSelect(mode)` / deprecated `setServoMode(bool)`; `isServoModeEnabled` turns true
-  `servo_enable_delay_s` after the request, and `servoJoint` before that answers -13;
+  `moveJoint` to where the arm already stands answers 13 (AUBO_REQUEST_IGNORE: "too short, no need to stop
+  at that point") and moves nothing;
+- `setServoModeSelect(mode)` (modes 0..7, 0 leaves) / deprecated `setServoMode(bool)`; `getServoModeSelect`
+  (and the deprecated `isServoModeEnabled`) reports the mode `servo_enable_delay_s` after the request, and
+  `servoJoint` before that answers -13; after `setServoModeSelect(0)` the mode reads 0 once
+  `servo_disable_delay_s` has passed;
 - `servoJoint` codes 0 OK, 1 BAD_STATE, 2 QUEUE_FULL, 3 BUSY, -13 not in servo mode.
 
-Fault injection: protective stops after k streamed points, QUEUE_FULL answers, one-off servoJoint codes,
-leaving servo mode, dropped connections, slow replies, a controller without `setServoModeSelect`. Every
-servoJoint point it accepts and every request it reads (raw bytes and parsed) is recorded so a test can
-prove what reached it.
+Fault injection: protective stops after k streamed points, QUEUE_FULL answers, one-off servoJoint and
+moveJoint codes, leaving servo mode, dropped connections, slow replies, a controller without
+`setServoModeSelect` (and `getServoModeSelect`), one without `getServoModeSelect` alone. Every servoJoint
+point it accepts and every request it reads (raw bytes and parsed) is recorded so a test can prove what
+reached it.
 
 It binds 127.0.0.1 and nothing else: it is never reachable from another machine.
 """
@@ -47,8 +53,13 @@ _OK = 0
 _BAD_STATE = 1
 _QUEUE_FULL = 2
 _BUSY = 3
+_REQUEST_IGNORE = 13
 _NOT_IN_SERVO_MODE = -13
 _NO_EXEC = -1  # getExecId when nothing executes
+_SERVO_MODES = range(8)  # setServoModeSelect's modes, 0 = leave servo mode
+# How close a moveJoint goal must be to the current position for the fake to answer 13 ("too short"):
+# ARCS documents the answer, not its threshold.
+_IGNORE_MOVE_BELOW_RAD = 1e-6
 
 # JSON-RPC 2.0 error codes (the specification's, plus one of ours in its server-error range).
 _PARSE_ERROR = -32700
@@ -59,6 +70,7 @@ _LOGIN_REFUSED = -32001
 
 # SafetyModeType names, as RobotState.getSafetyModeType answers them.
 SAFETY_MODES = (
+    "Undefined",
     "Normal",
     "ReducedMode",
     "Recovery",
@@ -146,13 +158,18 @@ class FakeAuboController:
         reply_newline: bool = False,
         reply_chunk_bytes: int = 0,
         servo_mode_select: bool = True,
+        servo_mode_query: bool = True,
         exec_start_delay_s: float = 0.01,
         servo_enable_delay_s: float = 0.005,
+        servo_disable_delay_s: float = 0.0,
         settle_s: float = 0.0,
     ) -> None:
         """`password`: the controller offers a `login [user, password]` method checking it (None: no
         login method at all); `require_login`: other methods are refused until a login succeeded.
-        `servo_mode_select=False` plays an older controller that only knows `setServoMode(bool)`."""
+        `servo_mode_select=False` plays an older controller that only knows `setServoMode(bool)` and
+        `isServoModeEnabled`; `servo_mode_query=False` one that knows `setServoModeSelect` but answers
+        `getServoModeSelect` "method not found" (-32601). `servo_disable_delay_s`: how long servo mode
+        still reads on after `setServoModeSelect(0)`."""
         if require_login and password is None:
             raise ValueError("require_login needs a password")
         self._user = user
@@ -166,6 +183,7 @@ class FakeAuboController:
         self.reply_chunk_bytes = reply_chunk_bytes
         self._exec_start_delay_s = exec_start_delay_s
         self._servo_enable_delay_s = servo_enable_delay_s
+        self._servo_disable_delay_s = servo_disable_delay_s
         self._settle_s = settle_s
         self._lock = threading.Lock()
         self._stopping = threading.Event()
@@ -177,6 +195,7 @@ class FakeAuboController:
         self._exec_ids = 0
         self._servo_select = 0  # the mode setServoModeSelect chose; 0 = servo mode off
         self._servo_enabled_at: float | None = None  # when isServoModeEnabled turns true
+        self._servo_leaving: tuple[int, float] | None = None  # (mode still reported, until when) after 0
         self._last_motion_s = -1e9  # when the arm last moved (isSteady looks at it)
         self._safety = "Normal"
         self._pstop_after: int | None = None
@@ -185,6 +204,7 @@ class FakeAuboController:
         self._queue_full_after = 0
         self._queue_full_answers = 0
         self._servo_code_pending: tuple[int, int] | None = None  # (code, after how many accepted points)
+        self._move_code_pending: tuple[int, bool] | None = None  # (code, whether the move still runs)
         self._servo_points: list[ServoPoint] = []
         self._method_log: list[str] = []
         self._exchanges: list[Exchange] = []
@@ -206,7 +226,8 @@ class FakeAuboController:
         }
         if servo_mode_select:
             self._methods[f"{r}.MotionControl.setServoModeSelect"] = self._set_servo_mode_select
-            self._methods[f"{r}.MotionControl.getServoModeSelect"] = self._get_servo_mode_select
+            if servo_mode_query:
+                self._methods[f"{r}.MotionControl.getServoModeSelect"] = self._get_servo_mode_select
 
     # ------------------------------------------------------------------------------------ lifecycle
 
@@ -378,6 +399,12 @@ class FakeAuboController:
         with self._lock:
             self._servo_code_pending = (code, after_servo_points)
 
+    def inject_move_code(self, code: int, *, moves: bool = False) -> None:
+        """Answer the next moveJoint with `code`; `moves=True` still executes the move (a warning code),
+        otherwise nothing moves (13 AUBO_REQUEST_IGNORE, a refusal, a negative error)."""
+        with self._lock:
+            self._move_code_pending = (code, moves)
+
     def set_safety_mode(self, mode: str) -> None:
         """Force a safety mode by its SafetyModeType name; one that cannot move also stops motion and
         leaves servo mode."""
@@ -431,9 +458,9 @@ class FakeAuboController:
 
     @property
     def servo_mode(self) -> bool:
-        """True while servo mode is requested (it is enabled a moment later)."""
+        """True while servo mode is requested (it is enabled a moment later) or still being left."""
         with self._lock:
-            return self._servo_select != 0
+            return self._servo_select != 0 or self._reported_servo_mode(time.monotonic()) != 0
 
     @property
     def safety_mode(self) -> str:
@@ -496,7 +523,19 @@ class FakeAuboController:
     def _servo_enabled(self, now_s: float) -> bool:
         return self._servo_enabled_at is not None and now_s >= self._servo_enabled_at
 
-    def _leave_servo(self) -> None:
+    def _reported_servo_mode(self, now_s: float) -> int:
+        """What getServoModeSelect answers: the mode once enabled, the old one while it is being left."""
+        if self._servo_leaving is not None:
+            mode, until = self._servo_leaving
+            if now_s < until:
+                return mode
+            self._servo_leaving = None
+        return self._servo_select if self._servo_enabled(now_s) else 0
+
+    def _leave_servo(self, delay_s: float = 0.0) -> None:
+        now = time.monotonic()
+        if delay_s > 0 and self._servo_enabled(now):
+            self._servo_leaving = (self._servo_select, now + delay_s)
         self._servo_select = 0
         self._servo_enabled_at = None
 
@@ -534,16 +573,21 @@ class FakeAuboController:
         a, v, _blend, duration = (_number(x, "moveJoint a, v, blend_radius, duration") for x in params[1:])
         if a <= 0 or v <= 0 or duration < 0:
             raise _RpcError(_INVALID_PARAMS, "Invalid params: moveJoint needs a > 0, v > 0, duration >= 0")
+        pending, self._move_code_pending = self._move_code_pending, None
+        if pending is not None and not pending[1]:
+            return pending[0]
         if self._safety not in _CAN_MOVE or self._servo_select != 0:
             return _BAD_STATE
         q_from = self._current_q(now_s)
         if self._motion is not None:
             return _BUSY
+        if pending is None and float(np.abs(q_to - q_from).max()) <= _IGNORE_MOVE_BELOW_RAD:
+            return _REQUEST_IGNORE
         if duration <= 0:
             duration = float(np.abs(q_to - q_from).max()) / v
         self._exec_ids += 1
         self._motion = _Motion(q_from, q_to, now_s + self._exec_start_delay_s, duration, self._exec_ids)
-        return _OK
+        return _OK if pending is None else pending[0]
 
     def _get_exec_id(self, params: list, now_s: float) -> int:
         _arity(params, 0, "getExecId")
@@ -553,26 +597,27 @@ class FakeAuboController:
 
     def _request_servo(self, mode: int, now_s: float) -> int:
         if mode == 0:
-            self._leave_servo()
+            self._leave_servo(self._servo_disable_delay_s)
             return _OK
         self._current_q(now_s)
         if self._safety not in _CAN_MOVE or self._motion is not None:
             return _BAD_STATE
         if self._servo_select == 0:
             self._servo_enabled_at = now_s + self._servo_enable_delay_s
+        self._servo_leaving = None
         self._servo_select = mode
         return _OK
 
     def _set_servo_mode_select(self, params: list, now_s: float) -> int:
         _arity(params, 1, "setServoModeSelect [mode]")
         mode = params[0]
-        if isinstance(mode, bool) or not isinstance(mode, int) or not 0 <= mode <= 6:
-            raise _RpcError(_INVALID_PARAMS, "Invalid params: setServoModeSelect takes a mode 0..6")
+        if isinstance(mode, bool) or not isinstance(mode, int) or mode not in _SERVO_MODES:
+            raise _RpcError(_INVALID_PARAMS, "Invalid params: setServoModeSelect takes a mode 0..7")
         return self._request_servo(mode, now_s)
 
     def _get_servo_mode_select(self, params: list, now_s: float) -> int:
         _arity(params, 0, "getServoModeSelect")
-        return self._servo_select if self._servo_enabled(now_s) else 0
+        return self._reported_servo_mode(now_s)
 
     def _set_servo_mode(self, params: list, now_s: float) -> int:
         _arity(params, 1, "setServoMode [enable]")
@@ -582,7 +627,7 @@ class FakeAuboController:
 
     def _is_servo_mode_enabled(self, params: list, now_s: float) -> bool:
         _arity(params, 0, "isServoModeEnabled")
-        return self._servo_enabled(now_s)
+        return self._reported_servo_mode(now_s) != 0
 
     def _servo_joint(self, params: list, now_s: float) -> int:
         _arity(params, 6, "servoJoint [q, a, v, t, lookahead_time, gain]")

@@ -126,8 +126,13 @@ class Camera(Device):
 
 
 class SafetyMode(enum.StrEnum):
-    """Controller safety modes (the AUBO names; other arms map onto them)."""
+    """Controller safety modes (the AUBO names; other arms map onto them).
 
+    `UNDEFINED` is AUBO's SafetyModeType 0, "safety state to be determined" (e.g. while the controller
+    starts up): a mode the arm cannot move in, not an unknown answer.
+    """
+
+    UNDEFINED = "Undefined"
     NORMAL = "Normal"
     REDUCED = "ReducedMode"
     RECOVERY = "Recovery"

@@ -120,8 +120,18 @@ class _Status:
     position: int  # device counts
     moving: bool
     holding: bool  # stopped on an object while closing
-    fault: str = ""  # a fault the device itself reports; empty when healthy
+    fault: str = ""  # a fault the device itself reports that blocks motion; empty when healthy
+    fix: str = ""  # what clears `fault`, as the maker documents it (empty: the generic "call activate()")
+    reactivate: bool = True  # (re-)activation is the documented way to clear `fault`
     target_echo: int | None = None  # position request the device says it executes (None: not reported)
+
+    @property
+    def fault_text(self) -> str:
+        """The fault with its fix, for messages and `GripperState.fault`."""
+        if not self.fault:
+            return ""
+        fix = self.fix or ("call activate() to reset" if self.reactivate else "")
+        return f"{self.fault}; {fix}" if fix else self.fault
 
 
 def _clamp(value: float, lo: float, hi: float) -> float:
@@ -150,7 +160,11 @@ class ModbusGripper(Gripper):
     # ----------------------------------------------------------------------------------- lifecycle
 
     def connect(self) -> None:
-        """Open the Modbus link and activate the gripper unless it already is (idempotent)."""
+        """Open the Modbus link and activate the gripper unless it already is (idempotent).
+
+        A reported fault that activation must not clear by itself (see `activate()`) is logged and left
+        for `state()` to report; moves refuse it naming the fix.
+        """
         if self.is_connected:
             return
         client = self._make_client()
@@ -167,7 +181,12 @@ class ModbusGripper(Gripper):
             )
         self._client = client
         try:
-            self.activate()
+            blocker = self._activation_blocker(self._read_status())
+            if blocker:
+                # Connected, so that state() reports the fault and the operator can act; moves are refused.
+                log.warning("%s connected with a fault it does not clear itself: %s", self._who(), blocker)
+            else:
+                self.activate()
         except BaseException:
             self.disconnect()
             raise
@@ -189,13 +208,19 @@ class ModbusGripper(Gripper):
         """Run the device's activation (homing) unless it is already active and healthy.
 
         An active gripper is left alone on purpose: activation sweeps the fingers through their stroke
-        and would drop an object held since the last session. `force=True` re-activates anyway.
+        and would drop an object held since the last session. A reported fault is cleared by
+        re-activation only where the maker documents that as its fix and nothing is held; otherwise this
+        raises `DeviceError` naming the fault and its fix. `force=True` re-activates anyway.
         """
         self._require_connected()
         status = self._read_status()
-        if status.activated and not status.fault and not force:
-            log.debug("%s already active", self.name)
-            return
+        if not force:
+            blocker = self._activation_blocker(status)
+            if blocker:
+                raise DeviceError(f"{self._who()}: not activating: {blocker}")
+            if status.activated and not status.fault:
+                log.debug("%s already active", self.name)
+                return
         if status.fault:
             log.warning("%s reports %r: re-activating to clear it", self.name, status.fault)
         log.info("activating %s: the fingers will sweep their stroke", self.name)
@@ -205,7 +230,7 @@ class ModbusGripper(Gripper):
         while True:
             status = self._read_status()
             if status.fault:
-                raise DeviceError(f"{self._who()}: activation failed: {status.fault}")
+                raise DeviceError(f"{self._who()}: activation failed: {status.fault_text}")
             if status.activated:
                 return
             if time.monotonic() >= deadline:
@@ -264,7 +289,7 @@ class ModbusGripper(Gripper):
         return GripperMoveResult(
             width_m=self._width_for_count(final.position),
             holding=final.holding,
-            fault=final.fault,
+            fault=final.fault_text,
             moving=final.moving,
             target_width_m=self._width_for_count(position),
             speed_frac=speed_done,
@@ -278,7 +303,7 @@ class ModbusGripper(Gripper):
         while True:
             status = self._read_status()
             if status.fault:
-                raise DeviceError(f"{self._who()}: fault during motion: {status.fault}")
+                raise DeviceError(f"{self._who()}: fault during motion: {status.fault_text}")
             elapsed = time.monotonic() - start
             seen_moving = seen_moving or status.moving
             if not status.moving and self._stopped_after_command(status, target, seen_moving, elapsed):
@@ -302,13 +327,27 @@ class ModbusGripper(Gripper):
 
     def _refusal(self, status: _Status) -> str:
         if status.fault:
-            return f"{status.fault}; call activate() to reset"
+            return status.fault_text
         if not status.activated:
             return "not activated; call activate() first"
         return ""
 
+    def _activation_blocker(self, status: _Status) -> str:
+        """Why `activate()` must not run by itself now (empty when it may): the fault is not one that
+        activation clears, or clearing it would sweep the fingers open under a held object."""
+        if not status.fault:
+            return ""
+        if not status.reactivate:
+            return status.fault_text
+        if status.holding:
+            return (
+                f"{status.fault_text}, but the fingers hold an object and activation sweeps them through their "
+                "stroke, which would drop it: support or remove the object, then call activate(force=True)"
+            )
+        return ""
+
     def _to_state(self, status: _Status) -> GripperState:
-        fault = status.fault or ("" if status.activated else "not activated")
+        fault = status.fault_text or ("" if status.activated else "not activated")
         return GripperState(
             width_m=self._width_for_count(status.position),
             holding=status.holding,
@@ -594,17 +633,54 @@ ROBOTIQ_STA_ACTIVATED = 3
 # 3 at the requested position with no object
 ROBOTIQ_OBJ_MOVING, ROBOTIQ_OBJ_CONTACT_OPENING, ROBOTIQ_OBJ_CONTACT_CLOSING = 0, 1, 2
 ROBOTIQ_OBJ_AT_POSITION = 3
-ROBOTIQ_FAULTS = {
-    0x05: "action delayed, activation must complete first",
-    0x07: "activation bit not set",
-    0x08: "maximum operating temperature exceeded",
-    0x09: "no communication for at least 1 s",
-    0x0A: "under minimum operating voltage",
-    0x0B: "automatic release in progress",
-    0x0C: "internal fault",
-    0x0D: "activation fault",
-    0x0E: "overcurrent",
-    0x0F: "automatic release completed",
+# Fault status byte (byte 2 of the status block, the high byte of register 0x07D1): gFLT is its low
+# nibble, kFLT (faults of Robotiq's optional controller) its high nibble.
+ROBOTIQ_FAULT_REGISTER = "register 0x07D1, high byte"
+ROBOTIQ_FLT_COMMS_TIMEOUT = 0x09
+
+
+@dataclass(frozen=True)
+class _RobotiqFault:
+    """One gFLT code as Robotiq's 2F-85/2F-140 manual classes it, with its documented fix."""
+
+    meaning: str
+    kind: str  # the manual's class: priority (blue LED), minor (red LED), major (blinking red/blue)
+    fix: str
+    reactivate: bool  # a rising edge on rACT (activate()) is the documented fix
+    blocks_motion: bool = True
+
+
+_RESET = "reset it: call activate() (a rising edge on rACT; the fingers sweep their stroke) or power-cycle it"
+ROBOTIQ_FAULTS: dict[int, _RobotiqFault] = {
+    0x05: _RobotiqFault(
+        "action delayed, the activation (re-activation) must complete before the action", "priority",
+        "call activate() and let the activation complete (the fingers sweep their stroke)", True,
+    ),
+    0x07: _RobotiqFault(
+        "the activation bit must be set before the action", "priority",
+        "call activate() (the fingers sweep their stroke)", True,
+    ),
+    0x08: _RobotiqFault(
+        "maximum operating temperature exceeded (85 C or more inside)", "minor",
+        "let it cool below 80 C: the fault clears without re-activation, then move again", False,
+    ),
+    # The gripper's own report of a gap in the Modbus traffic (before this connection, or a pause between
+    # polls): the link works now, so it is logged and blocks nothing.
+    ROBOTIQ_FLT_COMMS_TIMEOUT: _RobotiqFault(
+        "no communication during at least 1 s", "minor", "none needed: the link answers now", False,
+        blocks_motion=False,
+    ),
+    0x0A: _RobotiqFault("under minimum operating voltage", "major", f"check the 24 V supply, then {_RESET}", True),
+    0x0B: _RobotiqFault(
+        "automatic release in progress", "major",
+        "wait until the automatic release has completed (gFLT 0x0F), then reset it with activate()", False,
+    ),
+    0x0C: _RobotiqFault("internal fault", "major", f"{_RESET}; if it comes back, contact Robotiq support", True),
+    0x0D: _RobotiqFault(
+        "activation fault", "major", f"check that nothing blocks the fingers, then {_RESET}", True,
+    ),
+    0x0E: _RobotiqFault("overcurrent triggered", "major", f"check for a jam, then {_RESET}", True),
+    0x0F: _RobotiqFault("automatic release completed", "major", _RESET, True),
 }
 
 
@@ -619,6 +695,10 @@ class Robotiq2F85Gripper(ModbusGripper):
     has_target_echo = True
     position_tolerance = 2
 
+    def __init__(self, config: RobotiqConfig) -> None:
+        super().__init__(config)
+        self._last_fault_byte = 0  # to log a change of the fault status once, not on every poll
+
     def _read_status(self) -> _Status:
         r0, r1, r2 = self._read(ROBOTIQ_STATUS, 3)
         status = r0 >> 8
@@ -628,11 +708,25 @@ class Robotiq2F85Gripper(ModbusGripper):
         g_obj = (status >> 6) & 0x03
         g_flt, k_flt = (r1 >> 8) & 0x0F, (r1 >> 12) & 0x0F
         g_pr, g_po = r1 & 0xFF, r2 >> 8
-        faults = []
+        faults: list[str] = []
+        fixes: list[str] = []
+        reactivate = True
         if g_flt:
-            faults.append(f"gFLT 0x{g_flt:02X} ({ROBOTIQ_FAULTS.get(g_flt, 'reserved code')})")
+            where = f"gFLT 0x{g_flt:02X} ({ROBOTIQ_FAULT_REGISTER})"
+            known = ROBOTIQ_FAULTS.get(g_flt)
+            if known is None:
+                faults.append(f"{where}: a code the 2F-85 manual does not list")
+                fixes.append("power-cycle the gripper and check its model and firmware")
+                reactivate = False
+            elif known.blocks_motion:
+                faults.append(f"{where}: {known.meaning} ({known.kind} fault)")
+                fixes.append(known.fix)
+                reactivate = reactivate and known.reactivate
         if k_flt:
-            faults.append(f"controller fault kFLT 0x{k_flt:X}")
+            faults.append(f"controller fault kFLT 0x{k_flt:X} ({ROBOTIQ_FAULT_REGISTER}, high nibble)")
+            fixes.append("look the code up in the Robotiq controller's manual and power-cycle it")
+            reactivate = False
+        self._log_fault_change(r1 >> 8, g_flt, faults)
         activated = g_act and g_sta == ROBOTIQ_STA_ACTIVATED
         return _Status(
             activated=activated,
@@ -640,8 +734,22 @@ class Robotiq2F85Gripper(ModbusGripper):
             moving=activated and g_gto and g_obj == ROBOTIQ_OBJ_MOVING,
             holding=activated and g_gto and g_obj == ROBOTIQ_OBJ_CONTACT_CLOSING,
             fault="; ".join(faults),
+            fix="; ".join(fixes),
+            reactivate=reactivate,
             target_echo=g_pr if g_gto else None,
         )
+
+    def _log_fault_change(self, fault_byte: int, g_flt: int, faults: list[str]) -> None:
+        if fault_byte == self._last_fault_byte:
+            return
+        self._last_fault_byte = fault_byte
+        if faults:
+            log.warning("%s reports %s", self.name, "; ".join(faults))
+        elif g_flt == ROBOTIQ_FLT_COMMS_TIMEOUT:
+            log.info(
+                "%s reports gFLT 0x%02X (%s): %s, from a gap in the Modbus traffic; informational, nothing to "
+                "clear", self.name, g_flt, ROBOTIQ_FAULT_REGISTER, ROBOTIQ_FAULTS[g_flt].meaning,
+            )
 
     def _start_activation(self) -> None:
         # A rising edge of rACT starts activation and is also the documented way to clear a fault.

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import socket
 import threading
 import time
@@ -142,6 +143,29 @@ def scripted_peer(script: Callable[[dict, socket.socket], None]) -> Iterator[int
         thread.join(timeout=2.0)
 
 
+def _answers(fake: FakeAuboController, method: str) -> list[object]:
+    """The results the fake gave to `rob1.<method>`, in order (errors left out)."""
+    return [
+        ex.reply["result"]
+        for ex in fake.exchanges
+        if ex.request["method"] == f"rob1.{method}" and ex.reply is not None and "result" in ex.reply
+    ]
+
+
+def _servo_mode_answers(fake: FakeAuboController) -> list[object]:
+    return _answers(fake, "MotionControl.getServoModeSelect")
+
+
+def _methods_after(fake: FakeAuboController, method: str, params: list | None = None) -> list[tuple[str, object]]:
+    """(method, result) of every exchange after the last call of `method` (with `params`, if given)."""
+    exchanges = fake.exchanges
+    at = max(
+        i for i, ex in enumerate(exchanges)
+        if ex.request["method"] == method and (params is None or ex.request["params"] == params)
+    )
+    return [(ex.request["method"], (ex.reply or {}).get("result")) for ex in exchanges[at + 1 :]]
+
+
 def _reply(request_id: int, result: object) -> bytes:
     return json.dumps({"id": request_id, "jsonrpc": "2.0", "result": result}).encode()
 
@@ -173,7 +197,7 @@ def test_driver_requests_match_the_documented_form(fake: FakeAuboController) -> 
         "get_joint_positions",
         "get_safety_mode_type",
         "set_servo_mode_select",
-        "is_servo_mode_enabled",
+        "get_servo_mode_select",
         "servo_joint",
         "move_joint",
         "get_exec_id_idle",
@@ -204,6 +228,7 @@ def _fixture_setup(fake: FakeAuboController, name: str, send: Callable[[dict], d
         "move_joint",
         "get_exec_id_idle",
         "set_servo_mode_select",
+        "get_servo_mode_select",
         "is_servo_mode_enabled",
         "servo_joint",
         "servo_joint_queue_full",
@@ -422,6 +447,34 @@ def test_config_messages_name_key_range_and_value() -> None:
     assert isinstance(registry.build("arm", "aubo", AuboConfig(host="127.0.0.1")), AuboArm)
 
 
+def test_servo_settings_follow_the_sdk_ranges(fake: FakeAuboController) -> None:
+    """servo_mode takes setServoModeSelect's 0..7 but not 0 (it leaves servo mode); lookahead and gain take
+    servoJoint's documented [0.03, 0.2] s and [100, 200]; defaults stay 1, 0.1 s and 200."""
+    defaults = AuboConfig()
+    assert (defaults.servo_mode, defaults.servo_lookahead_s, defaults.servo_gain) == (1, 0.1, 200.0)
+    edges = AuboConfig(servo_mode=7, servo_lookahead_s=0.03, servo_gain=100.0)
+    assert (edges.servo_mode, edges.servo_lookahead_s, edges.servo_gain) == (7, 0.03, 100.0)
+    assert AuboConfig(servo_lookahead_s=0.2, servo_gain=200.0).servo_lookahead_s == 0.2
+    for overrides, message in (
+        ({"servo_mode": 8}, r"^devices\.arm\.servo_mode: expected a value >= 0 and <= 7, found 8$"),
+        ({"servo_mode": 0}, r"^devices\.arm\.servo_mode: expected a streaming mode 1\.\.7, found 0, .*leave servo"),
+        (
+            {"servo_lookahead_s": 0.02},
+            r"^devices\.arm\.servo_lookahead_s: expected a value >= 0\.03 and <= 0\.2, found 0\.02$",
+        ),
+        ({"servo_lookahead_s": 0.25}, r"^devices\.arm\.servo_lookahead_s: .*found 0\.25$"),
+        ({"servo_gain": 99.0}, r"^devices\.arm\.servo_gain: expected a value >= 100\.0 and <= 200\.0, found 99\.0$"),
+        ({"servo_gain": 201.0}, r"^devices\.arm\.servo_gain: .*found 201\.0$"),
+    ):
+        with pytest.raises(ConfigError, match=message):
+            AuboConfig(**overrides)  # type: ignore[arg-type]
+    with AuboArm(_config(fake.port, servo_mode=7, servo_lookahead_s=0.03, servo_gain=100.0)) as arm:
+        assert arm.execute(_trajectory(Q0, Q0 + 0.01, 10)).completed
+    select = [ex.request["params"] for ex in fake.exchanges if ex.request["method"].endswith("setServoModeSelect")]
+    assert select == [[7], [0]]
+    assert {(p.lookahead_s, p.gain) for p in fake.received_servo_points} == {(0.03, 100.0)}
+
+
 def test_speed_limits_come_from_the_robot_config(fake: FakeAuboController) -> None:
     """The per-joint velocity limit is the robot config's: a wrist at 2.9 rad/s passes the default
     (3.1 rad/s), and a tighter robot config refuses the same trajectory naming its key."""
@@ -472,6 +525,22 @@ def test_joint_positions_and_safety_mode_round_trip(arm: AuboArm, fake: FakeAubo
     assert arm.safety_mode() is SafetyMode.REDUCED
     fake.set_safety_mode("SafeguardStop")
     assert arm.safety_mode() is SafetyMode.SAFEGUARD_STOP
+
+
+def test_undefined_safety_mode_is_a_mode_that_cannot_move(arm: AuboArm, fake: FakeAuboController) -> None:
+    """SafetyModeType 0, "Undefined", parses as a mode (not an unknown answer) in which nothing moves:
+    move_joint and execute refuse it with a message that says to wait, and send no motion."""
+    assert _parse_safety_mode("Undefined") is SafetyMode.UNDEFINED
+    assert not SafetyMode.UNDEFINED.can_move
+    fake.set_safety_mode("Undefined")
+    assert arm.safety_mode() is SafetyMode.UNDEFINED
+    with pytest.raises(DeviceError, match=r"cannot move_joint: .*safety mode Undefined .*not determined yet.*wait"):
+        arm.move_joint(Q0 + 0.1, acc_rad_s2=5.0, vel_rad_s=2.0)
+    with pytest.raises(DeviceError, match=r"safety mode Undefined"):
+        arm.execute(_trajectory(Q0, Q0 + 0.01, 10))
+    assert "rob1.MotionControl.moveJoint" not in fake.method_log
+    assert "rob1.MotionControl.setServoModeSelect" not in fake.method_log
+    assert fake.received_servo_points == []
 
 
 @pytest.mark.parametrize("raw", ["normal", "SafetyModeType.Normal", 1, None, True])
@@ -530,6 +599,67 @@ def test_move_joint_that_never_starts_times_out(password_env: None) -> None:
         arm.move_joint(Q0 + 0.1, acc_rad_s2=5.0, vel_rad_s=2.0)
 
 
+def test_move_joint_ignored_at_the_goal_is_already_there(arm: AuboArm, fake: FakeAuboController) -> None:
+    """moveJoint's 13 (AUBO_REQUEST_IGNORE, "too short to need") to where the arm stands is success with
+    nothing executed: completed, samples_sent 0, the measured position, no wait for getExecId."""
+    result = arm.move_joint(Q0, acc_rad_s2=5.0, vel_rad_s=2.0)
+    assert _answers(fake, "MotionControl.moveJoint") == [13]
+    assert result.completed and result.samples_sent == 0 and result.reason == ""
+    np.testing.assert_array_equal(result.final_q_rad, Q0)
+    assert "rob1.MotionControl.getExecId" not in fake.method_log
+
+
+def test_move_joint_ignored_away_from_the_goal_fails_naming_the_code(arm: AuboArm, fake: FakeAuboController) -> None:
+    """A 13 while the arm is beyond goal_tolerance_rad from the goal is a failure naming the code, the
+    distance, the joint and the key."""
+    fake.inject_move_code(13)
+    pattern = (
+        r"moveJoint answered 13 \(AUBO_REQUEST_IGNORE: .*\), but the arm is 0\.1000 rad from the goal at "
+        r"joint 1 \(devices\.arm\.goal_tolerance_rad = 0\.01\)"
+    )
+    with pytest.raises(DeviceError, match=pattern):
+        arm.move_joint(Q0 + np.array([0.1, 0, 0, 0, 0, 0]), acc_rad_s2=5.0, vel_rad_s=2.0)
+    np.testing.assert_array_equal(fake.q_rad, Q0)
+
+
+def test_move_joint_warning_code_is_logged_and_the_move_awaited(
+    arm: AuboArm, fake: FakeAuboController, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A positive code other than 1, 2, 3 and 13 is a warning (motion_control.h): logged with its SDK
+    name, and the move is awaited to the goal like an OK."""
+    caplog.set_level(logging.WARNING, logger="drivers.aubo")
+    fake.inject_move_code(11, moves=True)
+    goal = Q0 + 0.02
+    result = arm.move_joint(goal, acc_rad_s2=5.0, vel_rad_s=2.0)
+    assert _answers(fake, "MotionControl.moveJoint") == [11]
+    assert result.completed and result.samples_sent == 1
+    np.testing.assert_allclose(result.final_q_rad, goal, atol=1e-9)
+    assert any("11 (AUBO_EIO)" in r.getMessage() for r in caplog.records)
+
+
+@pytest.mark.parametrize(
+    ("code", "pattern"),
+    [
+        (1, r"refused with code 1 \(AUBO_BAD_STATE: safety mode not Normal"),
+        (2, r"refused with code 2 \(AUBO_QUEUE_FULL: planning queue full\)"),
+        (3, r"refused with code 3 \(AUBO_BUSY: the previous command is still executing\)"),
+        (-1, r"failed with error code -1 \(-AUBO_BAD_STATE: robot mode not Running"),
+        (-4, r"failed with error code -4 \(-AUBO_TIMEOUT: the call timed out inside the controller\)"),
+        (-5, r"failed with error code -5 \(-AUBO_INVL_ARGUMENT: invalid argument"),
+        (-13, r"failed with error code -13 \(-AUBO_REQUEST_IGNORE"),
+    ],
+)
+def test_move_joint_refusals_and_errors_fail_at_once_naming_the_code(
+    arm: AuboArm, fake: FakeAuboController, code: int, pattern: str
+) -> None:
+    """Negative codes are errors, and 1, 2, 3 mean the move was not taken: each fails at once with the
+    SDK's name for it and the safety mode, without waiting for a move that will not come."""
+    fake.inject_move_code(code)
+    with pytest.raises(DeviceError, match=rf"moveJoint {pattern}.*safety mode Normal"):
+        arm.move_joint(Q0 + 0.1, acc_rad_s2=5.0, vel_rad_s=2.0)
+    assert "rob1.MotionControl.getExecId" not in fake.method_log
+
+
 def test_move_joint_stopped_from_another_thread(arm: AuboArm, fake: FakeAuboController) -> None:
     """stop() from another thread ends a move_joint early with reason 'aborted'."""
     goal = Q0 + 1.0
@@ -547,8 +677,8 @@ def test_move_joint_stopped_from_another_thread(arm: AuboArm, fake: FakeAuboCont
 
 
 def test_execute_streams_all_points_in_order(arm: AuboArm, fake: FakeAuboController) -> None:
-    """execute selects servo mode, waits until it is enabled, sends every sample in order at the period,
-    ends at the goal and leaves servo mode with setServoModeSelect(0)."""
+    """execute selects servo mode, waits until getServoModeSelect reads it, sends every sample in order at
+    the period, ends at the goal, leaves servo mode with setServoModeSelect(0) and confirms it reads 0."""
     goal = Q0 + np.array([0.2, 0.1, -0.1, 0.05, -0.05, 0.15])
     trajectory = _trajectory(Q0, goal, 300)
     result = arm.execute(trajectory)
@@ -562,9 +692,16 @@ def test_execute_streams_all_points_in_order(arm: AuboArm, fake: FakeAuboControl
     assert not fake.servo_mode
     log = fake.method_log
     select_at = log.index("rob1.MotionControl.setServoModeSelect")
-    assert select_at < log.index("rob1.MotionControl.isServoModeEnabled") < log.index("rob1.MotionControl.servoJoint")
+    assert select_at < log.index("rob1.MotionControl.getServoModeSelect") < log.index("rob1.MotionControl.servoJoint")
     assert "rob1.MotionControl.setServoMode" not in log
-    assert log[-2:] == ["rob1.MotionControl.setServoModeSelect", "rob1.RobotState.getJointPositions"]
+    assert "rob1.MotionControl.isServoModeEnabled" not in log
+    assert log[-3:] == [
+        "rob1.MotionControl.setServoModeSelect",
+        "rob1.MotionControl.getServoModeSelect",
+        "rob1.RobotState.getJointPositions",
+    ]
+    modes = _servo_mode_answers(fake)
+    assert 1 in modes and modes[-1] == 0  # polled until on, and read 0 after leaving
 
 
 def test_controller_without_servo_mode_select_falls_back_to_set_servo_mode(password_env: None) -> None:
@@ -579,11 +716,91 @@ def test_controller_without_servo_mode_select_falls_back_to_set_servo_mode(passw
         assert not fake.servo_mode
 
 
+def test_servo_mode_is_polled_with_get_servo_mode_select_and_falls_back_only_when_unknown(
+    password_env: None,
+) -> None:
+    """getServoModeSelect is what the driver polls; only a controller answering it "method not found"
+    (-32601) gets the deprecated isServoModeEnabled, asked once and remembered, on entering and leaving."""
+    with FakeAuboController(q0_rad=Q0, servo_mode_query=False) as fake, AuboArm(_config(fake.port)) as arm:
+        for _ in range(2):
+            result = arm.execute(_trajectory(arm.joint_positions(), Q0 + 0.05, 50))
+            assert result.completed and result.samples_sent == 50
+            assert not fake.servo_mode
+        log = fake.method_log
+        asked = [ex for ex in fake.exchanges if ex.request["method"].endswith("getServoModeSelect")]
+        assert len(asked) == 1 and asked[0].reply["error"]["code"] == -32601
+        enabled = _answers(fake, "MotionControl.isServoModeEnabled")
+        assert True in enabled and enabled[-1] is False  # on before streaming, off after leaving
+        assert log.count("rob1.MotionControl.setServoModeSelect") == 4  # the set API is not the fallback's
+        documented = _fixture("is_servo_mode_enabled")["request"]
+        sent = next(ex.request for ex in fake.exchanges if ex.request["method"] == documented["method"])
+        assert _same_json({**sent, "id": documented["id"]}, documented)
+
+
+def test_leaving_servo_mode_waits_until_it_reads_zero(password_env: None) -> None:
+    """After setServoModeSelect(0) the driver polls getServoModeSelect until it reads 0 before returning."""
+    # The delay is long against one poll even on a loaded machine, short against servo_enable_timeout_s (1 s).
+    with FakeAuboController(q0_rad=Q0, servo_disable_delay_s=0.3) as fake, AuboArm(_config(fake.port)) as arm:
+        assert arm.execute(_trajectory(Q0, Q0 + 0.01, 10)).completed
+        assert not fake.servo_mode
+        after = _methods_after(fake, "rob1.MotionControl.setServoModeSelect", [0])
+        modes = [result for method, result in after if method.endswith("getServoModeSelect")]
+        assert modes[0] == 1 and modes[-1] == 0 and set(modes) == {0, 1}
+
+
+@pytest.mark.parametrize("ending", ["completed", "rejected"])
+def test_servo_mode_that_is_never_left_fails_naming_it(password_env: None, ending: str) -> None:
+    """A mode that still reads non-zero servo_enable_timeout_s after setServoModeSelect(0) is a DeviceError
+    naming the request, the reading and the key, whether the stream completed or was cut short."""
+    fake = FakeAuboController(q0_rad=Q0, servo_disable_delay_s=30.0)
+    pattern = (
+        r"setServoModeSelect\(0\) was accepted but getServoModeSelect read 1, not 0, for 0\.1 s "
+        r"\(devices\.arm\.servo_enable_timeout_s\); the controller may still be in servo mode"
+    )
+    with fake, AuboArm(_config(fake.port, servo_enable_timeout_s=0.1)) as arm:
+        if ending == "rejected":
+            fake.inject_servo_code(3, after_servo_points=4)
+        with pytest.raises(DeviceError, match=pattern) as info:
+            arm.execute(_trajectory(Q0, Q0 + 0.01, 10))
+        if ending == "rejected":
+            assert isinstance(info.value, TrajectoryInterruptedError)
+            assert re.search(r"code 3 \(AUBO_BUSY.*leaving servo mode failed too", str(info.value))
+        else:
+            assert re.search(r"ran \(10 of 10 samples\) but leaving servo mode failed", str(info.value))
+
+
+def test_interrupted_stream_waits_for_steady_before_leaving_servo_mode(password_env: None) -> None:
+    """A stream cut short sends stopJoint, polls isSteady until true, and only then setServoModeSelect(0)."""
+    # settle_s is long against the few calls between the rejection and the first isSteady, short against
+    # settle_timeout_s (2 s).
+    with FakeAuboController(q0_rad=Q0, settle_s=0.3) as fake, AuboArm(_config(fake.port)) as arm:
+        fake.inject_servo_code(1, after_servo_points=10)
+        with pytest.raises(TrajectoryInterruptedError, match=r"code 1 \(AUBO_BAD_STATE"):
+            arm.execute(_trajectory(Q0, Q0 + 0.05, 100))
+        after_stop = _methods_after(fake, "rob1.MotionControl.stopJoint")
+        leave_at = after_stop.index(("rob1.MotionControl.setServoModeSelect", 0))
+        steady = [result for method, result in after_stop[:leave_at] if method.endswith("isSteady")]
+        assert steady[0] is False and steady[-1] is True
+        assert not fake.servo_mode
+
+
+def test_interrupted_stream_that_never_settles_says_so_and_still_leaves_servo_mode(password_env: None) -> None:
+    """If isSteady stays false after stopJoint, the error says so naming the key, and servo mode is left."""
+    with FakeAuboController(q0_rad=Q0, settle_s=30.0) as fake, \
+            AuboArm(_config(fake.port, settle_timeout_s=0.05)) as arm:
+        fake.inject_servo_code(1, after_servo_points=10)
+        pattern = r"after stopJoint: the arm was not steady 0\.05 s after stopJoint .*devices\.arm\.settle_timeout_s"
+        with pytest.raises(TrajectoryInterruptedError, match=pattern):
+            arm.execute(_trajectory(Q0, Q0 + 0.05, 100))
+        assert not fake.servo_mode
+
+
 def test_servo_mode_that_never_enables_fails_before_any_point(password_env: None) -> None:
-    """If isServoModeEnabled stays false, execute fails naming the timeout key and streams nothing."""
+    """If getServoModeSelect never reads the mode, execute fails naming the timeout key and streams nothing."""
     fake = FakeAuboController(q0_rad=Q0, servo_enable_delay_s=30.0)
     with fake, AuboArm(_config(fake.port, servo_enable_timeout_s=0.05)) as arm:
-        with pytest.raises(TrajectoryInterruptedError, match=r"isServoModeEnabled.*servo_enable_timeout_s"):
+        pattern = r"setServoModeSelect\(1\) was accepted but getServoModeSelect read 0, not 1,.*servo_enable_timeout_s"
+        with pytest.raises(TrajectoryInterruptedError, match=pattern):
             arm.execute(_trajectory(Q0, Q0 + 0.05, 200))
         assert "rob1.MotionControl.servoJoint" not in fake.method_log
         assert not fake.servo_mode
@@ -607,7 +824,7 @@ def test_queue_full_retries_are_bounded(password_env: None) -> None:
     with FakeAuboController(q0_rad=Q0) as fake:
         with AuboArm(_config(fake.port, queue_full_retries=5, queue_full_wait_s=0.001)) as arm:
             fake.inject_queue_full(10**6, after_servo_points=3)
-            pattern = r"2 \(QUEUE_FULL\).*6 times.*queue_full_retries"
+            pattern = r"2 \(AUBO_QUEUE_FULL: planning queue full\).*6 times.*queue_full_retries"
             with pytest.raises(TrajectoryInterruptedError, match=pattern) as info:
                 arm.execute(_trajectory(Q0, Q0 + 0.05, 200))
         assert info.value.result.samples_sent == 3
@@ -615,13 +832,22 @@ def test_queue_full_retries_are_bounded(password_env: None) -> None:
         assert not fake.servo_mode
 
 
-@pytest.mark.parametrize(("code", "name"), [(1, "BAD_STATE"), (3, "BUSY"), (7, "NO_ACCESS")])
+@pytest.mark.parametrize(
+    ("code", "name"),
+    [
+        (1, r"AUBO_BAD_STATE: safety mode not Normal, ReducedMode or Recovery"),
+        (3, r"AUBO_BUSY: the previous command is still executing"),
+        (7, r"AUBO_NO_ACCESS"),
+        (-1, r"-AUBO_BAD_STATE: robot mode not Running"),
+        (-5, r"-AUBO_INVL_ARGUMENT: invalid argument"),
+    ],
+)
 def test_other_servo_codes_fail_naming_code_and_meaning(
     arm: AuboArm, fake: FakeAuboController, code: int, name: str
 ) -> None:
     """Any non-zero servoJoint code other than QUEUE_FULL ends the stream, naming the code and its meaning."""
     fake.inject_servo_code(code, after_servo_points=4)
-    with pytest.raises(TrajectoryInterruptedError, match=rf"code {code} \({name}\)") as info:
+    with pytest.raises(TrajectoryInterruptedError, match=rf"code {code} \({name}") as info:
         arm.execute(_trajectory(Q0, Q0 + 0.05, 40))
     assert info.value.result.samples_sent == 4
     assert not fake.servo_mode
@@ -647,7 +873,7 @@ def test_protective_stop_mid_trajectory(arm: AuboArm, fake: FakeAuboController) 
 def test_leaving_servo_mode_mid_stream_raises(arm: AuboArm, fake: FakeAuboController) -> None:
     """servoJoint's -13 (not in servo mode) ends execute with a DeviceError saying so."""
     fake.exit_servo_mode(after_servo_points=5)
-    with pytest.raises(TrajectoryInterruptedError, match=r"-13 \(not in servo mode\)") as info:
+    with pytest.raises(TrajectoryInterruptedError, match=r"-13 \(-AUBO_REQUEST_IGNORE: .*not in servo mode\)") as info:
         arm.execute(_trajectory(Q0, Q0 + 0.1, 100))
     assert info.value.result.samples_sent == 5
 

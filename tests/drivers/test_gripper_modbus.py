@@ -3,6 +3,8 @@ callback simulates an AG-95 or a 2F-85 (fingers moving toward the target, stoppi
 
 from __future__ import annotations
 
+import logging
+import re
 import socket
 import sys
 import threading
@@ -315,17 +317,122 @@ def test_robotiq_activation_and_close_match_the_manual_frames(robotiq):
     assert robotiq.sim.writes == [(0x03E8, [0x0900, 0x00FF, 0xFFFF])]
 
 
-def test_robotiq_fault_is_reported_blocks_motion_and_clears_on_activate(robotiq):
-    """A gFLT fault shows in state(), makes close() raise, and is cleared by re-activation."""
+FAULT_AT = r"\(register 0x07D1, high byte\)"
+
+
+def test_robotiq_comms_timeout_report_is_informational(robotiq, caplog):
+    """gFLT 0x09 (no communication for 1 s, e.g. before this connection) is logged once and nothing else:
+    no fault in state(), moves run, activate() and connect() do not re-activate a gripper that holds."""
+    caplog.set_level(logging.INFO, logger="drivers.gripper_modbus")
+    robotiq.sim.preset_active(width_m=0.03, holding=True)
+    robotiq.sim.fault = 0x09
+    robotiq.gripper.connect()
+    assert robotiq.sim.activations == 0
+    state = robotiq.gripper.state()
+    assert state.fault == "" and state.holding
+    robotiq.gripper.activate()
+    assert robotiq.sim.activations == 0
+    assert robotiq.gripper.open().width_m == pytest.approx(robotiq.stroke_m, abs=1e-3)
+    assert robotiq.gripper.close().fault == ""
+    notes = [r for r in caplog.records if "0x09" in r.getMessage()]
+    assert len(notes) == 1 and notes[0].levelno == logging.INFO and "informational" in notes[0].getMessage()
+
+
+def test_robotiq_over_temperature_refuses_motion_and_is_not_cleared_by_activation(robotiq):
+    """gFLT 0x08 shows in state() with its register and fix, refuses moves saying to let it cool, and is
+    never "cleared" by re-activation (activate() refuses, connect() connects without activating)."""
     robotiq.gripper.connect()
     robotiq.sim.fault = 0x08
     state = robotiq.gripper.state()
-    assert "0x08" in state.fault and "temperature" in state.fault
-    with pytest.raises(DeviceError, match="0x08"):
+    assert re.search(rf"^gFLT 0x08 {FAULT_AT}: maximum operating temperature exceeded .*cool below 80 C", state.fault)
+    with pytest.raises(DeviceError, match=rf"refusing to move: gFLT 0x08 {FAULT_AT}.*minor fault.*cool below 80 C"):
         robotiq.gripper.close()
-    robotiq.gripper.activate()
-    assert robotiq.gripper.state().fault == ""
-    assert robotiq.sim.activations == 2
+    with pytest.raises(DeviceError, match=r"not activating: gFLT 0x08 .*without re-activation"):
+        robotiq.gripper.activate()
+    assert robotiq.sim.activations == 1
+    robotiq.gripper.disconnect()
+    robotiq.gripper.connect()  # connected, so that the fault can be read, but not re-activated
+    assert robotiq.sim.activations == 1 and "0x08" in robotiq.gripper.state().fault
+    robotiq.sim.fault = 0  # cooled down
+    assert robotiq.gripper.close().width_m == pytest.approx(0.0, abs=1e-3)
+    assert robotiq.sim.activations == 1
+
+
+@pytest.mark.parametrize("code", [0x05, 0x07])
+def test_robotiq_priority_fault_is_cleared_by_activation_only_when_nothing_is_held(code):
+    """A priority fault (activation needed) is cleared by re-activating a gripper that holds nothing; one
+    that holds an object is left alone: connect() does not activate it, moves and activate() refuse naming
+    the code, and only activate(force=True) sweeps the fingers."""
+    with peer_rig("robotiq") as r:
+        r.sim.preset_active(width_m=0.05, holding=False)
+        r.sim.fault = code
+        r.gripper.connect()
+        assert r.sim.activations == 1 and r.gripper.state().fault == ""
+    with peer_rig("robotiq") as r:
+        r.sim.preset_active(width_m=0.03, holding=True)
+        r.sim.fault = code
+        r.gripper.connect()
+        assert r.sim.activations == 0
+        state = r.gripper.state()
+        assert state.holding and re.search(rf"^gFLT 0x{code:02X} {FAULT_AT}: .*priority fault", state.fault)
+        with pytest.raises(DeviceError, match=rf"refusing to move: gFLT 0x{code:02X}"):
+            r.gripper.open()
+        with pytest.raises(DeviceError, match=r"hold an object .*drop it.*activate\(force=True\)"):
+            r.gripper.activate()
+        assert r.sim.activations == 0 and r.sim.width_m == pytest.approx(0.03, abs=1e-3)
+        r.gripper.activate(force=True)
+        assert r.sim.activations == 1 and r.gripper.state().fault == ""
+
+
+@pytest.mark.parametrize(
+    ("code", "meaning"),
+    [
+        (0x0A, "under minimum operating voltage"),
+        (0x0C, "internal fault"),
+        (0x0D, "activation fault"),
+        (0x0E, "overcurrent triggered"),
+        (0x0F, "automatic release completed"),
+    ],
+)
+def test_robotiq_major_fault_names_code_and_reset_and_spares_a_held_object(code, meaning):
+    """A major fault refuses moves naming the code, its meaning and the reset (activate() or a power
+    cycle); activate() resets a gripper that holds nothing, and refuses while an object is held."""
+    with peer_rig("robotiq") as r:
+        r.gripper.connect()
+        r.sim.fault = code
+        pattern = (
+            rf"refusing to move: gFLT 0x{code:02X} {FAULT_AT}: {meaning} \(major fault\);.*activate\(\).*power-cycle"
+        )
+        with pytest.raises(DeviceError, match=pattern):
+            r.gripper.close()
+        r.gripper.activate()
+        assert r.sim.activations == 2 and r.gripper.state().fault == ""
+    with peer_rig("robotiq") as r:
+        r.sim.preset_active(width_m=0.03, holding=True)
+        r.sim.fault = code
+        r.gripper.connect()
+        with pytest.raises(DeviceError, match=rf"not activating: gFLT 0x{code:02X} .*hold an object"):
+            r.gripper.activate()
+        assert r.sim.activations == 0 and r.gripper.state().holding
+
+
+@pytest.mark.parametrize(
+    ("code", "pattern"),
+    [
+        (0x0B, r"gFLT 0x0B .*automatic release in progress \(major fault\); wait until the automatic release"),
+        (0x06, r"gFLT 0x06 .*a code the 2F-85 manual does not list; power-cycle"),
+    ],
+)
+def test_robotiq_faults_that_activation_must_not_touch_are_refused(robotiq, code, pattern):
+    """An automatic release in progress, and a code the manual does not list, refuse moves and activate()
+    naming the code and what to do, and are never re-activated."""
+    robotiq.gripper.connect()
+    robotiq.sim.fault = code
+    with pytest.raises(DeviceError, match=rf"refusing to move: {pattern}"):
+        robotiq.gripper.close()
+    with pytest.raises(DeviceError, match=rf"not activating: {pattern}"):
+        robotiq.gripper.activate()
+    assert robotiq.sim.activations == 1
 
 
 def test_robotiq_fault_during_motion_raises(robotiq):
