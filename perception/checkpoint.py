@@ -3,8 +3,9 @@
 Contents: ``format`` (version), ``state_dict`` (model weights), ``model_config`` (the resolved
 config, see `perception.model.resolve_config`), ``class_names`` (index 0 = background),
 ``metrics``, ``command`` (the command line that trained it), ``seed``, ``epoch``, optionally
-``detection`` (the calibrated presence threshold, see `perception.calibrate`; a checkpoint without one
-reports every detection), optionally ``verifier`` (a crop verifier, `perception.verifier`) and, for
+``detection`` (the calibrated presence threshold, see `perception.calibrate`, and ``seg_flip``, whether
+it was chosen with the mirror image's segmentation averaged in, which the detector then does too; a checkpoint
+without one reports every detection), optionally ``verifier`` (a crop verifier, `perception.verifier`) and, for
 resuming, ``optimizer`` / ``scheduler`` / ``scaler`` state dicts.
 Saved atomically (write to a temporary file beside the target, then `os.replace`), loaded with
 ``torch.load(weights_only=True)`` so a checkpoint cannot run code.
@@ -88,7 +89,7 @@ def save_checkpoint(
     of that width (the detector resizes other images to it). ``training_objects``: the object
     instances (dataset object ids) the model was trained on, so that an evaluation can tell images of
     unseen instances (object-wise) from the rest. ``detection``: the calibrated presence threshold and how it
-    was chosen (`perception.calibrate.ScoreCalibration.to_dict`). Returns the path.
+    was chosen (`perception.calibrate.ScoreCalibration.to_dict`, with ``seg_flip``). Returns the path.
     """
     net, names = network_and_classes(model, class_names, "save_checkpoint")
     ckpt: dict[str, Any] = {

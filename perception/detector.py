@@ -8,7 +8,8 @@ that a class absent from the image is rarely reported) drops objects whose prese
 probability of their class over their mask, `Detection.presence`) is below it; a checkpoint without one
 reports every object found, as before calibration existed. A checkpoint with a crop verifier
 (`perception.verifier`, trained by `cell verifier`) multiplies each presence by the verifier's probability
-of the class, and its threshold is chosen on that product.
+of the class, and its threshold is chosen on that product. A checkpoint whose threshold was chosen with
+``seg_flip`` (the segmentation averaged with its mirror image's, `AttentionGraspNet.encode`) detects with it.
 """
 
 from __future__ import annotations
@@ -70,6 +71,7 @@ class GraspDetector:
         info: dict | None = None,
         presence_threshold: float | None = None,
         verifier: CropVerifier | None = None,
+        seg_flip: bool = False,
     ) -> None:
         net, names = network_and_classes(model, class_names, "GraspDetector")
         if not 0.0 <= min_object_fraction < 1.0:
@@ -91,6 +93,9 @@ class GraspDetector:
             verifier.check_fits(len(names), self.model.needs_depth)
             verifier = copy.deepcopy(verifier).to(self.device).eval()
         self.verifier = verifier
+        # Segment the mirror image too and average (about one more backbone pass): presences change with it, so a
+        # threshold is chosen with the setting it is used with, and the checkpoint records both.
+        self.seg_flip = bool(seg_flip)
 
     @classmethod
     def from_checkpoint(
@@ -101,12 +106,14 @@ class GraspDetector:
         expected_class_names: Sequence[str] | None = None,
         min_object_fraction: float = MIN_OBJECT_FRACTION,
         with_verifier: bool = True,
+        seg_flip: bool | None = None,
     ) -> GraspDetector:
         """Load a checkpoint written by `perception.checkpoint.save_checkpoint`.
 
         ``expected_class_names`` (e.g. from the cell config) must equal the checkpoint's list.
         ``with_verifier=False`` leaves out a crop verifier the checkpoint holds (and the threshold chosen with it):
-        the segmentation's own detections, as `cell verifier` trains a new verifier on.
+        the segmentation's own detections, as `cell verifier` trains a new verifier on. ``seg_flip``: None keeps
+        the checkpoint's setting (recorded with its threshold; off when it has none), True or False overrides it.
         """
         model, ckpt = model_from_checkpoint(path, device=device, expected_class_names=expected_class_names)
         log.info(
@@ -133,6 +140,7 @@ class GraspDetector:
             model, ckpt["class_names"], device=device, min_object_fraction=min_object_fraction,
             input_width_px=pre.get("input_width_px"), info=info,
             presence_threshold=detection.get("presence_threshold"), verifier=verifier,
+            seg_flip=bool(detection.get("seg_flip", False)) if seg_flip is None else seg_flip,
         )
 
     def without_threshold(self) -> GraspDetector:
@@ -166,6 +174,8 @@ class GraspDetector:
             threshold = f"; presence threshold {self.presence_threshold:.3f}{where}"
         if self.verifier is not None:
             threshold += "; crop verifier (presence = segmentation x verifier)"
+        if self.seg_flip:
+            threshold += "; segmentation averaged with the mirror image's"
         return (
             f"{self.info.get('backbone', '?')} backbone, {'RGB-D' if self.needs_depth else 'RGB'} input, "
             f"{len(self.object_classes)} classes, epoch {self.info.get('epoch', '?')}{acc}{size}{threshold}"
@@ -263,7 +273,7 @@ class GraspDetector:
         # on presence alone are dropped before their grasp pass as without one.
         found, labels = self.model.predict(
             x, target_class=class_id, min_object_px=min_px, return_labels=True, top_k=top_k,
-            depth_planes=planes, min_presence=self.presence_threshold,
+            depth_planes=planes, min_presence=self.presence_threshold, seg_flip=self.seg_flip,
         )
         objects = found[0]
         verified: list[float | None] = [None] * len(objects)

@@ -362,7 +362,12 @@ class AttentionGraspNet(nn.Module):
 
     # --- forward ----------------------------------------------------------------------------------
     def encode(
-        self, images: torch.Tensor, depth_m: torch.Tensor | None = None, *, depth_planes: torch.Tensor | None = None
+        self,
+        images: torch.Tensor,
+        depth_m: torch.Tensor | None = None,
+        *,
+        depth_planes: torch.Tensor | None = None,
+        seg_flip: bool = False,
     ) -> dict[str, Any]:
         """Run backbone, fusion and segmentation once (shared by all target classes).
 
@@ -371,6 +376,9 @@ class AttentionGraspNet(nn.Module):
         depth_m: (B, H, W) or (B, 1, H, W) metres, NaN where unknown; required by an ``rgbd`` model,
         ignored by an ``rgb`` one. depth_planes: `depth_channels` of that depth, when the caller has them
         already (the detector shares them with its verifier), instead of depth_m (not both).
+        seg_flip: test-time augmentation of the segmentation: the mirror image (left-right) is segmented too, in
+        the same batch, and the two logit maps averaged over the image (the grasp features stay the image's own).
+        It costs about one more backbone pass.
         Returns ``seg_logits_padded`` (B, n_classes, Hp, Wp), ``features``
         (B, C, Hp/s, Wp/s) at the grasp level (before attention), ``size`` (H, W) and ``padded`` (Hp, Wp).
         """
@@ -405,6 +413,9 @@ class AttentionGraspNet(nn.Module):
             x = torch.cat([x, depth_channels(depth_m).to(x.dtype)], dim=1)
         # Zero after normalisation = the mean colour (and the median depth, marked as no reading): the
         # least surprising filler.
+        B = x.shape[0]
+        if seg_flip:  # mirrored before padding, so that its padding too lies after the image
+            x = torch.cat([x, torch.flip(x, dims=[-1])])
         x = nnf.pad(x, (0, Wp - W, 0, Hp - H))
         f = self.backbone(x)  # [F1..F5]
         c = [None, None, None, None]
@@ -415,6 +426,10 @@ class AttentionGraspNet(nn.Module):
         seg = self.seg_head(c[0])
         seg = nnf.interpolate(seg, size=(Hp, Wp), mode="bilinear", align_corners=False)
         level = {"F3": f[2], "C3": c[2], "C4": c[3]}[self.grasp_level]
+        if seg_flip:
+            seg, mirrored = seg[:B].clone(), seg[B:]
+            seg[:, :, :H, :W] = 0.5 * (seg[:, :, :H, :W] + torch.flip(mirrored[:, :, :H, :W], dims=[-1]))
+            level = level[:B]
         return {
             "seg_logits_padded": seg,
             "features": self.grasp_features(level),
@@ -527,6 +542,7 @@ class AttentionGraspNet(nn.Module):
         depth_m: torch.Tensor | None = None,
         min_presence: float | None = None,
         depth_planes: torch.Tensor | None = None,
+        seg_flip: bool = False,
     ) -> list[list[ObjectGrasp]] | tuple[list[list[ObjectGrasp]], torch.Tensor]:
         """One best grasp per object, per image (the model must be in eval mode for sensible output).
 
@@ -537,12 +553,12 @@ class AttentionGraspNet(nn.Module):
         segmentation; each object keeps its highest-scoring such grasp (and with ``top_k`` > 1 the next
         best ones as `alternatives`, for re-planning when the best is unreachable). Objects with no such
         grasp are left out. Returns, per image, a list of `ObjectGrasp` sorted by descending score;
-        with ``return_labels`` also the predicted segmentation (B, H, W) long. depth_m or depth_planes: as
-        for `encode`.
+        with ``return_labels`` also the predicted segmentation (B, H, W) long. depth_m or depth_planes, and
+        seg_flip: as for `encode`.
         """
         if target_class is not None and not 0 < int(target_class) < self.n_classes:
             raise PerceptionError(f"target_class {target_class} is out of range 1..{self.n_classes - 1}")
-        enc = self.encode(images, depth_m, depth_planes=depth_planes)
+        enc = self.encode(images, depth_m, depth_planes=depth_planes, seg_flip=seg_flip)
         H, W = enc["size"]
         Hp, Wp = enc["padded"]
         seg_logits = enc["seg_logits_padded"][:, :, :H, :W]

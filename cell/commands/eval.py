@@ -6,7 +6,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 from pathlib import Path
+
+log = logging.getLogger(__name__)
 
 HELP = ("evaluate a checkpoint: accuracy at Jaccard 0.20-0.35 and angle 10-30 deg beside a no-learning baseline, "
         "mIoU, per class, false detections, latency")
@@ -31,12 +34,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     # for every command, and importing perception.calibrate would pull torch into `cell --help`.
     p.add_argument("--max-false-per-100", type=float, metavar="F",
                    help="with --set-threshold: false detections allowed per 100 images (default 1)")
+    p.add_argument("--seg-flip", choices=("on", "off"),
+                   help="segment the mirror image too and average the two (about one more backbone pass); default: "
+                        "the checkpoint's setting, recorded with its threshold. With --set-threshold it is stored "
+                        "with the threshold chosen")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
 def main(args: argparse.Namespace) -> int:
     return run(args.checkpoint, args.data, split=args.split, max_images=args.max_images, device=args.device,
-               as_json=args.json, set_threshold=args.set_threshold, max_false_per_100=args.max_false_per_100)
+               as_json=args.json, set_threshold=args.set_threshold, max_false_per_100=args.max_false_per_100,
+               seg_flip=None if args.seg_flip is None else args.seg_flip == "on")
 
 
 def run(
@@ -49,9 +57,11 @@ def run(
     as_json: bool = False,
     set_threshold: bool = False,
     max_false_per_100: float | None = None,
+    seg_flip: bool | None = None,
 ) -> int:
     """Evaluate `checkpoint` (None: the shipped one) on the dataset folder `data` and print the tables
-    (or one JSON object); with `set_threshold` first choose its presence threshold on `data` and store it."""
+    (or one JSON object); with `set_threshold` first choose its presence threshold on `data` and store it, with
+    the `seg_flip` it was chosen with (None: the checkpoint's setting)."""
     from cell.config import shipped_checkpoint_path
     from perception.calibrate import MAX_FALSE_PER_100_IMAGES, choose_threshold
     from perception.checkpoint import store_detection
@@ -62,7 +72,12 @@ def run(
 
     ckpt = Path(checkpoint) if checkpoint else shipped_checkpoint_path()
     device = resolve_device(device)
-    det = GraspDetector.from_checkpoint(ckpt, device=device)
+    det = GraspDetector.from_checkpoint(ckpt, device=device, seg_flip=seg_flip)
+    recorded = bool((det.info.get("detection") or {}).get("seg_flip", False))
+    if det.presence_threshold is not None and det.seg_flip != recorded and not set_threshold:
+        log.warning("the checkpoint's presence threshold was chosen with --seg-flip %s; the figures at it with "
+                    "--seg-flip %s are not what it was chosen for", "on" if recorded else "off",
+                    "on" if det.seg_flip else "off")
     ds = open_dataset(data, split, load_depth=det.needs_depth)
     collected = collect(det, ds, max_images=max_images, progress=not as_json)
     threshold = det.presence_threshold
@@ -70,14 +85,15 @@ def run(
     if set_threshold:
         limit = MAX_FALSE_PER_100_IMAGES if max_false_per_100 is None else max_false_per_100
         calibration = choose_threshold(collected, limit, data=f"{data} ({split})")
-        store_detection(ckpt, calibration.to_dict())
+        store_detection(ckpt, {**calibration.to_dict(), "seg_flip": det.seg_flip})  # chosen with it
         threshold = calibration.presence_threshold
     res = summarise(collected, threshold)
     res["checkpoint"] = str(ckpt)
     res["data"] = str(data)
     res["split"] = split
+    res["seg_flip"] = det.seg_flip
     if calibration is not None:
-        res["calibration"] = calibration.to_dict()
+        res["calibration"] = {**calibration.to_dict(), "seg_flip": det.seg_flip}
     if as_json:
         print(json.dumps(res, default=float))
         return 0

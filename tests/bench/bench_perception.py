@@ -10,7 +10,8 @@ random weights and 11 classes (background + the simulator's 10 objects): forward
 through `GraspDetector`, as the grasp trial runs it (`detect_with_labels(rgb, None, top_k)`, BatchNorm
 folded, the 640x480 frame resized to the width it was trained at and the results mapped back), on a
 multi-object scene rendered by the simulated cell (`cell.wiring.build_sim_world`, a target among
-distractors), and on a 480x480 crop of it (the latency budget's size). All on the CPU with
+distractors), and on a 480x480 crop of it (the latency budget's size), there also with the checkpoint's
+other `seg_flip` setting (the mirror image segmented too, see `AttentionGraspNet.encode`). All on the CPU with
 `torch.set_num_threads(2)`, medians over N runs after warm-up.
 
 Baseline measured in the same run: a plain VGG16 conv stack (`perception.backbones.build_backbone
@@ -24,6 +25,7 @@ contend for the cores and the times inflate many-fold, so compare only runs on a
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import statistics
@@ -232,6 +234,12 @@ def main() -> int:
                                                        warmup))
     r["detector_detect_480_median_ms"] = _ms(_timed(
         lambda: detector.detect_with_labels(crop, None, TOP_K, depth_m=crop_depth), runs, warmup))
+    # The other seg_flip setting (the mirror image segmented too and averaged in), on the same crop.
+    other = copy.copy(detector)
+    other.seg_flip = not detector.seg_flip
+    r["detector_seg_flip"] = detector.seg_flip
+    r["detector_detect_480_other_flip_median_ms"] = _ms(_timed(
+        lambda: other.detect_with_labels(crop, None, TOP_K, depth_m=crop_depth), runs, warmup))
     r["detector_detections"] = sorted(d.class_name for d in detector.detect(rgb, depth))
     if detector.needs_depth:  # each RGB-D frame pays it once (the network and the verifier share the result)
         _, net_depth = detector.at_input_size(rgb, depth.astype(np.float32))
@@ -254,7 +262,7 @@ def main() -> int:
     r["baseline"] = base_key
     base = r[f"{base_key}_median_ms"]
     for key in ("light_latency", "vgg16_latency", "mobilenet_v2_latency", "detector_detect", "detector_detect_target",
-                "detector_detect_480", "detector_depth_channels", "light_train_step_b1_480", "light_train_step_b8_240"):
+                "detector_detect_480", "detector_detect_480_other_flip", "detector_depth_channels", "light_train_step_b1_480", "light_train_step_b8_240"):
         if f"{key}_median_ms" in r:
             r[f"{key}_vs_baseline"] = r[f"{key}_median_ms"] / base
 
@@ -306,7 +314,9 @@ def main() -> int:
             f"finds {seen}; net at {r['detector_input_width_px']} px wide, {r['detector_input']} input"),
         row(f"{which} detector, rendered {w}x{h} frame, target {TARGET}", "detector_detect_target_median_ms"),
         row(f"{which} detector, {LATENCY_SIZE_PX}x{LATENCY_SIZE_PX} crop of it, all classes",
-            "detector_detect_480_median_ms", "budget 100 ms"),
+            "detector_detect_480_median_ms", f"budget 100 ms; seg flip {'on' if r['detector_seg_flip'] else 'off'}"),
+        row(f"{which} detector, the same crop, seg flip {'off' if r['detector_seg_flip'] else 'on'}",
+            "detector_detect_480_other_flip_median_ms"),
     ]
     if "detector_depth_channels_median_ms" in r:
         rows.append(row(f"depth channels of the {w}x{h} frame at the network's size, once a frame",

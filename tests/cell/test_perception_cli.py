@@ -271,7 +271,7 @@ def test_synth_colour_variants_can_be_left_out(tmp_path, capsys):
         assert code != 0 and message in err and "Traceback" not in err
 
 
-def test_train_then_eval(synth_dir, tmp_path, capsys):
+def test_train_then_eval(synth_dir, tmp_path, capsys, caplog):
     """`cell train` writes checkpoints with the command recorded and best.pt's presence threshold chosen on the
     validation split; `cell eval --json` reports the tables, false detections and the baseline;
     `cell eval --set-threshold` stores a threshold chosen on its data."""
@@ -285,6 +285,7 @@ def test_train_then_eval(synth_dir, tmp_path, capsys):
     assert "best.pt presence threshold" in capsys.readouterr().out
 
     from perception.checkpoint import load_checkpoint
+    from perception.detector import GraspDetector
 
     chosen = load_checkpoint(out / "best.pt")["detection"]
     assert chosen["images"] == 2 and chosen["max_false_per_100_images"] == 1.0
@@ -304,6 +305,23 @@ def test_train_then_eval(synth_dir, tmp_path, capsys):
     cal = json.loads(capsys.readouterr().out)["calibration"]
     stored = load_checkpoint(out / "best.pt")["detection"]
     assert stored == cal and stored["images"] == 8 and stored["false_per_100_images"] == 0.0
+    assert stored["seg_flip"] is False
+    # Chosen with the mirror image's segmentation averaged in, the threshold is stored with that setting, which
+    # the checkpoint's detector then uses; evaluated the other way, a warning says the threshold was not chosen so.
+    assert main(["eval", "--checkpoint", str(out / "best.pt"), "--data", str(synth_dir), "--set-threshold",
+                 "--seg-flip", "on", "--json"]) == 0
+    flipped = json.loads(capsys.readouterr().out)
+    assert flipped["seg_flip"] is True and load_checkpoint(out / "best.pt")["detection"]["seg_flip"] is True
+    assert GraspDetector.from_checkpoint(out / "best.pt").seg_flip
+    assert "mirror image" in GraspDetector.from_checkpoint(out / "best.pt").describe()
+    assert main(["eval", "--checkpoint", str(out / "best.pt"), "--data", str(synth_dir), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["seg_flip"] is True
+    assert main(["eval", "--checkpoint", str(out / "best.pt"), "--data", str(synth_dir), "--seg-flip", "off",
+                 "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["seg_flip"] is False and "chosen with --seg-flip on" in caplog.text
+    assert main(["eval", "--checkpoint", str(out / "best.pt"), "--data", str(synth_dir), "--set-threshold",
+                 "--max-false-per-100", "0", "--seg-flip", "off", "--json"]) == 0
+    capsys.readouterr()
     assert main(["eval", "--checkpoint", str(out / "best.pt"), "--data", str(synth_dir), "--max-images", "3"]) == 0
     text = capsys.readouterr().out
     assert "no-learning baseline" in text and "false detections" in text and "presence threshold" in text

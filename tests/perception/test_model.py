@@ -68,6 +68,31 @@ def test_padding_follows_the_image_on_the_right_and_at_the_bottom(h: int, w: int
         assert (hp, wp) == (256, 256)  # the training crop's frame is what it was
 
 
+@pytest.mark.parametrize("rgbd", [False, True])
+def test_seg_flip_averages_the_mirror_images_segmentation_and_keeps_the_images_features(rgbd: bool) -> None:
+    """encode(seg_flip=True): over the image, the mean of its own logits and those of its mirror image
+    segmented alone, mirrored back (the padding after each image, not before the mirrored one); the padding's
+    logits and the grasp features are the image's own. predict(seg_flip=True) segments with that mean."""
+    torch.manual_seed(1)
+    model = build_model({"n_classes": 4, "variant": "both_c3", "backbone": "mobilenet_v2", "width": 0.25,
+                         "input": "rgbd" if rgbd else "rgb"}).eval()
+    x = torch.rand(2, 3, 67, 93)
+    depth = 0.5 + 0.2 * torch.rand(2, 67, 93) if rgbd else None
+    with torch.no_grad():
+        plain = model.encode(x, depth)
+        mirrored = model.encode(torch.flip(x, dims=[-1]), None if depth is None else torch.flip(depth, dims=[-1]))
+        both = model.encode(x, depth, seg_flip=True)
+    a, m, b = plain["seg_logits_padded"], mirrored["seg_logits_padded"], both["seg_logits_padded"]
+    expect = 0.5 * (a[:, :, :67, :93] + torch.flip(m[:, :, :67, :93], dims=[-1]))
+    assert b.shape == a.shape and torch.allclose(b[:, :, :67, :93], expect, atol=1e-5)
+    assert not torch.allclose(b[:, :, :67, :93], a[:, :, :67, :93], atol=1e-3)  # the mirror image counts
+    assert torch.equal(b[:, :, 67:], a[:, :, 67:]) and torch.equal(b[:, :, :, 93:], a[:, :, :, 93:])
+    assert torch.allclose(both["features"], plain["features"], atol=1e-5)
+    with torch.no_grad():
+        _, labels = model.predict(x, depth_m=depth, return_labels=True, seg_flip=True)
+    assert torch.equal(labels, expect.argmax(1))
+
+
 def test_predict_takes_no_grasp_from_cells_in_the_padding() -> None:
     """Grasp cells wholly in the padding after the image were never trained: `predict` ranks only the
     cells over the image, even when a padded cell scores higher and points its centre back inside."""
