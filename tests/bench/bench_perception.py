@@ -262,7 +262,8 @@ def main() -> int:
     r["baseline"] = base_key
     base = r[f"{base_key}_median_ms"]
     for key in ("light_latency", "vgg16_latency", "mobilenet_v2_latency", "detector_detect", "detector_detect_target",
-                "detector_detect_480", "detector_detect_480_other_flip", "detector_depth_channels", "light_train_step_b1_480", "light_train_step_b8_240"):
+                "detector_detect_480", "detector_detect_480_other_flip",
+                "detector_depth_channels", "light_train_step_b1_480", "light_train_step_b8_240"):
         if f"{key}_median_ms" in r:
             r[f"{key}_vs_baseline"] = r[f"{key}_median_ms"] / base
 
