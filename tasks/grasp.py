@@ -33,7 +33,14 @@ from cell.robot.motion import MotionPlanner
 from cell.robot.trajectory import JointTrajectory
 from drivers.base import Arm, Camera, Frame, Gripper, GripperState
 from tasks.config import TaskConfig
-from tasks.grasp_pose import GraspPose, grasp_pose, heights_in_base, obstacles_from_depth, points_in_base
+from tasks.grasp_pose import (
+    GraspPose,
+    grasp_outline_px,
+    grasp_pose,
+    heights_in_base,
+    obstacles_from_depth,
+    points_in_base,
+)
 from tasks.machine import Reason, StepTask, TaskFailedError
 
 __all__ = ["REASONS", "GraspTrial", "GroundTruth", "TrialDevices", "TrialOutcome", "TrialRecorder"]
@@ -44,6 +51,9 @@ REASONS = (
     "camera_error", "target_not_found", "no_grasp", "unreachable", "collision", "grasp_missed", "lift_failed",
     "timeout", "device_fault", "safety_refused", "operator_abort",
 )
+# The grasp plan's segments that run as planned; its lift is planned again from the measured joints and
+# its retreat gives way to the place state's own motions, so neither is recorded as planned.
+EXECUTED_AS_PLANNED = ("to_pregrasp", "approach")
 
 
 class GroundTruth(Protocol):
@@ -66,6 +76,7 @@ class TrialRecorder(Protocol):
     def frame(self, t_s: float, frame: Frame, T_base_camera: np.ndarray, truth: np.ndarray | None) -> None: ...
     def detections(self, t_s: float, detections: list, labels: np.ndarray) -> None: ...
     def chosen(self, t_s: float, rect: Any, pose: GraspPose | None) -> None: ...
+    def executed_grasp(self, t_s: float, outline_px: np.ndarray, opening_m: float) -> None: ...
     def planned(self, trajectories: list[JointTrajectory]) -> None: ...
     def executed(self, t_s: float, trajectory: JointTrajectory, q_measured: np.ndarray) -> None: ...
     def gripper(self, t_s: float, state: GripperState, what: str) -> None: ...
@@ -109,6 +120,7 @@ class TrialOutcome:
     duration_s: float = 0.0
     motion_s: float = 0.0
     compute_s: float = 0.0
+    opening_m: float = float("nan")  # the jaw opening commanded before the approach; NaN when none was
     truth_lifted: bool | None = None
     state_durations_s: dict[str, float] = field(default_factory=dict)
 
@@ -198,10 +210,10 @@ class GraspTrial(StepTask):
             state = fn(*args, **kwargs)
         except DeviceError as e:
             raise TaskFailedError("device_fault", str(e), device="gripper") from None
+        if self.rec:  # a fault too: the gripper log shows what the command ended in
+            self.rec.gripper(self._t(), state, what)
         if state.fault:
             raise TaskFailedError("device_fault", f"gripper fault: {state.fault}", device="gripper")
-        if self.rec:
-            self.rec.gripper(self._t(), state, what)
         return state
 
     def reason_for(self, state: str, error: CellError) -> tuple[str, str]:
@@ -286,8 +298,10 @@ class GraspTrial(StepTask):
                 continue
             self.plan = plan  # self.pose: the pose as planned (jaws possibly turned half round)
             if self.rec:
-                self.rec.chosen(self._t(), rect, self.pose)
-                self.rec.planned(list(plan.segments.values()))
+                t = self._t()
+                self.rec.chosen(t, rect, self.pose)
+                self._record_executed_grasp(t, self.pose, gg.finger_width_m)
+                self.rec.planned([plan.segments[name] for name in EXECUTED_AS_PLANNED])
             self.set_result({"candidate": k + 1, "score": float(score), "opening_m": pose.opening_m,
                              "planning_s": plan.planning_time_s})
             return
@@ -295,6 +309,18 @@ class GraspTrial(StepTask):
         code = next((c for c in ("collision", "unreachable", "no_grasp") if c in codes), "no_grasp")
         detail = "; ".join(d for _, d in failures[:3])
         raise TaskFailedError(code, f"none of {len(failures)} grasp candidates works: {detail}")
+
+    def _record_executed_grasp(self, t_s: float, pose: GraspPose, jaw_m: float) -> None:
+        """The grasp the arm goes to, drawn in the image: where `T_base_grasp` projects (the centre moved onto
+        the object's middle, unlike the network's rectangle), as wide as the opening commanded."""
+        assert self.frame is not None and self.rec is not None
+        try:
+            outline = self._timed_compute(grasp_outline_px, pose.T_base_grasp, pose.opening_m, jaw_m,
+                                          self.frame.intrinsics, self.dev.T_base_camera)
+        except PlanningError as e:  # a view aid: the grasp itself stands
+            log.warning("the executed grasp cannot be drawn in the image: %s", e)
+            return
+        self.rec.executed_grasp(t_s, outline, pose.opening_m)
 
     def _plan_pose(self, pose: GraspPose, q_now: np.ndarray):
         """Plan `pose` with the jaws either way round (a parallel grasp and its half-turn are the same
@@ -320,9 +346,11 @@ class GraspTrial(StepTask):
         assert self.plan is not None and self.pose is not None
         self.attempts += 1
         dev, plan, pose = self.dev, self.plan, self.pose
+        self.outcome.opening_m = float(pose.opening_m)
         self._gripper("open", dev.gripper.open, pose.opening_m, timeout_s=max(0.05, self.remaining_s()))
-        self._execute(plan.segments["to_pregrasp"])
-        q = self._execute(plan.segments["approach"])
+        to_pregrasp, approach = EXECUTED_AS_PLANNED
+        self._execute(plan.segments[to_pregrasp])
+        q = self._execute(plan.segments[approach])
         T_meas = dev.model.fk(q)
         err = float(np.linalg.norm(T_meas.translation - pose.T_base_grasp[:3, 3]))
         if err > self.cfg.approach_tolerance_m:
@@ -444,6 +472,10 @@ class GraspTrial(StepTask):
             arm.stop()
         except CellError as e:
             log.warning("stopping the arm: %s", e)
+        if self.truth is not None and self.outcome.truth_lifted is None:
+            # A trial that ends before verify_lift: where the object truly was when it ended, before the
+            # safe stop moves anything (a held object goes home with the arm).
+            self.outcome.truth_lifted = bool(self.truth.target_lifted(self.target))
         try:
             mode = arm.safety_mode()
             q = np.asarray(arm.joint_positions(), float)
@@ -459,7 +491,9 @@ class GraspTrial(StepTask):
             holding = self.holding
         if not holding or self.cfg.open_when_holding:
             try:
-                self.dev.gripper.open(None, timeout_s=5.0)
+                opened = self.dev.gripper.open(None, timeout_s=5.0)
+                if self.rec:
+                    self.rec.gripper(self._t(), opened, "open")
             except CellError as e:
                 log.warning("opening the gripper during the safe stop: %s", e)
         try:
@@ -483,9 +517,10 @@ class GraspTrial(StepTask):
     def _log_transition(self, event) -> None:
         super()._log_transition(event)
         if self.rec:
-            dest = event.transition.dest
-            ending = self.reason if dest in ("failed", "aborted") else None
-            self.rec.transition(self._t(), event.transition.source, dest, ending)
+            # Stamped at the transition itself (before the entered state's work or the safe stop runs).
+            t = self.transitions[-1]
+            ending = self.reason if t.dest in ("failed", "aborted") else None
+            self.rec.transition(t.t_s, t.source, t.dest, ending)
 
     def run_trial(self) -> TrialOutcome:
         """Run the trial to its end; the outcome (also on Ctrl-C, which is re-raised afterwards)."""

@@ -33,7 +33,8 @@ from cell.robot.model import HeightMap
 from drivers.base import Intrinsics
 
 __all__ = [
-    "GraspGeometryConfig", "GraspPose", "grasp_pose", "heights_in_base", "obstacles_from_depth", "points_in_base",
+    "GraspGeometryConfig", "GraspPose", "grasp_outline_px", "grasp_pose", "heights_in_base", "obstacles_from_depth",
+    "points_in_base", "project_to_image",
 ]
 
 
@@ -132,6 +133,36 @@ def _on_plane(u: float, v: float, z_m: float, K: Intrinsics, T_base_camera: np.n
     if s <= 0:
         raise PlanningError("the grasp plane lies behind the camera; check T_base_camera in the calibration")
     return o + s * d
+
+
+def project_to_image(points_base_m: np.ndarray, K: Intrinsics, T_base_camera: np.ndarray) -> np.ndarray:
+    """Pixels (column u, row v) where base-frame points appear in the image, lens distortion
+    (`K.distortion`) applied, so that they sit on the captured image as the network saw it. # (N, 2)"""
+    p = np.asarray(points_base_m, float).reshape(-1, 3)
+    T_camera_base = np.linalg.inv(np.asarray(T_base_camera, float))
+    p_cam = p @ T_camera_base[:3, :3].T + T_camera_base[:3, 3]  # (N, 3)
+    if np.any(p_cam[:, 2] <= 0):
+        raise PlanningError("a point to project lies behind the camera; check T_base_camera in the calibration")
+    if any(K.distortion):
+        import cv2
+
+        uv, _ = cv2.projectPoints(p_cam.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K.K,
+                                  np.asarray(K.distortion, float))
+        return uv.reshape(-1, 2)
+    x, y = p_cam[:, 0] / p_cam[:, 2], p_cam[:, 1] / p_cam[:, 2]
+    return np.stack([K.fx_px * x + K.cx_px, K.fy_px * y + K.cy_px], axis=-1)
+
+
+def grasp_outline_px(T_base_grasp: np.ndarray, opening_m: float, jaw_m: float, K: Intrinsics,
+                     T_base_camera: np.ndarray) -> np.ndarray:
+    """The executed grasp as a closed rectangle in the image: `opening_m` long along the closing direction
+    (TCP y) and `jaw_m` (the pads' width) across it (TCP x), in the TCP's horizontal plane, projected
+    with the intrinsics and `T_base_camera`. # (5, 2)"""
+    T = np.asarray(T_base_grasp, float)
+    o, x, y = T[:3, 3], T[:3, 0], T[:3, 1]
+    corners = [o + sy * opening_m / 2 * y + sx * jaw_m / 2 * x
+               for sy, sx in ((-1, -1), (1, -1), (1, 1), (-1, 1), (-1, -1))]
+    return project_to_image(np.array(corners), K, T_base_camera)
 
 
 def _rect_mask(shape: tuple[int, int], x: float, y: float, angle_rad: float, length_px: float,

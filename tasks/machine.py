@@ -13,6 +13,10 @@ the task's record. `failed` and `aborted` are reachable from every state and car
   own mapping (`reason_for`); Ctrl-C (`KeyboardInterrupt`) to `aborted` with `operator_abort`, after
   which `run()` re-raises it so that the caller can close its recordings and exit 130.
 - **Safe stop**: entering `failed` or `aborted` calls `safe_stop(reason)` once.
+- **Transitions** are stamped and logged when they happen: after the source state's work has ended and
+  before the entered state's work (or the safe stop) begins; the entered state's record starts at that
+  same time. (`after_state_change` would run only once the entered state's work had finished, since
+  its on-enter callback is that work.)
 
 Triggers queue (`queued=True`), so a chain of states runs as a loop, not as nested callbacks.
 """
@@ -103,6 +107,7 @@ class StepTask:
         self.reason: Reason | None = None
         self.interrupted = False
         self._t0 = 0.0
+        self._entered_s = 0.0  # when the latest transition happened: the entered state's start
         self._deadline = float("inf")
         self._timed_out = threading.Event()
         self._stopped = False
@@ -112,7 +117,7 @@ class StepTask:
                    {"name": "aborted", "on_enter": "_enter_end"}]
         self.machine = Machine(
             model=self, states=states, initial="idle", auto_transitions=False, queued=True, send_event=True,
-            after_state_change="_log_transition",
+            before_state_change="_log_transition",
         )
         order = list(self.STATES)
         edges = {("idle", order[0])}
@@ -173,12 +178,15 @@ class StepTask:
     # ---------------------------------------------------------------------------------- internals
 
     def _log_transition(self, event) -> None:
-        self.transitions.append(Transition(self.elapsed_s(), event.transition.source, event.transition.dest))
+        """Runs before the state changes (before the entered state's on-enter work): the transition's time
+        is the moment the source state's work ended."""
+        self._entered_s = self.elapsed_s()
+        self.transitions.append(Transition(self._entered_s, event.transition.source, event.transition.dest))
         log.debug("%s -> %s", event.transition.source, event.transition.dest)
 
     def _enter_work(self, event) -> None:
         state = event.transition.dest
-        rec = StateRecord(state, self.elapsed_s(), visit=self.visits(state) + 1)
+        rec = StateRecord(state, self._entered_s, visit=self.visits(state) + 1)
         self.records.append(rec)
         timeout_s = self.timeouts_s[state]
         self._deadline = self.clock() + timeout_s

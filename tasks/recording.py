@@ -118,6 +118,14 @@ class RerunTrialRecorder:
             self.rec.log("world/grasp", rr.Arrows3D(vectors=np.eye(3) * 0.05, colors=[[255, 0, 0], [0, 255, 0],
                                                                                        [0, 0, 255]]))
 
+    def executed_grasp(self, t_s: float, outline_px: np.ndarray, opening_m: float) -> None:
+        """The grasp the arm goes to, projected into the image (`outline_px` (5, 2)), `opening_m` wide."""
+        self._at(t_s)
+        self.rec.log(f"{IMAGE}/executed_grasp", self.rr.LineStrips2D(
+            [np.asarray(outline_px, np.float32)], colors=[[0, 255, 255]], radii=[1.5],
+            labels=[f"executed, opening {opening_m * 1000:.1f} mm"],
+        ))
+
     def planned(self, trajectories: list[JointTrajectory]) -> None:
         t0 = self._motion_t
         for traj in trajectories:
@@ -151,7 +159,8 @@ class RerunTrialRecorder:
         self.rec.log("gripper/width_m", rr.Scalars(float(state.width_m)))
         text = f"fault {state.fault}" if state.fault else (
             "open" if what == "open" else ("closed holding" if state.holding else "closed empty"))
-        self.rec.log("gripper/state", rr.TextLog(f"{what}: {text}"))
+        # "<command>: <result>" (docs/recording.md): the command tells a commanded close from verify_lift's read
+        self.rec.log("gripper/state", rr.TextLog(f"{what}: {text}", level="ERROR" if state.fault else "INFO"))
 
     def finish(self, t_s: float, outcome: Any) -> None:
         """Log the state durations and the outcome record (once), then close the file."""
@@ -167,6 +176,7 @@ class RerunTrialRecorder:
             "reason_detail": outcome.reason_detail, "final_state": outcome.final_state,
             "target_iou": float(outcome.target_iou), "duration_s": float(outcome.duration_s),
             "motion_s": float(outcome.motion_s), "compute_s": float(outcome.compute_s),
+            "opening_m": float(outcome.opening_m),
         }
         if outcome.truth_lifted is not None:
             fields["truth_lifted"] = bool(outcome.truth_lifted)

@@ -2,10 +2,13 @@
 
 Reads only `trial-*.rrd` files in the layout of docs/recording.md (version 1): `trial/meta`,
 `trial/outcome` and `trial/state_durations`, nothing else (no `run.yaml`, no side files), so that a report
-stays true to what was recorded. A file that cannot be trusted -- empty, truncated (no footer: the trial
-was still being written), corrupt, of another application, of another layout version, without an
-outcome, or a second copy of a trial already read -- is skipped with a warning that names it and says
-why, and the report says how many trials it counted.
+stays true to what was recorded. Every chunk of a file is decoded, not only those three: a file whose
+other chunks are damaged was damaged on disk, and its outcome is no more to be trusted than they are. A
+file that cannot be trusted -- empty, truncated (no footer: the trial was still being written), corrupt
+(a chunk that does not decode), of another application, of another layout version, without an outcome,
+or a second copy of a trial already read -- is skipped with one warning that names it and says why (rerun's
+own log lines about it go to this module's logger at DEBUG), and the report says how many trials it
+counted.
 
 `build_report(run_dirs)` gives one plain dict (the `cell report --format json` object); `to_markdown`,
 `to_csv` and `to_json` render it.
@@ -13,12 +16,17 @@ why, and the report says how many trials it counted.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
 import logging
 import math
+import os
+import re
 import statistics
+import sys
+import tempfile
 import warnings
 from collections import Counter, defaultdict
 from collections.abc import Iterable, Sequence
@@ -56,6 +64,7 @@ ROW_FIELDS = ("object", "detected_single", "detected_multi", "physical_single", 
               "trials_single", "trials_multi")
 _ENTITIES = ("/trial/meta", "/trial/outcome", "/trial/state_durations")
 _OUTCOME_FIELDS = ("trial", "target", "scene", "detected", "detected_known", "lifted", "reason")
+_ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
 
 
 class RunFolderError(CellError):
@@ -131,9 +140,38 @@ def _data_fields(batch) -> dict[str, Any]:
 
 
 def _first_line(e: BaseException, path: Path) -> str:
-    """The reader's message, one line, without the file name the skip list already shows."""
-    text = str(e).replace(f"Failed to read RRD file at {path}: ", "").strip().splitlines()
+    """The reader's message, one line, without the file name the skip list already shows ("Failed to read
+    RRD file at PATH: ...", "Failed to load chunks from PATH: ...")."""
+    text = str(e).split(f"{path}: ", 1)[-1].strip().splitlines()
     return text[0] if text else type(e).__name__
+
+
+@contextlib.contextmanager
+def _rerun_log_held():
+    """Hold rerun's own log lines while it reads a file, and pass them to this module's logger at DEBUG.
+
+    rerun's reader logs from Rust straight to file descriptor 2 (e.g. "Ignoring the incomplete last message
+    of a truncated RRD", coloured even when stderr is no terminal), under a filter that rerun 0.47 reads from
+    RUST_LOG once, when it is first imported, with no control afterwards; so for the read, descriptor 2
+    points at a temporary file. The skip list already says, once and by name, what is wrong with a file."""
+    try:
+        saved = os.dup(2)
+    except OSError:  # no standard error to hold
+        yield
+        return
+    with tempfile.TemporaryFile() as held:
+        with contextlib.suppress(Exception):  # text Python buffered for descriptor 2 goes out first
+            sys.stderr.flush()
+        os.dup2(held.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            held.seek(0)
+            for line in held.read().decode(errors="replace").splitlines():
+                if line.strip():
+                    log.debug("rerun: %s", _ANSI.sub("", line).strip())
 
 
 def _open(path: Path):
@@ -164,20 +202,33 @@ def _open(path: Path):
             raise RecordingError(f"corrupt ({_first_line(e, path)})") from e
 
 
+def _read_entities(path: Path) -> dict[str, dict[str, Any]]:
+    """The data fields of `_ENTITIES` in the recording at `path`, having decoded every chunk of it."""
+    with _rerun_log_held():
+        store = _open(path)
+        try:
+            # Every chunk, in one pass: decoding is what finds a damaged one (lz4, Arrow), and the file's
+            # manifest alone says nothing about the chunk data.
+            chunks = store.stream().to_chunks()
+        except Exception as e:  # the reader raises bare RuntimeError for every kind of damage
+            raise RecordingError(f"corrupt: its chunks do not all decode ({_first_line(e, path)})") from e
+        batches: dict[str, dict[str, Any]] = {}
+        try:
+            for chunk in chunks:
+                if chunk.entity_path not in _ENTITIES:
+                    continue
+                fields = _data_fields(chunk.to_record_batch())
+                # several chunks of one entity: keep the fields of all, last wins
+                batches[chunk.entity_path] = {**batches.get(chunk.entity_path, {}), **fields}
+        except Exception as e:
+            raise RecordingError(f"corrupt ({_first_line(e, path)})") from e
+    return batches
+
+
 def read_trial(path: str | Path) -> TrialRecord:
     """Read one trial recording; raises `RecordingError` (its message: why) when it cannot be counted."""
     path = Path(path)
-    store = _open(path)
-    batches: dict[str, Any] = {}
-    try:
-        for chunk in store.stream().filter(content=list(_ENTITIES)):
-            batch = chunk.to_record_batch()
-            if chunk.entity_path in batches:  # several chunks of one entity: keep the fields of all, last wins
-                batches[chunk.entity_path] = {**batches[chunk.entity_path], **_data_fields(batch)}
-            else:
-                batches[chunk.entity_path] = _data_fields(batch)
-    except Exception as e:
-        raise RecordingError(f"corrupt ({_first_line(e, path)})") from e
+    batches = _read_entities(path)
     meta = batches.get("/trial/meta")
     if meta is None:
         raise RecordingError("no trial/meta: not a trial recording of `cell run`")

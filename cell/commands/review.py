@@ -75,8 +75,8 @@ def _ranges(numbers: list[int]) -> str:
 
 def blueprint():
     """The viewer layout for a grasp trial (entity paths of docs/recording.md): the camera with the
-    detections and the chosen grasp; the predicted and true segmentation; the 3D scene (robot, camera,
-    T_base_grasp); joints and gripper width over time; the state log."""
+    detections, the chosen grasp (the network's rectangle) and the executed one; the predicted and true
+    segmentation; the 3D scene (robot, camera, T_base_grasp); joints and gripper width over time; the state log."""
     import rerun.blueprint as rrb
 
     image = "world/camera/image"
@@ -85,11 +85,12 @@ def blueprint():
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.Spatial2DView(name="camera: detections and chosen grasp", origin=image,
-                                  contents=["$origin/rgb", "$origin/detections", "$origin/chosen"]),
+                rrb.Spatial2DView(name="camera: detections, chosen and executed grasp", origin=image,
+                                  contents=["$origin/rgb", "$origin/detections", "$origin/chosen",
+                                            "$origin/executed_grasp"]),
                 rrb.Tabs(
                     rrb.Spatial2DView(name="segmentation", origin=image,
-                                      contents=["$origin/segmentation", "$origin/chosen"]),
+                                      contents=["$origin/segmentation", "$origin/chosen", "$origin/executed_grasp"]),
                     rrb.Spatial2DView(name="ground truth", origin=image, contents=["$origin/truth"]),
                     rrb.Spatial2DView(name="depth", origin=image, contents=["$origin/depth"]),
                 ),
@@ -114,12 +115,24 @@ def blueprint():
 
 def rerun_executable() -> str:
     """The viewer binary shipped in the rerun-sdk wheel (RERUN_CLI_PATH overrides it, as rerun's own
-    launcher allows); spawned directly so that terminating it ends the viewer, not a wrapper."""
+    launcher allows); spawned directly so that terminating it ends the viewer, not a wrapper. A
+    `ReviewError` naming what is wrong when there is no binary to start."""
     override = os.environ.get("RERUN_CLI_PATH")
     if override:
+        exe = Path(override)
+        fix = "point it at the rerun binary, or unset it to use the viewer of the rerun-sdk wheel"
+        if not exe.exists():
+            raise ReviewError(f"RERUN_CLI_PATH={override}: no such file: {fix}")
+        if not exe.is_file():
+            raise ReviewError(f"RERUN_CLI_PATH={override}: not a file: {fix}")
+        if not os.access(exe, os.X_OK):
+            raise ReviewError(f"RERUN_CLI_PATH={override}: not executable (chmod +x it), or {fix}")
         return override
-    import rerun_cli
-
+    try:
+        import rerun_cli
+    except ImportError as e:
+        raise ReviewError(f"the rerun viewer is not installed (cannot import rerun_cli: {e}): reinstall "
+                          "rerun-sdk (pip install -e .), or set RERUN_CLI_PATH to a rerun binary") from None
     exe = Path(rerun_cli.__file__).with_name("rerun.exe" if sys.platform.startswith("win") else "rerun")
     if not exe.exists():
         raise ReviewError(f"the rerun viewer binary is missing at {exe}: reinstall rerun-sdk (pip install -e .)")
@@ -224,8 +237,12 @@ def run(run_dir: str | Path, *, trial: int | None = None, web: bool = False, por
         proc = None
         try:
             # The viewer's console output goes to stderr: stdout carries only the address, for scripts.
-            proc = subprocess.Popen(cmd, env=env, stdout=_stderr_fd(), stdin=subprocess.DEVNULL,
-                                    preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
+            try:
+                proc = subprocess.Popen(cmd, env=env, stdout=_stderr_fd(), stdin=subprocess.DEVNULL,
+                                        preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
+            except OSError as e:  # checked above, yet gone, unreadable or no program (exec format) by now
+                return _fail(f"the rerun viewer {exe} cannot be started ({e.strerror or e}): reinstall rerun-sdk "
+                             "(pip install -e .) or set RERUN_CLI_PATH to a rerun binary")
             if web:
                 deadline = time.monotonic() + READY_TIMEOUT_S
                 while not (_listening(port) and _listening(grpc_port)):

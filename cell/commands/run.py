@@ -336,9 +336,22 @@ def _label_answer(trial) -> bool | None:
 def _trial_line(o) -> str:
     outcome = "lifted" if o.lifted else ("aborted" if o.final_state == "aborted" else "failed")
     det = ("detected" if o.detected else "missed") if o.detected_known else "detected ?"
-    reason = "" if o.reason == "none" else f" {o.reason} in {o.reason_state} ({o.reason_detail[:80]})"
+    reason = "" if o.reason == "none" else f" {o.reason} in {o.reason_state} ({_shorten(o.reason_detail, 100)})"
     return (f"trial {o.trial:3d}  {o.final_state:8s} {outcome:8s} {det:10s}{reason}  "
             f"{o.duration_s:5.1f} s (motion {o.motion_s:4.1f} s, compute {o.compute_s:4.2f} s)")
+
+
+def _shorten(text: str, limit: int) -> str:
+    """`text` cut to at most about `limit` characters at a word boundary, with "..." where it was cut;
+    never mid-word (a single word longer than the limit is kept whole)."""
+    if len(text) <= limit:
+        return text
+    cut = text.rfind(" ", 0, limit + 1)
+    if cut <= 0:
+        cut = text.find(" ", limit)
+        if cut < 0:
+            return text
+    return text[:cut].rstrip(" ,;:(") + " ..."
 
 
 def summarise(outcomes: list, target: str, scene: str, run_dir: Path) -> dict[str, Any]:

@@ -10,6 +10,8 @@ and 308 chunks). Then, R times each, the median wall time of:
 
 * baseline: opening every file the way any reader must (`rerun.chunk.RrdReader(path).store()`: header,
   footer and chunk manifest, no chunk data);
+* decoding every chunk of every file (`store().stream().to_chunks()`), which the report does to find
+  corrupt files: the floor under the report's time;
 * report: `tasks.report.build_report` on the two run folders plus rendering it as Markdown (what
   `cell report` does after start-up);
 * `cell report` as a process: the same, plus Python start-up and imports.
@@ -90,6 +92,12 @@ def main() -> int:
                 for p in files:
                     rr.chunk.RrdReader(p).store()
 
+        def decode_all() -> None:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                for p in files:
+                    rr.chunk.RrdReader(p).store().stream().to_chunks()
+
         def report() -> None:
             rep = build_report(dirs)
             to_markdown(rep)
@@ -102,6 +110,7 @@ def main() -> int:
 
         open_all()  # first touch: page cache and lazy imports out of the timings
         baseline = median_s(open_all, args.runs)
+        decode_s = median_s(decode_all, args.runs)
         rep_s = median_s(report, args.runs)
         proc_s = median_s(report_process, args.runs)
 
@@ -112,6 +121,7 @@ def main() -> int:
         "file_mb": round(size_mb, 2),
         "write_seconds": round(write_s, 3),
         "baseline_open_seconds_per_100_trials": baseline * per100,
+        "decode_all_seconds_per_100_trials": decode_s * per100,
         "report_seconds_per_100_trials": rep_s * per100,
         "report_process_seconds_per_100_trials": proc_s * per100,
         "report_to_open_ratio": rep_s / baseline,
@@ -125,7 +135,8 @@ def main() -> int:
     print(f"report benchmark: {args.trials} trials ({size_mb:.1f} MB each), median of {args.runs} runs, "
           f"load average {res['load_average_1min']:.1f}, rerun-sdk {rr.__version__}")
     print(f"{'measurement':40s} {'median s':>9s} {'ms/trial':>9s} {'x open':>7s}")
-    for name, s in (("baseline: open every file (store())", baseline), ("report (build + markdown)", rep_s),
+    for name, s in (("baseline: open every file (store())", baseline),
+                    ("decode every chunk (to_chunks())", decode_s), ("report (build + markdown)", rep_s),
                     ("cell report as a process", proc_s)):
         print(f"{name:40s} {s:9.3f} {1000 * s / args.trials:9.2f} {s / baseline:7.2f}")
     print(f"report per 100 trials: {res['report_seconds_per_100_trials']:.2f} s (target < 5 s)")

@@ -99,6 +99,10 @@ def write_trial(
             rec.log("world/camera/image/chosen", rr.LineStrips2D([box], colors=[[255, 200, 0]]))
         if a == "plan":
             rec.log("world/grasp", rr.Transform3D(translation=[0.5, 0.1, 0.05]))
+            x0, x1, y0, y1 = w * 0.3, w * 0.45, h * 0.3, h * 0.45
+            inner = [[x0, y0], [x1, y0], [x1, y1], [x0, y1], [x0, y0]]
+            rec.log("world/camera/image/executed_grasp", rr.LineStrips2D([inner], colors=[[0, 255, 255]],
+                                                                         labels=["executed, opening 60.0 mm"]))
             rec.log("world/grasp", rr.Arrows3D(vectors=np.eye(3) * 0.05, colors=[[255, 0, 0], [0, 255, 0],
                                                                                  [0, 0, 255]]))
             # the joint series live on motion_time alone, one column batch per motion segment
@@ -110,7 +114,7 @@ def write_trial(
                                          columns=rr.Scalars.columns(scalars=0.1 * j * np.sin(t_s) + offset))
         if a == "grasp":
             rec.log("gripper/width_m", rr.Scalars(0.03))
-            rec.log("gripper/state", rr.TextLog("closed holding" if t.lifted else "closed empty"))
+            rec.log("gripper/state", rr.TextLog("close: closed holding" if t.lifted else "close: closed empty"))
     rec.set_time("trial_time", duration=t.duration_s)
     rec.log("trial/state_durations", rr.AnyValues(**t.durations))
     if outcome:
@@ -119,7 +123,7 @@ def write_trial(
             lifted=t.lifted, reason=t.reason, reason_state=t.reason_state if not t.lifted else "none",
             reason_detail="none", final_state="done" if t.lifted else "failed",
             target_iou=float(t.target_iou) if t.sim else math.nan, duration_s=t.duration_s,
-            motion_s=t.duration_s * 0.9, compute_s=t.duration_s * 0.05,
+            motion_s=t.duration_s * 0.9, compute_s=t.duration_s * 0.05, opening_m=0.06,
             **({"truth_lifted": t.lifted} if t.sim else {}),
         ))
     rec.disconnect()  # writes the footer: the file is closed as the recorder closes it

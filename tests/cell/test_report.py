@@ -111,6 +111,60 @@ def test_empty_corrupt_and_unfinished_files_are_skipped(run_a, capsys):
     assert "Traceback" not in err
 
 
+def _flip_middle(f: Path, n_bytes: int = 400) -> None:
+    """Damage `n_bytes` in the middle of a file, as a bad disk sector or a broken copy would."""
+    data = bytearray(f.read_bytes())
+    mid = len(data) // 2
+    for i in range(mid, mid + n_bytes):
+        data[i] ^= 0xFF
+    f.write_bytes(bytes(data))
+
+
+def test_a_file_whose_chunks_do_not_decode_is_skipped(run_a, capsys):
+    """Damage mid-file that leaves header, footer and manifest intact (the file opens) but that rerun's own
+    reader cannot decode is a corrupt file: skipped with one reason, not counted."""
+    import warnings
+
+    import rerun as rr
+
+    f = run_a / "trial-003.rrd"
+    _flip_middle(f)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        store = rr.chunk.RrdReader(f).store()  # opens: the damage is in chunk data, not in the manifest
+        with pytest.raises(Exception, match=r"lz4|decode|Arrow|arrow"):
+            store.stream().to_chunks()  # rerun's own reader: the chunks do not all decode
+    code, rep, err = report_json(capsys, str(run_a))
+    assert code == 0 and rep["trials_counted"] == 7
+    (skip,) = rep["skipped"]
+    assert skip["file"] == str(f) and skip["why"].startswith("corrupt: its chunks do not all decode")
+    assert "Traceback" not in err
+
+
+def test_each_skipped_file_is_one_line_on_stderr(run_a):
+    """`cell report` as a process, stderr a pipe: a truncated and a corrupt file give exactly one line each
+    (ours, naming the file and why) plus the count; no log line of rerun's own reader, no colour codes."""
+    import os
+    import subprocess
+    import sys
+
+    truncated, corrupt = run_a / "trial-004.rrd", run_a / "trial-005.rrd"
+    data = truncated.read_bytes()
+    truncated.write_bytes(data[: len(data) * 3 // 10 + 13])  # mid-message: rerun warns about the partial message
+    _flip_middle(corrupt)
+    root = Path(__file__).resolve().parents[2]
+    proc = subprocess.run([sys.executable, "-m", "cell.cli", "report", str(run_a), "--format", "json"], cwd=root,
+                          env={**os.environ, "PYTHONPATH": str(root)}, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "\x1b[" not in proc.stderr and "re_log_encoding" not in proc.stderr, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 3, proc.stderr
+    assert str(truncated) in lines[0] and "truncated" in lines[0]
+    assert str(corrupt) in lines[1] and "corrupt" in lines[1]
+    assert lines[2] == "cell report: 2 recording(s) skipped, 6 trial(s) counted"
+    assert json.loads(proc.stdout)["trials_counted"] == 6
+
+
 def test_foreign_recording_is_skipped(run_a, capsys):
     """A recording of another application in the run folder is named and skipped."""
     write_trial(run_a, Trial(20), application_id="someone-else")

@@ -47,7 +47,8 @@ def _views(node) -> list:
 
 
 def test_blueprint_shows_the_recording_layout():
-    """Camera with detections and chosen grasp, segmentation, 3D world, joints and gripper series, state log."""
+    """Camera with detections, chosen and executed grasp, segmentation, 3D world, joints and gripper series,
+    state log."""
     views = _views(blueprint().root_container)
     kinds = {(type(v).__name__, str(v.origin)) for v in views}
     assert ("Spatial2DView", "world/camera/image") in kinds
@@ -55,7 +56,7 @@ def test_blueprint_shows_the_recording_layout():
     assert ("TimeSeriesView", "joints") in kinds and ("TimeSeriesView", "gripper/width_m") in kinds
     assert ("TextLogView", "trial/states") in kinds
     camera = next(v for v in views if type(v).__name__ == "Spatial2DView")
-    assert {"$origin/rgb", "$origin/detections", "$origin/chosen"} <= set(camera.contents)
+    assert {"$origin/rgb", "$origin/detections", "$origin/chosen", "$origin/executed_grasp"} <= set(camera.contents)
     assert any("$origin/segmentation" in (v.contents or []) for v in views)
 
 
@@ -100,6 +101,43 @@ def test_viewer_failure_is_one_line(run_dir, tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("DISPLAY", ":99")
     assert main(["review", str(run_dir)]) == 1
     assert "exited with code 3" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("viewer", "needle"),
+    [
+        ("missing", "RERUN_CLI_PATH=VIEWER: no such file: point it at the rerun binary, or unset it"),
+        ("not-executable", "RERUN_CLI_PATH=VIEWER: not executable (chmod +x it)"),
+        ("folder", "RERUN_CLI_PATH=VIEWER: not a file"),
+        ("no-program", "cannot be started (Exec format error)"),
+        ("not-installed", "the rerun viewer is not installed (cannot import rerun_cli"),
+    ],
+)
+def test_a_viewer_that_cannot_start_is_one_line(run_dir, tmp_path, monkeypatch, capsys, viewer, needle):
+    """RERUN_CLI_PATH naming a missing file, a file without the execute bit, a folder or a file that is no
+    program, and a rerun-sdk without its viewer (rerun_cli not importable): one line saying what is wrong
+    and how to fix it, exit 2, no traceback."""
+    monkeypatch.setenv("DISPLAY", ":99")
+    exe = tmp_path / "viewer"
+    if viewer == "not-installed":
+        monkeypatch.delenv("RERUN_CLI_PATH", raising=False)
+        monkeypatch.setitem(sys.modules, "rerun_cli", None)  # `import rerun_cli` raises ImportError
+    else:
+        if viewer == "not-executable":
+            exe.write_text("#!/bin/sh\nexit 0\n")
+            exe.chmod(0o644)
+        elif viewer == "folder":
+            exe.mkdir()
+        elif viewer == "no-program":
+            exe.write_bytes(b"\x00\x01 not a program")
+            exe.chmod(0o755)
+        monkeypatch.setenv("RERUN_CLI_PATH", str(exe))
+    if viewer == "not-executable":
+        assert not os.access(exe, os.X_OK)  # even root: exec needs an x bit
+    assert main(["review", str(run_dir)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("cell review: ") and "Traceback" not in err, err
+    assert needle.replace("VIEWER", str(exe)) in err, err
 
 
 @pytest.mark.parametrize(

@@ -279,7 +279,7 @@ def trial_rig():
         world.reset(sample_scene(world.spec, mode="single", target="cup", seed=seed),
                     arm_q_rad=np.asarray(planner.home_rad))
 
-    yield dataclasses.replace(cfg.task, target="cup"), tdev, reset
+    yield dataclasses.replace(cfg.task, target="cup"), tdev, reset, world
     devices.disconnect()
     world.close()
 
@@ -291,7 +291,7 @@ def test_every_grasp_trial_state_reaches_failed_and_aborted(trial_rig, state):
     from tasks.grasp import GraspTrial
     from tasks.machine import TaskFailedError
 
-    task, tdev, reset = trial_rig
+    task, tdev, reset, _ = trial_rig
     for how in ("fail", "abort"):
         reset(11)
         trial = GraspTrial(tdev, task)
@@ -314,3 +314,161 @@ def test_every_grasp_trial_state_reaches_failed_and_aborted(trial_rig, state):
             assert o.final_state == "aborted" and o.reason == "operator_abort"
         assert o.reason_state == state and not o.lifted
         assert tdev.arm.safety_mode().can_move
+
+
+def _rows(path, *entities: str) -> list[tuple[float, str, dict]]:
+    """(trial_time in s, entity, {field: value}) of every row of `entities` on trial_time, in time order,
+    read back with rerun's own reader."""
+    import pyarrow as pa
+    import rerun as rr
+
+    rows = []
+    for chunk in rr.chunk.RrdReader(str(path)).store().stream().filter(content=list(entities)).to_chunks():
+        b = chunk.to_record_batch()
+        if "trial_time" not in b.schema.names:
+            continue
+        fields = [f.name for f in b.schema if (f.metadata or {}).get(b"rerun:kind") == b"data"]
+        for i, t_ns in enumerate(b.column("trial_time").cast(pa.int64()).to_pylist()):
+            rows.append((t_ns / 1e9, chunk.entity_path, {n.split(":")[-1]: b.column(n)[i].as_py() for n in fields}))
+    return sorted(rows, key=lambda r: r[0])
+
+
+def _motion_spans(path, entity: str) -> list[tuple[float, float]]:
+    """(first, last) motion_time in s of each chunk of a joint series: one per logged segment."""
+    import pyarrow as pa
+    import rerun as rr
+
+    spans = []
+    for chunk in rr.chunk.RrdReader(str(path)).store().stream().filter(content=entity).to_chunks():
+        t = chunk.to_record_batch().column("motion_time").cast(pa.int64()).to_pylist()
+        spans.append((t[0] / 1e9, t[-1] / 1e9))
+    return sorted(spans)
+
+
+def _recorded_trial(trial_rig, path, seed: int, break_state: str | None = None):
+    """One trial on the simulated cell, recorded by the product's recorder to `path` (with the robot, so that
+    each motion logs the joints on trial_time); `break_state`'s work fails after it has run."""
+    from cell.sim_truth import SimTruth
+    from tasks.grasp import GraspTrial
+    from tasks.machine import TaskFailedError
+    from tasks.recording import RerunTrialRecorder
+
+    task, tdev, reset, world = trial_rig
+    reset(seed)
+    K = tdev.camera.intrinsics
+    truth = SimTruth(world, K.width_px, K.height_px, tdev.model.description.gripper.stroke_m)
+    truth.new_scene()
+    rec = RerunTrialRecorder(path, run_id="run-test", trial=1, urdf=tdev.model.urdf,
+                             class_names=["background", *tdev.detector.object_classes],
+                             meta={"target": "cup", "scene": "single", "sim": True, "seed": seed})
+    trial = GraspTrial(tdev, task, recorder=rec, truth=truth)
+    if break_state:
+        original = getattr(trial, f"work_{break_state}")
+
+        def broken():
+            original()
+            raise TaskFailedError("device_fault", f"injected after {break_state}")
+
+        setattr(trial, f"work_{break_state}", broken)
+    outcome = trial.run_trial()
+    rec.finish(trial.elapsed_s(), outcome)
+    return trial, outcome
+
+
+def _transitions(path) -> list[tuple[float, str, str]]:
+    out = []
+    for t, _, f in _rows(path, "/trial/states"):
+        src, dst = f["text"][0].split(":")[0].split(" -> ")
+        out.append((t, src, dst))
+    return out
+
+
+def test_a_recorded_trial_stamps_each_transition_when_it_happens(trial_rig, tmp_path):
+    """Read back: each "A -> B" is at the sum of the durations of the states before B (not when B ended),
+    each state's gripper events lie between its own transitions, the planned joints are only the segments
+    run as planned, and the gripper log holds the documented "<command>: <result>" texts."""
+    import re
+
+    path = tmp_path / "trial-001.rrd"
+    _, outcome = _recorded_trial(trial_rig, path, seed=11)
+    assert outcome.lifted, outcome
+    steps = _transitions(path)
+    entered = [dst for _, _, dst in steps]
+    assert entered == ["capture", "segment", "select_target", "plan", "grasp", "verify_lift", "place", "done"]
+    (_, _, durations), = _rows(path, "/trial/state_durations")
+    elapsed = 0.0
+    for (t, src, dst) in steps:
+        assert t == pytest.approx(elapsed, abs=0.02), f"{src} -> {dst} at {t:.3f} s, its states took {elapsed:.3f} s"
+        if dst != "done":
+            elapsed += durations[dst][0]
+    at = {dst: t for t, _, dst in steps}
+    texts = [(t, f["text"][0]) for t, _, f in _rows(path, "/gripper/state")]
+    assert all(re.fullmatch(r"(open|close|state): (open|closed holding|closed empty|fault .+)", x) for _, x in texts)
+    (t_close,) = [t for t, x in texts if x.startswith("close: ")]
+    assert at["grasp"] < t_close < at["verify_lift"]  # the gripper closes after "plan -> grasp"
+    (t_read,) = [t for t, x in texts if x.startswith("state: ")]
+    assert at["verify_lift"] < t_read < at["place"]
+    # joints/planned: to_pregrasp and approach, which run as planned; the lift is planned again from the
+    # measured joints and the plan's retreat never runs (the place state moves instead)
+    planned, executed = _motion_spans(path, "/joints/planned/j1"), _motion_spans(path, "/joints/executed/j1")
+    assert len(planned) == 2 and np.allclose(planned, executed[:2])
+    assert len(executed) > 2 and max(b for _, b in planned) <= executed[2][0] + 1e-9
+
+
+def test_the_executed_grasp_is_drawn_where_it_was_sent_and_as_wide_as_commanded(trial_rig, tmp_path):
+    """The network's rectangle (`chosen`) stays as the network gave it; `executed_grasp` is T_base_grasp
+    projected into the image: its corners, back-projected onto the grasp plane, are centred on the logged
+    grasp point, `opening_m` (the commanded opening, in the outcome) long along the grasp's closing axis."""
+    import cv2
+
+    _, tdev, _, _ = trial_rig
+    path = tmp_path / "trial-001.rrd"
+    trial, _ = _recorded_trial(trial_rig, path, seed=11)
+    opening = _outcome(path)["opening_m"]
+    assert opening == pytest.approx(trial.pose.opening_m) and 0.0 < opening <= 0.085 + 1e-9
+    rows = _rows(path, "/world/grasp", "/world/camera/image/chosen", "/world/camera/image/executed_grasp",
+                 "/gripper/width_m", "/trial/states")
+    t_plan = next(t for t, e, _ in rows if e == "/world/camera/image/executed_grasp")
+    grasp = {k: v for t, e, f in rows if e == "/world/grasp" and t == t_plan for k, v in f.items()}
+    T = np.eye(4)
+    T[:3, :3] = np.array(grasp["mat3x3"][0]).reshape(3, 3).T  # rerun stores 3x3 column-major
+    T[:3, 3] = grasp["translation"][0]
+    (executed,) = [f for t, e, f in rows if e == "/world/camera/image/executed_grasp"]
+    corners_px = np.array(executed["strips"][0][:4], float)  # (4, 2)
+    assert f"{opening * 1000:.1f} mm" in executed["labels"][0]
+    # back-project the corners onto the TCP's horizontal plane, independently of tasks.grasp_pose
+    K, T_bc = tdev.camera.intrinsics, tdev.T_base_camera
+    xy = cv2.undistortPoints(corners_px.reshape(-1, 1, 2), K.K, np.asarray(K.distortion, float)).reshape(-1, 2)
+    rays = np.c_[xy, np.ones(4)] @ T_bc[:3, :3].T
+    pts = T_bc[:3, 3] + ((T[2, 3] - T_bc[2, 3]) / rays[:, 2])[:, None] * rays  # (4, 3)
+    assert np.linalg.norm(pts.mean(axis=0) - T[:3, 3]) < 1e-3
+    along = pts[1] - pts[0]
+    assert np.linalg.norm(along) == pytest.approx(opening, abs=5e-4)
+    assert abs(float(along @ T[:3, 1])) / np.linalg.norm(along) > 0.999  # along the closing axis (TCP y)
+    # the chosen rectangle is the network's, centred where the network put it
+    k = trial.result_of("plan")["candidate"]
+    rect = trial.target_det.candidates()[k - 1][1]
+    chosen = [f for t, e, f in rows if e == "/world/camera/image/chosen" and t == t_plan]
+    centre = np.array(chosen[-1]["strips"][0][:4], float).mean(axis=0)
+    assert centre == pytest.approx([rect.x, rect.y], abs=0.01)
+    # the gripper was opened to that width before the approach
+    t_grasp = next(t for t, e, f in rows if e == "/trial/states" and f["text"][0] == "plan -> grasp")
+    width = next(f["scalars"][0] for t, e, f in rows if e == "/gripper/width_m" and t > t_grasp)
+    assert width == pytest.approx(opening, abs=1e-3)
+
+
+def test_a_trial_failed_in_grasp_logs_the_failure_before_the_safe_stop(trial_rig, tmp_path):
+    """"grasp -> failed" is stamped when the grasp gave up, before the safe stop's motion home (logged after
+    it); the simulated trial still records where the object truly was (truth_lifted), though it never
+    reached verify_lift."""
+    path = tmp_path / "trial-001.rrd"
+    _, outcome = _recorded_trial(trial_rig, path, seed=11, break_state="grasp")
+    assert outcome.final_state == "failed" and outcome.reason_state == "grasp"
+    t_failed, src, dst = _transitions(path)[-1]
+    assert (src, dst) == ("grasp", "failed")
+    (_, _, durations), = _rows(path, "/trial/state_durations")
+    assert t_failed == pytest.approx(sum(v[0] for v in durations.values()), abs=0.02)
+    last_motion = max(t for t, _, _ in _rows(path, "/world/robot/joints/**"))
+    assert t_failed < last_motion  # the safe stop's motion home came after the failure
+    o = _outcome(path)
+    assert o["truth_lifted"] is True  # held 15 cm up when the grasp state failed

@@ -116,3 +116,70 @@ def test_missing_timeout_is_refused():
     """Every work state needs a timeout."""
     with pytest.raises(ValueError, match="no timeout"):
         _Task(timeouts={"a": 1.0})
+
+
+class _Clock:
+    """A clock that moves only when a state's work (or the safe stop) says so."""
+
+    def __init__(self):
+        self.now = 100.0
+
+    def __call__(self):
+        return self.now
+
+
+class _TimedTask(_Task):
+    """Each state's work takes `work_s[state]` seconds of the fake clock; the safe stop takes 5 s."""
+
+    def __init__(self, work_s, behaviour=None, timeouts=None):
+        self.clock_ = _Clock()
+        super().__init__(behaviour, timeouts)
+        self.clock = self.clock_
+        self.work_s = work_s
+
+    def _do(self, name):
+        self.clock_.now += self.work_s[name]
+        return super()._do(name)
+
+    def safe_stop(self, reason):
+        self.clock_.now += 5.0
+        super().safe_stop(reason)
+
+
+def test_each_transition_is_stamped_when_it_happens():
+    """"A -> B" carries the time A's work ended (the sum of the earlier states' durations), before B's work."""
+    t = _TimedTask({"a": 1.0, "b": 2.0, "c": 4.0})
+    t.run()
+    assert [(x.source, x.dest, x.t_s) for x in t.transitions] == [
+        ("idle", "a", 0.0), ("a", "b", 1.0), ("b", "c", 3.0), ("c", "done", 7.0)]
+    # each record starts at the transition into it and lasts its work
+    assert [(r.state, r.start_s, r.duration_s) for r in t.records] == [("a", 0.0, 1.0), ("b", 1.0, 2.0),
+                                                                        ("c", 3.0, 4.0)]
+
+
+def test_failure_and_retry_transitions_are_stamped_before_the_safe_stop():
+    """A retry edge is stamped when it is taken; "b -> failed" before the 5 s safe stop, not after it."""
+    def fail_second(task):
+        if task.visits("b") == 2:
+            raise TaskFailedError("target_not_found", "nothing there")
+        return "a"
+
+    t = _TimedTask({"a": 1.0, "b": 2.0, "c": 4.0}, {"b": fail_second})
+    t.run()
+    assert [(x.source, x.dest, x.t_s) for x in t.transitions] == [
+        ("idle", "a", 0.0), ("a", "b", 1.0), ("b", "a", 3.0), ("a", "b", 4.0), ("b", "failed", 6.0)]
+    assert t.elapsed_s() == 11.0 and len(t.stops) == 1
+
+
+def test_timeout_transition_is_stamped_when_the_state_gives_up():
+    """A state that overruns its timeout goes to failed at the time its work gave up, before the safe stop."""
+    def block(task):
+        task.interrupt.wait(5.0)
+        task.clock_.now += 0.5  # the fake clock: the half second the overrun took
+        return None
+
+    t = _TimedTask({"a": 1.0, "b": 0.0, "c": 4.0}, {"b": block}, timeouts={"a": 5.0, "b": 0.05, "c": 5.0})
+    reason = t.run()
+    assert reason.code == "timeout"
+    assert [(x.source, x.dest, x.t_s) for x in t.transitions][-1] == ("b", "failed", 1.5)
+    assert t.elapsed_s() == 6.5
