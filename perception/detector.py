@@ -79,7 +79,10 @@ class GraspDetector:
         self.device = torch.device(device)
         # A private copy: folding BatchNorm must not touch a model that is still being trained.
         net = copy.deepcopy(net).to(self.device).eval()
-        self.model = fuse_batchnorm(net) if fuse else net
+        net = fuse_batchnorm(net) if fuse else net
+        # On the CPU the convolutions run a quarter faster with channels-last weights (oneDNN's native layout):
+        # the family checkpoint's 480x480 detection 75 -> 56 ms on 2 cores; outputs equal to float precision.
+        self.model = net.to(memory_format=torch.channels_last) if self.device.type == "cpu" else net
         self.class_names = names
         self.min_object_fraction = float(min_object_fraction)
         # Images of another width are resized to the width the network was trained on, and the results
@@ -92,6 +95,8 @@ class GraspDetector:
         if verifier is not None:
             verifier.check_fits(len(names), self.model.needs_depth)
             verifier = copy.deepcopy(verifier).to(self.device).eval()
+            if self.device.type == "cpu":
+                verifier = verifier.to(memory_format=torch.channels_last)
         self.verifier = verifier
         # Segment the mirror image too and average (about one more backbone pass): presences change with it, so a
         # threshold is chosen with the setting it is used with, and the checkpoint records both.

@@ -468,3 +468,7 @@ def test_batchnorm_folding_keeps_outputs() -> None:
     for key in ("seg_logits", "grasp_offsets", "angle_logits", "score_logits"):
         assert torch.allclose(a[key], b[key], atol=1e-4, rtol=1e-4), key
     assert any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())
+    # On the CPU the detector's copy holds channels-last weights (faster convolutions), the model its own.
+    conv = next(m for m in det.model.modules() if isinstance(m, torch.nn.Conv2d) and m.kernel_size == (3, 3))
+    assert conv.weight.is_contiguous(memory_format=torch.channels_last)
+    assert next(m for m in model.modules() if isinstance(m, torch.nn.Conv2d)).weight.is_contiguous()
