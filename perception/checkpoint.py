@@ -117,11 +117,20 @@ def save_checkpoint(
 
 
 def _write(path: str | Path, ckpt: dict[str, Any]) -> Path:
-    """torch.save to a temporary file beside `path`, then `os.replace`: a reader never sees half a file."""
+    """torch.save to a temporary file beside `path`, then `os.replace`: a reader never sees half a file. The file
+    gets the permissions a plain open would give it (0666 less the umask; a rewritten file keeps its own), not
+    the temporary file's owner-only 0600, so that a checkpoint shared on a machine stays readable."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        mode = path.stat().st_mode & 0o777
+    except OSError:
+        umask = os.umask(0)
+        os.umask(umask)
+        mode = 0o666 & ~umask
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, mode)
         with os.fdopen(fd, "wb") as f:
             torch.save(ckpt, f)
             f.flush()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 from typing import Any
 
@@ -13,7 +14,13 @@ import torch
 
 import perception.train as train_mod
 from cell.core.errors import ConfigError, PerceptionError
-from perception.checkpoint import OBJECT_ID_SPELLING, load_checkpoint, model_from_checkpoint, save_checkpoint
+from perception.checkpoint import (
+    OBJECT_ID_SPELLING,
+    load_checkpoint,
+    model_from_checkpoint,
+    save_checkpoint,
+    store_detection,
+)
 from perception.config import TrainConfig
 from perception.datasets.common import Sample
 from perception.datasets.cornell import CornellDataset
@@ -145,6 +152,18 @@ def test_checkpoint_round_trip(tmp_path: Path) -> None:
         assert torch.equal(a[key], b[key])
     assert ckpt["class_names"] == CLASSES and ckpt["metrics"]["accuracy"] == 0.5
     assert not list(tmp_path.glob(".*tmp"))  # the temporary file was renamed away
+    # Readable as a plainly written file is (0666 less the umask), not owner-only like the temporary file; a
+    # rewritten one (a stored threshold) keeps the permissions it has.
+    umask = os.umask(0o022)
+    try:
+        fresh = save_checkpoint(tmp_path / "fresh.pt", model=model, class_names=CLASSES)
+        assert fresh.stat().st_mode & 0o777 == 0o644
+        fresh.chmod(0o640)
+        store_detection(fresh, {"presence_threshold": 0.5})
+        assert fresh.stat().st_mode & 0o777 == 0o640
+        assert load_checkpoint(fresh)["detection"]["presence_threshold"] == 0.5
+    finally:
+        os.umask(umask)
 
 
 def test_checkpoint_mismatch_and_corruption(tmp_path: Path) -> None:
