@@ -755,7 +755,7 @@ class AuboArm(Arm):
             raise DeviceError(f"moveJoint refused with code {describe_code(code)} ({self._safety_note()})")
         if code != OK:
             log.warning("moveJoint answered warning code %s; awaiting the move", describe_code(code))
-        aborted = self._wait_motion(q, t0)
+        aborted = self._wait_motion(q, t0, code)
         if not aborted:
             self._wait_steady("the end of moveJoint")
         final = self.joint_positions()
@@ -794,9 +794,10 @@ class AuboArm(Arm):
     def _stop_for(self, what: str) -> None:
         self._best_effort(what, "MotionControl.stopJoint", self._config.stop_acc_rad_s2)
 
-    def _wait_motion(self, goal: np.ndarray, t0: float) -> bool:
+    def _wait_motion(self, goal: np.ndarray, t0: float, code: int = OK) -> bool:
         """Poll getExecId until it is no longer -1 (the move started), then until it is -1 again (it
-        ended); True when aborted meanwhile."""
+        ended); True when aborted meanwhile. `code`: moveJoint's answer, named if the move never starts (a
+        warning code such as a planning or IK failure is then the likely reason)."""
         cfg = self._config
         while self._exec_id() == NO_MOTION:
             if self._abort.is_set():
@@ -807,8 +808,9 @@ class AuboArm(Arm):
                 # still settling: the caller's isSteady wait follows.
                 if np.abs(self.joint_positions() - goal).max() <= cfg.goal_tolerance_rad:
                     return False
+                answered = "" if code == OK else f" with warning code {describe_code(code)}"
                 raise DeviceError(
-                    f"moveJoint was accepted but getExecId stayed -1 for {cfg.move_start_timeout_s} s "
+                    f"moveJoint was accepted{answered} but getExecId stayed -1 for {cfg.move_start_timeout_s} s "
                     f"(devices.arm.move_start_timeout_s): the move never started; {self._safety_note()}"
                 )
             time.sleep(cfg.poll_period_s)

@@ -124,6 +124,10 @@ class _Status:
     fix: str = ""  # what clears `fault`, as the maker documents it (empty: the generic "call activate()")
     reactivate: bool = True  # (re-)activation is the documented way to clear `fault`
     target_echo: int | None = None  # position request the device says it executes (None: not reported)
+    # Something may be between the fingers: holding, or a device that reports contact or cannot say (a fault
+    # with activation lost, the fingers away from the open end). Automatic (re-)activation, which sweeps the
+    # fingers through their stroke, is refused then.
+    may_hold: bool = False
 
     @property
     def fault_text(self) -> str:
@@ -339,9 +343,10 @@ class ModbusGripper(Gripper):
             return ""
         if not status.reactivate:
             return status.fault_text
-        if status.holding:
+        if status.holding or status.may_hold:
+            held = "hold an object" if status.holding else "may hold an object (they are not at the open end)"
             return (
-                f"{status.fault_text}, but the fingers hold an object and activation sweeps them through their "
+                f"{status.fault_text}, but the fingers {held} and activation sweeps them through their "
                 "stroke, which would drop it: support or remove the object, then call activate(force=True)"
             )
         return ""
@@ -633,6 +638,8 @@ ROBOTIQ_STA_ACTIVATED = 3
 # 3 at the requested position with no object
 ROBOTIQ_OBJ_MOVING, ROBOTIQ_OBJ_CONTACT_OPENING, ROBOTIQ_OBJ_CONTACT_CLOSING = 0, 1, 2
 ROBOTIQ_OBJ_AT_POSITION = 3
+# gPO counts from the open end within which fingers count as open (a fully open 2F-85 reads about 3).
+ROBOTIQ_OPEN_SLACK = 13
 # Fault status byte (byte 2 of the status block, the high byte of register 0x07D1): gFLT is its low
 # nibble, kFLT (faults of Robotiq's optional controller) its high nibble.
 ROBOTIQ_FAULT_REGISTER = "register 0x07D1, high byte"
@@ -728,11 +735,17 @@ class Robotiq2F85Gripper(ModbusGripper):
             reactivate = False
         self._log_fault_change(r1 >> 8, g_flt, faults)
         activated = g_act and g_sta == ROBOTIQ_STA_ACTIVATED
+        holding = activated and g_gto and g_obj == ROBOTIQ_OBJ_CONTACT_CLOSING
+        # With activation lost (faults 0x05, 0x07 and the major ones can clear gACT or gSTA) holding cannot be
+        # read from gOBJ: fingers away from the open end may be closed on an object.
+        contact = g_gto and g_obj in (ROBOTIQ_OBJ_CONTACT_OPENING, ROBOTIQ_OBJ_CONTACT_CLOSING)
+        away_from_open = abs(g_po - self.open_count) > ROBOTIQ_OPEN_SLACK
         return _Status(
             activated=activated,
             position=g_po,
             moving=activated and g_gto and g_obj == ROBOTIQ_OBJ_MOVING,
-            holding=activated and g_gto and g_obj == ROBOTIQ_OBJ_CONTACT_CLOSING,
+            holding=holding,
+            may_hold=holding or contact or (not activated and away_from_open),
             fault="; ".join(faults),
             fix="; ".join(fixes),
             reactivate=reactivate,

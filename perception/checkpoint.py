@@ -116,6 +116,17 @@ def save_checkpoint(
     return path
 
 
+def _process_umask() -> int:
+    """The umask, read once at import: setting it to read it back is not thread-safe (a file another thread
+    creates meanwhile would get the probe's mask), and import runs before any data-loading thread."""
+    umask = os.umask(0o022)
+    os.umask(umask)
+    return umask
+
+
+_UMASK = _process_umask()
+
+
 def _write(path: str | Path, ckpt: dict[str, Any]) -> Path:
     """torch.save to a temporary file beside `path`, then `os.replace`: a reader never sees half a file. The file
     gets the permissions a plain open would give it (0666 less the umask; a rewritten file keeps its own), not
@@ -125,9 +136,7 @@ def _write(path: str | Path, ckpt: dict[str, Any]) -> Path:
     try:
         mode = path.stat().st_mode & 0o777
     except OSError:
-        umask = os.umask(0)
-        os.umask(umask)
-        mode = 0o666 & ~umask
+        mode = 0o666 & ~_UMASK
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         os.fchmod(fd, mode)

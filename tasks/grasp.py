@@ -475,7 +475,10 @@ class GraspTrial(StepTask):
         if self.truth is not None and self.outcome.truth_lifted is None:
             # A trial that ends before verify_lift: where the object truly was when it ended, before the
             # safe stop moves anything (a held object goes home with the arm).
-            self.outcome.truth_lifted = bool(self.truth.target_lifted(self.target))
+            try:
+                self.outcome.truth_lifted = bool(self.truth.target_lifted(self.target))
+            except Exception as e:  # scoring only: it must never keep the arm from its safe stop
+                log.warning("the simulator's truth could not be read (%s); truth_lifted stays unknown", e)
         try:
             mode = arm.safety_mode()
             q = np.asarray(arm.joint_positions(), float)

@@ -153,25 +153,33 @@ def _rerun_log_held():
     rerun's reader logs from Rust straight to file descriptor 2 (e.g. "Ignoring the incomplete last message
     of a truncated RRD", coloured even when stderr is no terminal), under a filter that rerun 0.47 reads from
     RUST_LOG once, when it is first imported, with no control afterwards; so for the read, descriptor 2
-    points at a temporary file. The skip list already says, once and by name, what is wrong with a file."""
+    points at a temporary file. The skip list already says, once and by name, what is wrong with a file.
+    Where the descriptor cannot be held (no standard error, no temporary file), the read goes on without."""
+    held = saved = None
     try:
-        saved = os.dup(2)
-    except OSError:  # no standard error to hold
-        yield
-        return
-    with tempfile.TemporaryFile() as held:
+        held = tempfile.TemporaryFile()  # noqa: SIM115 (closed in the finally below)
         with contextlib.suppress(Exception):  # text Python buffered for descriptor 2 goes out first
             sys.stderr.flush()
+        saved = os.dup(2)
         os.dup2(held.fileno(), 2)
-        try:
-            yield
-        finally:
+    except OSError as e:
+        log.debug("reading without holding rerun's log lines: %s", e)
+        if saved is not None:
+            os.close(saved)
+            saved = None
+    try:
+        yield
+    finally:
+        if saved is not None:
             os.dup2(saved, 2)
             os.close(saved)
-            held.seek(0)
-            for line in held.read().decode(errors="replace").splitlines():
-                if line.strip():
-                    log.debug("rerun: %s", _ANSI.sub("", line).strip())
+        if held is not None:
+            with held:
+                if saved is not None or held.tell():
+                    held.seek(0)
+                    for line in held.read().decode(errors="replace").splitlines():
+                        if line.strip():
+                            log.debug("rerun: %s", _ANSI.sub("", line).strip())
 
 
 def _open(path: Path):
@@ -209,7 +217,9 @@ def _read_entities(path: Path) -> dict[str, dict[str, Any]]:
         try:
             # Every chunk, in one pass: decoding is what finds a damaged one (lz4, Arrow), and the file's
             # manifest alone says nothing about the chunk data.
-            chunks = store.stream().to_chunks()
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                chunks = store.stream().to_chunks()
         except Exception as e:  # the reader raises bare RuntimeError for every kind of damage
             raise RecordingError(f"corrupt: its chunks do not all decode ({_first_line(e, path)})") from e
         batches: dict[str, dict[str, Any]] = {}

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import os
 import re
+import shutil
 import signal
 import socket
 import subprocess
@@ -119,8 +120,13 @@ def rerun_executable() -> str:
     `ReviewError` naming what is wrong when there is no binary to start."""
     override = os.environ.get("RERUN_CLI_PATH")
     if override:
-        exe = Path(override)
         fix = "point it at the rerun binary, or unset it to use the viewer of the rerun-sdk wheel"
+        if os.sep not in override and (os.altsep is None or os.altsep not in override):
+            found = shutil.which(override)  # a bare command name, looked up on PATH as a shell would
+            if found is None:
+                raise ReviewError(f"RERUN_CLI_PATH={override}: no such command on PATH: {fix}")
+            override = found
+        exe = Path(override)
         if not exe.exists():
             raise ReviewError(f"RERUN_CLI_PATH={override}: no such file: {fix}")
         if not exe.is_file():

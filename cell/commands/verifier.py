@@ -193,7 +193,7 @@ def run(
 
     from cell.core.errors import PerceptionError
     from perception.calibrate import MAX_FALSE_PER_100_IMAGES, choose_threshold
-    from perception.checkpoint import save_state, store_detection, with_verifier
+    from perception.checkpoint import load_checkpoint, save_state, store_detection, with_verifier
     from perception.datasets import open_dataset
     from perception.detector import GraspDetector
     from perception.evaluate import as_detector, collect
@@ -214,7 +214,10 @@ def run(
     checkpoint, out = Path(checkpoint), Path(out)
     if out.resolve() == checkpoint.resolve():
         raise PerceptionError("--out must differ from --checkpoint: the verifier is written to a new checkpoint")
-    det = GraspDetector.from_checkpoint(checkpoint, with_verifier=False)  # crops of the segmentation's detections
+    # Crops of the segmentation's detections, segmented as the checkpoint's detector does (its recorded
+    # seg_flip), which the new verifier's threshold is then chosen and stored with.
+    seg_flip = bool((load_checkpoint(checkpoint).get("detection") or {}).get("seg_flip", False))
+    det = GraspDetector.from_checkpoint(checkpoint, with_verifier=False, seg_flip=seg_flip)
     if verifier_of is not None:
         if not continue_verifier:
             raise PerceptionError("--verifier-of names the verifier to continue: give --continue-verifier with it")
@@ -231,6 +234,8 @@ def run(
     partial = out.with_name(out.name + ".partial")
     identity = _run_identity(checkpoint, data, detections, seed, epochs, widths, continue_verifier, lr, continues,
                              verifier_of)
+    if seg_flip:  # other crops: a run stopped before the setting existed cannot be resumed with it
+        identity["seg_flip"] = True
     state = None
     if resume:
         state = _read_partial(partial, identity)
@@ -257,7 +262,8 @@ def run(
     torch.manual_seed(seed)  # the verifier's first weights: the same command trains the same verifier
     verifier = start if start is not None else CropVerifier(len(det.class_names), input="rgbd" if rgbd else "rgb",
                                                             widths=widths)
-    print(f"cropping the objects of {len(sets)} folders (and the detections on up to {detections} images of each)")
+    print(f"cropping the objects of {len(sets)} folders (and the detections on up to {detections} images of each"
+          + (", segmented with the mirror image as the checkpoint records)" if seg_flip else ")"))
     crops = gather_crops(det, verifier, sets, detections_per_dataset=detections, seed=seed, progress=print)
     counts = crops.counts(len(det.class_names))
     identity.update(crops=len(crops), labels=counts)
@@ -293,10 +299,10 @@ def run(
         print(f"no --choose: the checkpoint has no presence threshold and reports every detection; {later}")
         return 0
     try:
-        verified = GraspDetector.from_checkpoint(out)
+        verified = GraspDetector.from_checkpoint(out, seg_flip=seg_flip)
         limit = MAX_FALSE_PER_100_IMAGES if max_false_per_100 is None else max_false_per_100
         cal = choose_threshold(collect(verified, held_out, progress=progress), limit, data=f"{choose} (all)")
-        store_detection(out, cal.to_dict())
+        store_detection(out, {**cal.to_dict(), "seg_flip": seg_flip})
     except (PerceptionError, KeyboardInterrupt) as exc:
         why = "interrupted" if isinstance(exc, KeyboardInterrupt) else str(exc)
         print(f"cell: {out} is written without a presence threshold ({why}); {later}", file=sys.stderr)

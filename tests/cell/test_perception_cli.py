@@ -522,6 +522,23 @@ def test_verifier_writes_the_checkpoint_with_its_threshold(rgbd_checkpoint, synt
     assert "crop verifier" in capsys.readouterr().out
 
 
+def test_verifier_crops_and_chooses_with_the_checkpoints_mirror_setting(rgbd_checkpoint, synth_dir, tmp_path,
+                                                                       capsys):
+    """A checkpoint whose detector segments with the mirror image (its record's seg_flip) gives the verifier
+    crops of those detections, and the threshold chosen for the new checkpoint is stored with the setting."""
+    from perception.checkpoint import load_checkpoint, store_detection
+    from perception.detector import GraspDetector
+
+    source = tmp_path / "flip.pt"
+    shutil.copy(rgbd_checkpoint, source)
+    store_detection(source, {"presence_threshold": 0.5, "seg_flip": True})
+    out = tmp_path / "verified.pt"
+    assert main(_verifier_args(source, synth_dir, out, "--choose", str(synth_dir), "--widths", "8,8,16,24")) == 0
+    assert "segmented with the mirror image" in capsys.readouterr().out
+    assert load_checkpoint(out)["detection"]["seg_flip"] is True
+    assert GraspDetector.from_checkpoint(out).seg_flip
+
+
 def test_an_interrupted_verifier_resumes_to_the_same_weights(rgbd_checkpoint, synth_dir, tmp_path, monkeypatch,
                                                              capsys):
     """Ctrl-C after the first epoch keeps it in OUT.partial and says --resume; the resumed run ends with the weights

@@ -141,6 +141,36 @@ def test_a_file_whose_chunks_do_not_decode_is_skipped(run_a, capsys):
     assert "Traceback" not in err
 
 
+@pytest.mark.parametrize("fails", ["tempfile", "dup"])
+def test_a_report_reads_on_where_standard_error_cannot_be_held(run_a, capsys, monkeypatch, fails):
+    """No temporary file, or no descriptor to save standard error in: the files are read all the same and the
+    corrupt one still skipped (with no temporary file, standard error is left as it is)."""
+    import os
+    import tempfile
+
+    def refuse(*args, **kwargs):
+        raise OSError(24, "Too many open files")
+
+    _flip_middle(run_a / "trial-003.rrd")
+    saved = []
+    real_dup = os.dup
+
+    def dup_tracked(fd):
+        saved.append(real_dup(fd))
+        return saved[-1]
+
+    if fails == "tempfile":
+        monkeypatch.setattr(tempfile, "TemporaryFile", refuse)
+        monkeypatch.setattr(os, "dup", dup_tracked)
+    else:
+        monkeypatch.setattr(os, "dup", refuse)
+    rep = build_report([run_a])
+    assert rep["trials_counted"] == 7 and len(rep["skipped"]) == 1
+    assert saved == []  # without a temporary file, standard error is not even duplicated
+    code, rep, err = report_json(capsys, str(run_a))
+    assert code == 0 and rep["trials_counted"] == 7 and "Traceback" not in err
+
+
 def test_each_skipped_file_is_one_line_on_stderr(run_a):
     """`cell report` as a process, stderr a pipe: a truncated and a corrupt file give exactly one line each
     (ours, naming the file and why) plus the count; no log line of rerun's own reader, no colour codes."""

@@ -103,6 +103,22 @@ def test_viewer_failure_is_one_line(run_dir, tmp_path, monkeypatch, capsys):
     assert "exited with code 3" in capsys.readouterr().err
 
 
+def test_rerun_cli_path_may_name_a_command_on_path(tmp_path, monkeypatch):
+    """RERUN_CLI_PATH=rerun (no folder) is looked up on PATH, as a shell would; a name that is not there is
+    one line saying so."""
+    from cell.commands.review import ReviewError, rerun_executable
+
+    exe = tmp_path / "my-rerun"
+    exe.write_text("#!/bin/sh\nexit 0\n")
+    exe.chmod(0o755)
+    monkeypatch.setenv("PATH", f"{tmp_path}{os.pathsep}{os.environ.get('PATH', '')}")
+    monkeypatch.setenv("RERUN_CLI_PATH", "my-rerun")
+    assert rerun_executable() == str(exe)
+    monkeypatch.setenv("RERUN_CLI_PATH", "no-such-rerun")
+    with pytest.raises(ReviewError, match=r"^RERUN_CLI_PATH=no-such-rerun: no such command on PATH"):
+        rerun_executable()
+
+
 @pytest.mark.parametrize(
     ("viewer", "needle"),
     [

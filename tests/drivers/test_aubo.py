@@ -637,6 +637,15 @@ def test_move_joint_warning_code_is_logged_and_the_move_awaited(
     assert any("11 (AUBO_EIO)" in r.getMessage() for r in caplog.records)
 
 
+def test_move_joint_warning_code_that_never_moves_is_named_when_the_wait_gives_up(fake: FakeAuboController) -> None:
+    """A warning code after which nothing starts (14, a planning failure) is named in the one-line failure of
+    the start wait, so the cause is not lost behind "the move never started"."""
+    fake.inject_move_code(14, moves=False)
+    pattern = r"accepted with warning code 14 \(AUBO_ALGORITHM_PLAN_FAILED\) but getExecId stayed -1"
+    with AuboArm(_config(fake.port, move_start_timeout_s=0.1)) as arm, pytest.raises(DeviceError, match=pattern):
+        arm.move_joint(Q0 + 0.2, acc_rad_s2=5.0, vel_rad_s=2.0)
+
+
 @pytest.mark.parametrize(
     ("code", "pattern"),
     [

@@ -384,6 +384,27 @@ def test_robotiq_priority_fault_is_cleared_by_activation_only_when_nothing_is_he
         assert r.sim.activations == 1 and r.gripper.state().fault == ""
 
 
+@pytest.mark.parametrize("code", [0x05, 0x07])
+def test_robotiq_priority_fault_without_activation_spares_fingers_away_from_the_open_end(code):
+    """With activation lost (gACT and gSTA clear, as the 2F-85 reports 0x05 and 0x07) holding cannot be read from
+    gOBJ: fingers away from the open end may be closed on an object, so connect() does not re-activate and
+    activate() refuses until forced; fingers at the open end are re-activated as before."""
+    with peer_rig("robotiq") as r:
+        r.sim.width_m = r.sim.target_m = 0.03  # left part-closed, activation lost
+        r.sim.fault = code
+        r.gripper.connect()
+        assert r.sim.activations == 0 and r.sim.width_m == pytest.approx(0.03, abs=1e-3)
+        with pytest.raises(DeviceError, match=r"may hold an object .*activate\(force=True\)"):
+            r.gripper.activate()
+        r.gripper.activate(force=True)
+        assert r.sim.activations == 1 and r.gripper.state().fault == ""
+    with peer_rig("robotiq") as r:
+        r.sim.width_m = r.sim.target_m = r.sim.stroke_m  # fully open: nothing can be held
+        r.sim.fault = code
+        r.gripper.connect()
+        assert r.sim.activations == 1 and r.gripper.state().fault == ""
+
+
 @pytest.mark.parametrize(
     ("code", "meaning"),
     [

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 from typing import Any
 
@@ -154,16 +153,14 @@ def test_checkpoint_round_trip(tmp_path: Path) -> None:
     assert not list(tmp_path.glob(".*tmp"))  # the temporary file was renamed away
     # Readable as a plainly written file is (0666 less the umask), not owner-only like the temporary file; a
     # rewritten one (a stored threshold) keeps the permissions it has.
-    umask = os.umask(0o022)
-    try:
-        fresh = save_checkpoint(tmp_path / "fresh.pt", model=model, class_names=CLASSES)
-        assert fresh.stat().st_mode & 0o777 == 0o644
-        fresh.chmod(0o640)
-        store_detection(fresh, {"presence_threshold": 0.5})
-        assert fresh.stat().st_mode & 0o777 == 0o640
-        assert load_checkpoint(fresh)["detection"]["presence_threshold"] == 0.5
-    finally:
-        os.umask(umask)
+    plain = tmp_path / "plain"
+    plain.write_bytes(b"")
+    fresh = save_checkpoint(tmp_path / "fresh.pt", model=model, class_names=CLASSES)
+    assert fresh.stat().st_mode & 0o777 == plain.stat().st_mode & 0o777
+    fresh.chmod(0o640)
+    store_detection(fresh, {"presence_threshold": 0.5})
+    assert fresh.stat().st_mode & 0o777 == 0o640
+    assert load_checkpoint(fresh)["detection"]["presence_threshold"] == 0.5
 
 
 def test_checkpoint_mismatch_and_corruption(tmp_path: Path) -> None:
