@@ -128,6 +128,17 @@ METHOD_NOT_FOUND = -32601  # JSON-RPC 2.0
 LOGIN_METHOD = "login"  # not documented on the wire; sent only when devices.arm.login is true
 
 
+def _unless_unknown(call: Any, method: str, *args: Any) -> tuple[bool, Any]:
+    """(True, answer) of `call(method, *args)`, or (False, None) when the controller answers "method not
+    found" (a controller older or newer than the method: the caller falls back); other errors raise."""
+    try:
+        return True, call(method, *args)
+    except JsonRpcError as exc:
+        if exc.code != METHOD_NOT_FOUND:
+            raise
+        return False, None
+
+
 def describe_code(code: Any) -> str:
     """`2 (AUBO_QUEUE_FULL: planning queue full)`: a return code with its SDK name and documented meaning."""
     if isinstance(code, bool) or not isinstance(code, int):
@@ -975,19 +986,16 @@ class AuboArm(Arm):
         controller reports the mode: a point sent before that is answered -13."""
         cfg = self._config
         request = f"setServoModeSelect({cfg.servo_mode})"
-        if self._legacy_servo_api:
-            request, code = "setServoMode(true)", self._command("MotionControl.setServoMode", True)
-        else:
-            try:
-                code = self._command("MotionControl.setServoModeSelect", cfg.servo_mode)
-            except JsonRpcError as exc:
-                if exc.code != METHOD_NOT_FOUND:
-                    raise
+        known, code = (False, None) if self._legacy_servo_api else _unless_unknown(
+            self._command, "MotionControl.setServoModeSelect", cfg.servo_mode
+        )
+        if not known:
+            if not self._legacy_servo_api:
                 log.warning(
                     "the controller does not know setServoModeSelect; using the deprecated setServoMode(true)"
                 )
                 self._legacy_servo_api = True
-                request, code = "setServoMode(true)", self._command("MotionControl.setServoMode", True)
+            request, code = "setServoMode(true)", self._command("MotionControl.setServoMode", True)
         if code != OK:
             raise DeviceError(f"{request} returned {describe_code(code)} ({self._safety_note()})")
         self._wait_servo_mode(on=True, request=request)
@@ -1015,17 +1023,11 @@ class AuboArm(Arm):
         """getServoModeSelect's mode number; isServoModeEnabled's bool on a controller without the former
         (the header marks isServoModeEnabled deprecated in favour of getServoModeSelect)."""
         if not self._legacy_servo_query:
-            try:
-                raw = self._query("MotionControl.getServoModeSelect")
-            except JsonRpcError as exc:
-                if exc.code != METHOD_NOT_FOUND:
-                    raise
-                log.warning(
-                    "the controller does not know getServoModeSelect; polling the deprecated isServoModeEnabled"
-                )
-                self._legacy_servo_query = True
-            else:
+            known, raw = _unless_unknown(self._query, "MotionControl.getServoModeSelect")
+            if known:
                 return _expect_code("getServoModeSelect", raw)
+            log.warning("the controller does not know getServoModeSelect; polling the deprecated isServoModeEnabled")
+            self._legacy_servo_query = True
         return _expect_bool("isServoModeEnabled", self._query("MotionControl.isServoModeEnabled"))
 
     def _wait_servo_mode(self, *, on: bool, request: str) -> None:
