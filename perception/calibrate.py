@@ -82,6 +82,7 @@ class ScoreCalibration:
     recall: float  # share of (image, object) pairs still detected at the threshold
     recall_before: float
     data: str = ""  # what it was chosen on (a folder, "validation split")
+    seg_flip: bool = False  # chosen on detections segmented with the mirror image, which the detector then uses
 
     def to_dict(self) -> dict[str, Any]:
         """Plain values for the checkpoint's ``detection`` entry."""
@@ -177,6 +178,7 @@ def choose_threshold(
         recall=_recall(collected, threshold),
         recall_before=_recall(collected, None),
         data=data,
+        seg_flip=collected.seg_flip,
     )
     log.info("%s", cal.describe())
     return cal

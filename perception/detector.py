@@ -117,8 +117,9 @@ class GraspDetector:
 
         ``expected_class_names`` (e.g. from the cell config) must equal the checkpoint's list.
         ``with_verifier=False`` leaves out a crop verifier the checkpoint holds (and the threshold chosen with it):
-        the segmentation's own detections, as `cell verifier` trains a new verifier on. ``seg_flip``: None keeps
-        the checkpoint's setting (recorded with its threshold; off when it has none), True or False overrides it.
+        the segmentation's own detections, as `cell verifier` trains a new verifier on; they keep the checkpoint's
+        segmentation setting. ``seg_flip``: None keeps the checkpoint's setting (recorded with its threshold; off
+        when it has none), True or False overrides it.
         """
         model, ckpt = model_from_checkpoint(path, device=device, expected_class_names=expected_class_names)
         log.info(
@@ -126,6 +127,7 @@ class GraspDetector:
         )
         pre = ckpt.get("preprocess") or {}
         detection = dict(ckpt.get("detection") or {})
+        recorded_flip = bool(detection.get("seg_flip", False))
         verifier = None
         if ckpt.get("verifier") and with_verifier:
             verifier = verifier_from_entry(ckpt["verifier"], str(path))
@@ -145,7 +147,7 @@ class GraspDetector:
             model, ckpt["class_names"], device=device, min_object_fraction=min_object_fraction,
             input_width_px=pre.get("input_width_px"), info=info,
             presence_threshold=detection.get("presence_threshold"), verifier=verifier,
-            seg_flip=bool(detection.get("seg_flip", False)) if seg_flip is None else seg_flip,
+            seg_flip=recorded_flip if seg_flip is None else seg_flip,
         )
 
     def without_threshold(self) -> GraspDetector:

@@ -85,7 +85,7 @@ def run(
     if set_threshold:
         limit = MAX_FALSE_PER_100_IMAGES if max_false_per_100 is None else max_false_per_100
         calibration = choose_threshold(collected, limit, data=f"{data} ({split})")
-        store_detection(ckpt, {**calibration.to_dict(), "seg_flip": det.seg_flip})  # chosen with it
+        store_detection(ckpt, calibration.to_dict())
         threshold = calibration.presence_threshold
     res = summarise(collected, threshold)
     res["checkpoint"] = str(ckpt)
@@ -93,7 +93,7 @@ def run(
     res["split"] = split
     res["seg_flip"] = det.seg_flip
     if calibration is not None:
-        res["calibration"] = {**calibration.to_dict(), "seg_flip": det.seg_flip}
+        res["calibration"] = calibration.to_dict()
     if as_json:
         print(json.dumps(res, default=float))
         return 0

@@ -193,7 +193,7 @@ def run(
 
     from cell.core.errors import PerceptionError
     from perception.calibrate import MAX_FALSE_PER_100_IMAGES, choose_threshold
-    from perception.checkpoint import load_checkpoint, save_state, store_detection, with_verifier
+    from perception.checkpoint import save_state, store_detection, with_verifier
     from perception.datasets import open_dataset
     from perception.detector import GraspDetector
     from perception.evaluate import as_detector, collect
@@ -216,8 +216,8 @@ def run(
         raise PerceptionError("--out must differ from --checkpoint: the verifier is written to a new checkpoint")
     # Crops of the segmentation's detections, segmented as the checkpoint's detector does (its recorded
     # seg_flip), which the new verifier's threshold is then chosen and stored with.
-    seg_flip = bool((load_checkpoint(checkpoint).get("detection") or {}).get("seg_flip", False))
-    det = GraspDetector.from_checkpoint(checkpoint, with_verifier=False, seg_flip=seg_flip)
+    det = GraspDetector.from_checkpoint(checkpoint, with_verifier=False)
+    seg_flip = det.seg_flip
     if verifier_of is not None:
         if not continue_verifier:
             raise PerceptionError("--verifier-of names the verifier to continue: give --continue-verifier with it")
@@ -302,7 +302,7 @@ def run(
         verified = GraspDetector.from_checkpoint(out, seg_flip=seg_flip)
         limit = MAX_FALSE_PER_100_IMAGES if max_false_per_100 is None else max_false_per_100
         cal = choose_threshold(collect(verified, held_out, progress=progress), limit, data=f"{choose} (all)")
-        store_detection(out, {**cal.to_dict(), "seg_flip": seg_flip})
+        store_detection(out, cal.to_dict())
     except (PerceptionError, KeyboardInterrupt) as exc:
         why = "interrupted" if isinstance(exc, KeyboardInterrupt) else str(exc)
         print(f"cell: {out} is written without a presence threshold ({why}); {later}", file=sys.stderr)
