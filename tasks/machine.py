@@ -107,7 +107,6 @@ class StepTask:
         self.reason: Reason | None = None
         self.interrupted = False
         self._t0 = 0.0
-        self._entered_s = 0.0  # when the latest transition happened: the entered state's start
         self._deadline = float("inf")
         self._timed_out = threading.Event()
         self._stopped = False
@@ -180,13 +179,12 @@ class StepTask:
     def _log_transition(self, event) -> None:
         """Runs before the state changes (before the entered state's on-enter work): the transition's time
         is the moment the source state's work ended."""
-        self._entered_s = self.elapsed_s()
-        self.transitions.append(Transition(self._entered_s, event.transition.source, event.transition.dest))
+        self.transitions.append(Transition(self.elapsed_s(), event.transition.source, event.transition.dest))
         log.debug("%s -> %s", event.transition.source, event.transition.dest)
 
     def _enter_work(self, event) -> None:
         state = event.transition.dest
-        rec = StateRecord(state, self._entered_s, visit=self.visits(state) + 1)
+        rec = StateRecord(state, self.transitions[-1].t_s, visit=self.visits(state) + 1)  # entered then
         self.records.append(rec)
         timeout_s = self.timeouts_s[state]
         self._deadline = self.clock() + timeout_s

@@ -175,7 +175,7 @@ def _rerun_log_held():
             os.close(saved)
         if held is not None:
             with held:
-                if saved is not None or held.tell():
+                if saved is not None:  # descriptor 2 pointed at it: pass on what rerun wrote
                     held.seek(0)
                     for line in held.read().decode(errors="replace").splitlines():
                         if line.strip():
