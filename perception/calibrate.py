@@ -83,6 +83,7 @@ class ScoreCalibration:
     recall_before: float
     data: str = ""  # what it was chosen on (a folder, "validation split")
     seg_flip: bool = False  # chosen on detections segmented with the mirror image, which the detector then uses
+    presence_rule: str = "product"  # chosen on presences combined so (`GraspDetector.presence_rule`)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain values for the checkpoint's ``detection`` entry."""
@@ -179,6 +180,7 @@ def choose_threshold(
         recall_before=_recall(collected, None),
         data=data,
         seg_flip=collected.seg_flip,
+        presence_rule=collected.presence_rule,
     )
     log.info("%s", cal.describe())
     return cal

@@ -89,7 +89,8 @@ def save_checkpoint(
     of that width (the detector resizes other images to it). ``training_objects``: the object
     instances (dataset object ids) the model was trained on, so that an evaluation can tell images of
     unseen instances (object-wise) from the rest. ``detection``: the calibrated presence threshold and how it
-    was chosen (`perception.calibrate.ScoreCalibration.to_dict`, with ``seg_flip``). Returns the path.
+    was chosen (`perception.calibrate.ScoreCalibration.to_dict`, with ``seg_flip`` and ``presence_rule``).
+    Returns the path.
     """
     net, names = network_and_classes(model, class_names, "save_checkpoint")
     ckpt: dict[str, Any] = {

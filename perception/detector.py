@@ -7,9 +7,18 @@ A checkpoint with a calibrated presence threshold (`perception.calibrate`, chose
 that a class absent from the image is rarely reported) drops objects whose presence (the mean
 probability of their class over their mask, `Detection.presence`) is below it; a checkpoint without one
 reports every object found, as before calibration existed. A checkpoint with a crop verifier
-(`perception.verifier`, trained by `cell verifier`) multiplies each presence by the verifier's probability
-of the class, and its threshold is chosen on that product. A checkpoint whose threshold was chosen with
-``seg_flip`` (the segmentation averaged with its mirror image's, `AttentionGraspNet.encode`) detects with it.
+(`perception.verifier`, trained by `cell verifier`) combines each presence with the verifier's class
+probabilities by its ``presence_rule``, and its threshold is chosen on the result:
+
+- ``product``: the segmentation's presence times the verifier's probability of the class;
+- ``normalised``: the two as independent experts, the product normalised over every class (background
+  included): q_c v_c / sum_k q_k v_k, with q the segmentation's mean class probabilities over the object's
+  mask and v the verifier's. An object the segmentation splits between two look-alike classes (a stapler
+  partly called a spectacle case) but the verifier names keeps a high presence, where the plain product
+  halves it. Without a verifier both rules give the segmentation's presence.
+
+A checkpoint whose threshold was chosen with ``seg_flip`` (the segmentation averaged with its mirror image's,
+`AttentionGraspNet.encode`) or with a presence rule detects with them.
 """
 
 from __future__ import annotations
@@ -32,11 +41,12 @@ from perception.grasp import Detection, GraspRect
 from perception.model import AttentionGraspNet, depth_channels
 from perception.verifier import CropVerifier, verifier_from_entry
 
-__all__ = ["MIN_OBJECT_FRACTION", "Detection", "GraspDetector", "fuse_batchnorm"]
+__all__ = ["MIN_OBJECT_FRACTION", "PRESENCE_RULES", "Detection", "GraspDetector", "fuse_batchnorm"]
 
 log = logging.getLogger(__name__)
 
 MIN_OBJECT_FRACTION = 5e-4  # an object needs this share of the image's pixels (115 px at 480x480)
+PRESENCE_RULES = ("product", "normalised")  # how a verifier's probabilities combine with the segmentation's
 
 
 def fuse_batchnorm(model: nn.Module) -> nn.Module:
@@ -72,6 +82,7 @@ class GraspDetector:
         presence_threshold: float | None = None,
         verifier: CropVerifier | None = None,
         seg_flip: bool = False,
+        presence_rule: str = "product",
     ) -> None:
         net, names = network_and_classes(model, class_names, "GraspDetector")
         if not 0.0 <= min_object_fraction < 1.0:
@@ -101,6 +112,9 @@ class GraspDetector:
         # Segment the mirror image too and average (about one more backbone pass): presences change with it, so a
         # threshold is chosen with the setting it is used with, and the checkpoint records both.
         self.seg_flip = bool(seg_flip)
+        if presence_rule not in PRESENCE_RULES:
+            raise PerceptionError(f"presence_rule must be one of {', '.join(PRESENCE_RULES)}, got {presence_rule!r}")
+        self.presence_rule = presence_rule
 
     @classmethod
     def from_checkpoint(
@@ -112,6 +126,7 @@ class GraspDetector:
         min_object_fraction: float = MIN_OBJECT_FRACTION,
         with_verifier: bool = True,
         seg_flip: bool | None = None,
+        presence_rule: str | None = None,
     ) -> GraspDetector:
         """Load a checkpoint written by `perception.checkpoint.save_checkpoint`.
 
@@ -119,7 +134,8 @@ class GraspDetector:
         ``with_verifier=False`` leaves out a crop verifier the checkpoint holds (and the threshold chosen with it):
         the segmentation's own detections, as `cell verifier` trains a new verifier on; they keep the checkpoint's
         segmentation setting. ``seg_flip``: None keeps the checkpoint's setting (recorded with its threshold; off
-        when it has none), True or False overrides it.
+        when it has none), True or False overrides it. ``presence_rule``: likewise (``product`` when none is
+        recorded), or one of `PRESENCE_RULES`.
         """
         model, ckpt = model_from_checkpoint(path, device=device, expected_class_names=expected_class_names)
         log.info(
@@ -128,6 +144,7 @@ class GraspDetector:
         pre = ckpt.get("preprocess") or {}
         detection = dict(ckpt.get("detection") or {})
         recorded_flip = bool(detection.get("seg_flip", False))
+        recorded_rule = str(detection.get("presence_rule", "product"))
         verifier = None
         if ckpt.get("verifier") and with_verifier:
             verifier = verifier_from_entry(ckpt["verifier"], str(path))
@@ -148,6 +165,7 @@ class GraspDetector:
             input_width_px=pre.get("input_width_px"), info=info,
             presence_threshold=detection.get("presence_threshold"), verifier=verifier,
             seg_flip=recorded_flip if seg_flip is None else seg_flip,
+            presence_rule=recorded_rule if presence_rule is None else presence_rule,
         )
 
     def without_threshold(self) -> GraspDetector:
@@ -180,7 +198,8 @@ class GraspDetector:
             )
             threshold = f"; presence threshold {self.presence_threshold:.3f}{where}"
         if self.verifier is not None:
-            threshold += "; crop verifier (presence = segmentation x verifier)"
+            threshold += ("; crop verifier (presence = segmentation x verifier"
+                          + (", normalised over the classes)" if self.presence_rule == "normalised" else ")"))
         if self.seg_flip:
             threshold += "; segmentation averaged with the mirror image's"
         return (
@@ -276,23 +295,33 @@ class GraspDetector:
         x = self._to_tensor(net_rgb)
         h, w = net_rgb.shape[:2]
         min_px = max(1, round(self.min_object_fraction * h * w))
-        # With a verifier the threshold is on presence x verifier probability (<= presence), so objects below it
-        # on presence alone are dropped before their grasp pass as without one.
-        found, labels = self.model.predict(
-            x, target_class=class_id, min_object_px=min_px, return_labels=True, top_k=top_k,
-            depth_planes=planes, min_presence=self.presence_threshold, seg_flip=self.seg_flip,
+        enc, labels, found = self.model.segment_objects(
+            x, class_id, min_object_px=min_px, depth_planes=planes, seg_flip=self.seg_flip
         )
-        objects = found[0]
-        verified: list[float | None] = [None] * len(objects)
-        if self.verifier is not None and objects:
+        q = {c: p.cpu().numpy() for c, p in found[0].items()}
+        classes = list(q)
+        threshold = self.presence_threshold
+        # Without a verifier, or with the plain product (<= the segmentation's presence), an object below the
+        # threshold on the segmentation's presence alone cannot pass it: dropped before the crops and grasp pass.
+        if threshold is not None and (self.verifier is None or self.presence_rule == "product"):
+            classes = [c for c in classes if q[c][c] >= threshold]
+        presence = {c: float(q[c][c]) for c in classes}
+        verified: dict[int, float | None] = dict.fromkeys(classes)
+        if self.verifier is not None and classes:
             host = None if planes is None else planes[0].cpu().numpy()
-            verified = self.verifier.class_probabilities(
-                net_rgb, None, [np.asarray(o.mask, bool) for o in objects], [o.class_id for o in objects],
+            v = self.verifier.class_distributions(
+                net_rgb, None, [(labels[0] == c).cpu().numpy() for c in classes],
                 planes=None if host is None else (host[0], host[1]),
             )
-        presence = [o.presence if v is None else o.presence * v for o, v in zip(objects, verified, strict=True)]
-        keep = [i for i in range(len(objects))
-                if self.presence_threshold is None or presence[i] >= self.presence_threshold]
+            for c, vc in zip(classes, v, strict=True):
+                verified[c] = float(vc[c])
+                joint = q[c] * vc
+                if self.presence_rule == "normalised":
+                    presence[c] = float(joint[c] / max(float(joint.sum()), 1e-30))
+                else:
+                    presence[c] = float(joint[c])
+        keep = [c for c in classes if threshold is None or presence[c] >= threshold]
+        objects = self.model.object_grasps(enc, labels, 0, keep, presence, top_k=top_k)
         labels_np = labels[0].cpu().numpy()
         inv = 1.0 / scale
 
@@ -300,14 +329,13 @@ class GraspDetector:
             return GraspRect(g.x * inv, g.y * inv, g.angle_rad, g.opening_px * inv, g.jaw_px * inv)
 
         detections = []
-        for i in keep:
-            o = objects[i]
+        for o in objects:
             mask, grasp, alts = o.mask, o.grasp, o.alternatives
             if scale != 1.0:  # back to the frame's pixels
                 mask = cv2.resize(np.asarray(mask, np.uint8), (W, H), interpolation=cv2.INTER_NEAREST).astype(bool)
                 grasp, alts = up(grasp), tuple((sc, up(g)) for sc, g in alts)
             detections.append(
-                Detection(self.class_names[o.class_id], o.score, mask, grasp, alts, presence[i], verified[i])
+                Detection(self.class_names[o.class_id], o.score, mask, grasp, alts, o.presence, verified[o.class_id])
             )
         if scale == 1.0:
             return detections, labels_np

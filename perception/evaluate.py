@@ -86,6 +86,7 @@ class Collected:
     confusion: np.ndarray | None = None  # (K, K) rows = truth; None when no image had a mask
     latencies_ms: list[float] = field(default_factory=list)
     seg_flip: bool = False  # the detector segmented with the mirror image averaged in (`GraspDetector.seg_flip`)
+    presence_rule: str = "product"  # how its presences combine a verifier's (`GraspDetector.presence_rule`)
 
 
 def as_detector(
@@ -126,7 +127,7 @@ def collect(
         raise PerceptionError("evaluate got an empty dataset")
     seen_set = set(det.info.get("training_objects") or [])
     instance_of = dataset.object_id if seen_set and getattr(dataset, "has_object_ids", False) else None
-    out = Collected(class_names=list(det.class_names), seg_flip=raw.seg_flip)
+    out = Collected(class_names=list(det.class_names), seg_flip=raw.seg_flip, presence_rule=raw.presence_rule)
     for i in tqdm(range(n), desc="evaluate", disable=not progress, leave=False):
         s = dataset[i]
         depth = None

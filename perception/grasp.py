@@ -228,8 +228,8 @@ class Detection:
     # The next-best grasps on the same object as (score, GraspRect), best first (`top_k` > 1).
     alternatives: tuple[tuple[float, GraspRect], ...] = ()
     # How sure the segmentation is that the object is of this class: the mean probability of the class over
-    # its mask, in [0, 1], times `verifier_probability` when the checkpoint has a crop verifier. The calibrated
-    # threshold (`perception.calibrate`) is compared with it.
+    # its mask, in [0, 1], combined with the crop verifier's probabilities when the checkpoint has one (by the
+    # detector's `presence_rule`). The calibrated threshold (`perception.calibrate`) is compared with it.
     presence: float = 1.0
     # The crop verifier's probability of this class (`perception.verifier`); None without a verifier.
     verifier_probability: float | None = None

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -531,6 +532,90 @@ class AttentionGraspNet(nn.Module):
 
     # --- inference --------------------------------------------------------------------------------
     @torch.inference_mode()
+    def segment_objects(
+        self,
+        images: torch.Tensor,
+        target_class: int | None = None,
+        *,
+        min_object_px: int = 1,
+        depth_m: torch.Tensor | None = None,
+        depth_planes: torch.Tensor | None = None,
+        seg_flip: bool = False,
+    ) -> tuple[dict[str, Any], torch.Tensor, list[dict[int, torch.Tensor]]]:
+        """The first stage of `predict`: segment, and find the objects (classes with at least ``min_object_px``
+        predicted pixels; with ``target_class`` only that one). Returns the encoding (for `object_grasps`), the
+        labels (B, H, W) long, and per image {class id: (K,) float the mean softmax over that object's mask},
+        whose own entry is the object's presence."""
+        if target_class is not None and not 0 < int(target_class) < self.n_classes:
+            raise PerceptionError(f"target_class {target_class} is out of range 1..{self.n_classes - 1}")
+        enc = self.encode(images, depth_m, depth_planes=depth_planes, seg_flip=seg_flip)
+        H, W = enc["size"]
+        seg_logits = enc["seg_logits_padded"][:, :, :H, :W]
+        labels_all = seg_labels(seg_logits)  # (B, H, W)
+        found: list[dict[int, torch.Tensor]] = []
+        for b in range(labels_all.shape[0]):
+            labels = labels_all[b]
+            counts = torch.bincount(labels.reshape(-1), minlength=self.n_classes)
+            wanted = range(1, self.n_classes) if target_class is None else (int(target_class),)
+            # The softmax over the object's own pixels only: objects cover a few per cent of the image, and one
+            # over all of it cost ~10 ms on the CPU.
+            probs = {}
+            for c in wanted:
+                if int(counts[c]) >= max(1, min_object_px):
+                    rows, cols = (labels == c).nonzero(as_tuple=True)
+                    probs[c] = torch.softmax(seg_logits[b][:, rows, cols].float(), 0).mean(1)
+            found.append(probs)
+        return enc, labels_all, found
+
+    @torch.inference_mode()
+    def object_grasps(
+        self,
+        enc: dict[str, Any],
+        labels: torch.Tensor,
+        b: int,
+        classes: Sequence[int],
+        presence: dict[int, float],
+        *,
+        top_k: int = 1,
+    ) -> list[ObjectGrasp]:
+        """The second stage of `predict`: the grasps of image ``b``'s objects ``classes`` (labels: the (B, H, W)
+        labels of `segment_objects`), each from its own attention pass, sorted by descending score; objects with
+        no grasp on their mask are left out. ``presence``: what each `ObjectGrasp` reports."""
+        if not classes:
+            return []
+        H, W = enc["size"]
+        Hp, Wp = enc["padded"]
+        lab = labels[b]
+        feats = enc["features"][b : b + 1]
+        if self.attention:
+            masks = torch.stack([(lab == c) for c in classes]).float()  # (K, H, W)
+            masks = nnf.pad(masks, (0, Wp - W, 0, Hp - H))
+            out = self.grasp_outputs(feats.expand(len(classes), -1, -1, -1), self.level_mask(masks))
+        else:
+            out = self.grasp_outputs(feats, None)
+        out = {k: self._over_image(v, H, W) for k, v in out.items()}
+        found = []
+        for k, c in enumerate(classes):
+            i = k if self.attention else 0
+            dec = decode_grasp_maps(
+                out["grasp_offsets"][i],
+                out["angle_logits"][i],
+                out["score_logits"][i, 0],
+                stride=self.grasp_stride,
+                size_ref_px=self.size_ref_px,
+            )
+            ranked = ranked_grasps_on_class(dec, lab, c, max(1, top_k))
+            if not ranked:
+                continue
+            score, rect = ranked[0]
+            found.append(
+                ObjectGrasp(class_id=c, score=score, mask=(lab == c).cpu().numpy(), grasp=rect,
+                            alternatives=tuple(ranked[1:]), presence=float(presence[c]))
+            )
+        found.sort(key=lambda o: -o.score)
+        return found
+
+    @torch.inference_mode()
     def predict(
         self,
         images: torch.Tensor,
@@ -552,70 +637,20 @@ class AttentionGraspNet(nn.Module):
         A grasp belongs to an object when its decoded centre lies on that class in the predicted
         segmentation; each object keeps its highest-scoring such grasp (and with ``top_k`` > 1 the next
         best ones as `alternatives`, for re-planning when the best is unreachable). Objects with no such
-        grasp are left out. Returns, per image, a list of `ObjectGrasp` sorted by descending score;
-        with ``return_labels`` also the predicted segmentation (B, H, W) long. depth_m or depth_planes, and
-        seg_flip: as for `encode`.
+        grasp, or (``min_presence``) a presence below it, are left out. Returns, per image, a list of
+        `ObjectGrasp` sorted by descending score; with ``return_labels`` also the predicted segmentation
+        (B, H, W) long. depth_m or depth_planes, and seg_flip: as for `encode`. `segment_objects` and
+        `object_grasps` are its two stages.
         """
-        if target_class is not None and not 0 < int(target_class) < self.n_classes:
-            raise PerceptionError(f"target_class {target_class} is out of range 1..{self.n_classes - 1}")
-        enc = self.encode(images, depth_m, depth_planes=depth_planes, seg_flip=seg_flip)
-        H, W = enc["size"]
-        Hp, Wp = enc["padded"]
-        seg_logits = enc["seg_logits_padded"][:, :, :H, :W]
-        labels_all = seg_labels(seg_logits)  # (B, H, W)
+        enc, labels_all, probs = self.segment_objects(
+            images, target_class, min_object_px=min_object_px, depth_m=depth_m, depth_planes=depth_planes,
+            seg_flip=seg_flip,
+        )
         results: list[list[ObjectGrasp]] = []
-        for b in range(labels_all.shape[0]):
-            labels = labels_all[b]
-            counts = torch.bincount(labels.reshape(-1), minlength=self.n_classes)
-            if target_class is None:
-                classes = [c for c in range(1, self.n_classes) if int(counts[c]) >= max(1, min_object_px)]
-            else:
-                classes = (
-                    [int(target_class)] if int(counts[int(target_class)]) >= max(1, min_object_px) else []
-                )
-            if not classes:
-                results.append([])
-                continue
-            # p(class) = 1 / sum_k exp(logit_k - logit_class), averaged over the object's own pixels only:
-            # objects cover a few per cent of the image, and a softmax over all of it cost ~10 ms on the CPU.
-            presence = {}
-            for c in classes:
-                rows, cols = (labels == c).nonzero(as_tuple=True)
-                on = seg_logits[b][:, rows, cols].float()  # (K, n)
-                presence[c] = float((1.0 / torch.exp(on - on[c]).sum(0)).mean())
-            if min_presence is not None:
-                classes = [c for c in classes if presence[c] >= min_presence]
-                if not classes:
-                    results.append([])
-                    continue
-            feats = enc["features"][b : b + 1]
-            if self.attention:
-                masks = torch.stack([(labels == c) for c in classes]).float()  # (K, H, W)
-                masks = nnf.pad(masks, (0, Wp - W, 0, Hp - H))
-                out = self.grasp_outputs(feats.expand(len(classes), -1, -1, -1), self.level_mask(masks))
-            else:
-                out = self.grasp_outputs(feats, None)
-            out = {k: self._over_image(v, H, W) for k, v in out.items()}
-            found = []
-            for k, c in enumerate(classes):
-                i = k if self.attention else 0
-                dec = decode_grasp_maps(
-                    out["grasp_offsets"][i],
-                    out["angle_logits"][i],
-                    out["score_logits"][i, 0],
-                    stride=self.grasp_stride,
-                    size_ref_px=self.size_ref_px,
-                )
-                ranked = ranked_grasps_on_class(dec, labels, c, max(1, top_k))
-                if not ranked:
-                    continue
-                score, rect = ranked[0]
-                found.append(
-                    ObjectGrasp(class_id=c, score=score, mask=(labels == c).cpu().numpy(), grasp=rect,
-                                alternatives=tuple(ranked[1:]), presence=presence[c])
-                )
-            found.sort(key=lambda o: -o.score)
-            results.append(found)
+        for b, found in enumerate(probs):
+            presence = {c: float(p[c]) for c, p in found.items()}
+            classes = [c for c in found if min_presence is None or presence[c] >= min_presence]
+            results.append(self.object_grasps(enc, labels_all, b, classes, presence, top_k=top_k))
         if return_labels:
             return results, labels_all
         return results

@@ -175,19 +175,19 @@ class CropVerifier(nn.Module):
         return self.head(torch.cat([h, (log_side[:, None] - 3.5)], 1))
 
     @torch.no_grad()
-    def class_probabilities(
+    def class_distributions(
         self,
         rgb: np.ndarray,
         depth_m: np.ndarray | None,
         masks: Sequence[np.ndarray],
-        class_ids: Sequence[int],
         *,
         planes: tuple[np.ndarray, np.ndarray] | None = None,
-    ) -> list[float]:
-        """The probability of class_ids[i] for the object under masks[i] in one image (network-input pixels).
-        `planes`: the `depth_planes` of depth_m when the caller has them already (then depth_m may be None)."""
+    ) -> np.ndarray:
+        """(N, n_classes) float: the probability of every class (0: no object) for the object under masks[i] in
+        one image (network-input pixels). `planes`: the `depth_planes` of depth_m when the caller has them already
+        (then depth_m may be None)."""
         if not masks:
-            return []
+            return np.zeros((0, self.n_classes), np.float32)
         if self.input != "rgbd":
             planes = None
         elif planes is None:
@@ -198,7 +198,19 @@ class CropVerifier(nn.Module):
         dev = next(self.parameters()).device
         x = _to_input(np.stack([v[0] for v in views]), np.stack([v[1] for v in views]), self.input == "rgbd")
         z = torch.tensor([v[2] for v in views], dtype=torch.float32)
-        p = torch.softmax(self(x.to(dev), z.to(dev)), 1).cpu().numpy()
+        return torch.softmax(self(x.to(dev), z.to(dev)), 1).cpu().numpy()
+
+    def class_probabilities(
+        self,
+        rgb: np.ndarray,
+        depth_m: np.ndarray | None,
+        masks: Sequence[np.ndarray],
+        class_ids: Sequence[int],
+        *,
+        planes: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> list[float]:
+        """The probability of class_ids[i] for the object under masks[i] (`class_distributions`)."""
+        p = self.class_distributions(rgb, depth_m, masks, planes=planes)
         return [float(p[i, int(c)]) for i, c in enumerate(class_ids)]
 
 

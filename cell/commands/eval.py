@@ -38,13 +38,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="segment the mirror image too and average the two (about one more backbone pass); default: "
                         "the checkpoint's setting, recorded with its threshold. With --set-threshold it is stored "
                         "with the threshold chosen")
+    p.add_argument("--presence-rule", choices=("product", "normalised"),
+                   help="how a crop verifier's class probabilities combine with the segmentation's: their product, "
+                        "or that product normalised over the classes; default: the checkpoint's rule, recorded with "
+                        "its threshold. With --set-threshold it is stored with the threshold chosen")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
 def main(args: argparse.Namespace) -> int:
     return run(args.checkpoint, args.data, split=args.split, max_images=args.max_images, device=args.device,
                as_json=args.json, set_threshold=args.set_threshold, max_false_per_100=args.max_false_per_100,
-               seg_flip=None if args.seg_flip is None else args.seg_flip == "on")
+               seg_flip=None if args.seg_flip is None else args.seg_flip == "on", presence_rule=args.presence_rule)
 
 
 def run(
@@ -58,10 +62,11 @@ def run(
     set_threshold: bool = False,
     max_false_per_100: float | None = None,
     seg_flip: bool | None = None,
+    presence_rule: str | None = None,
 ) -> int:
     """Evaluate `checkpoint` (None: the shipped one) on the dataset folder `data` and print the tables
     (or one JSON object); with `set_threshold` first choose its presence threshold on `data` and store it, with
-    the `seg_flip` it was chosen with (None: the checkpoint's setting)."""
+    the `seg_flip` and `presence_rule` it was chosen with (None: the checkpoint's settings)."""
     from cell.config import shipped_checkpoint_path
     from perception.calibrate import MAX_FALSE_PER_100_IMAGES, choose_threshold
     from perception.checkpoint import store_detection
@@ -72,12 +77,18 @@ def run(
 
     ckpt = Path(checkpoint) if checkpoint else shipped_checkpoint_path()
     device = resolve_device(device)
-    det = GraspDetector.from_checkpoint(ckpt, device=device, seg_flip=seg_flip)
-    recorded = bool((det.info.get("detection") or {}).get("seg_flip", False))
-    if det.presence_threshold is not None and det.seg_flip != recorded and not set_threshold:
-        log.warning("the checkpoint's presence threshold was chosen with --seg-flip %s; the figures at it with "
-                    "--seg-flip %s are not what it was chosen for", "on" if recorded else "off",
-                    "on" if det.seg_flip else "off")
+    det = GraspDetector.from_checkpoint(ckpt, device=device, seg_flip=seg_flip, presence_rule=presence_rule)
+    recorded = det.info.get("detection") or {}
+    if det.presence_threshold is not None and not set_threshold:
+        was_flip = bool(recorded.get("seg_flip", False))
+        if det.seg_flip != was_flip:
+            log.warning("the checkpoint's presence threshold was chosen with --seg-flip %s; the figures at it with "
+                        "--seg-flip %s are not what it was chosen for", "on" if was_flip else "off",
+                        "on" if det.seg_flip else "off")
+        was_rule = str(recorded.get("presence_rule", "product"))
+        if det.verifier is not None and det.presence_rule != was_rule:
+            log.warning("the checkpoint's presence threshold was chosen with --presence-rule %s; the figures at it "
+                        "with --presence-rule %s are not what it was chosen for", was_rule, det.presence_rule)
     ds = open_dataset(data, split, load_depth=det.needs_depth)
     collected = collect(det, ds, max_images=max_images, progress=not as_json)
     threshold = det.presence_threshold
@@ -92,6 +103,7 @@ def run(
     res["data"] = str(data)
     res["split"] = split
     res["seg_flip"] = det.seg_flip
+    res["presence_rule"] = det.presence_rule
     if calibration is not None:
         res["calibration"] = calibration.to_dict()
     if as_json:

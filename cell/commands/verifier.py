@@ -299,7 +299,9 @@ def run(
         print(f"no --choose: the checkpoint has no presence threshold and reports every detection; {later}")
         return 0
     try:
-        verified = GraspDetector.from_checkpoint(out, seg_flip=seg_flip)
+        # The threshold is chosen with the source's recorded presence rule too (`cell eval --set-threshold
+        # --presence-rule` chooses it again with the other).
+        verified = GraspDetector.from_checkpoint(out, seg_flip=seg_flip, presence_rule=det.presence_rule)
         limit = MAX_FALSE_PER_100_IMAGES if max_false_per_100 is None else max_false_per_100
         cal = choose_threshold(collect(verified, held_out, progress=progress), limit, data=f"{choose} (all)")
         store_detection(out, cal.to_dict())

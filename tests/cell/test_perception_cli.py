@@ -497,10 +497,11 @@ def _stopping_after_first_epoch(train):
     return stopped
 
 
-def test_verifier_writes_the_checkpoint_with_its_threshold(rgbd_checkpoint, synth_dir, tmp_path, capsys):
+def test_verifier_writes_the_checkpoint_with_its_threshold(rgbd_checkpoint, synth_dir, tmp_path, capsys, caplog):
     """`cell verifier` crops the objects and detections, trains, writes a new checkpoint holding the verifier and
     the command, chooses its threshold on --choose, and leaves the source checkpoint as it was."""
-    from perception.checkpoint import load_checkpoint
+    from perception.checkpoint import load_checkpoint, store_detection
+    from perception.detector import GraspDetector
 
     source = load_checkpoint(rgbd_checkpoint)
     out = tmp_path / "v" / "verified.pt"
@@ -520,22 +521,36 @@ def test_verifier_writes_the_checkpoint_with_its_threshold(rgbd_checkpoint, synt
     assert not out.with_name(out.name + ".partial").exists()
     assert main(["eval", "--checkpoint", str(out), "--data", str(synth_dir), "--max-images", "2"]) == 0
     assert "crop verifier" in capsys.readouterr().out
+    # The normalised rule: chosen and stored with the threshold, used by the checkpoint's detector, and a warning
+    # when the figures are asked for with the other rule.
+    assert main(["eval", "--checkpoint", str(out), "--data", str(synth_dir), "--set-threshold",
+                 "--presence-rule", "normalised", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["presence_rule"] == "normalised" and res["calibration"]["presence_rule"] == "normalised"
+    assert load_checkpoint(out)["detection"]["presence_rule"] == "normalised"
+    assert GraspDetector.from_checkpoint(out).presence_rule == "normalised"
+    store_detection(out, {"presence_threshold": 0.5, "presence_rule": "normalised"})  # one there is to warn about
+    assert main(["eval", "--checkpoint", str(out), "--data", str(synth_dir), "--presence-rule", "product",
+                 "--json"]) == 0
+    assert "chosen with --presence-rule normalised" in caplog.text
 
 
-def test_verifier_crops_and_chooses_with_the_checkpoints_mirror_setting(rgbd_checkpoint, synth_dir, tmp_path,
+def test_verifier_crops_and_chooses_with_the_checkpoints_mirror_setting_and_rule(rgbd_checkpoint, synth_dir, tmp_path,
                                                                        capsys):
     """A checkpoint whose detector segments with the mirror image (its record's seg_flip) gives the verifier
-    crops of those detections, and the threshold chosen for the new checkpoint is stored with the setting."""
+    crops of those detections, and the threshold chosen for the new checkpoint is stored with the setting and with
+    the source's presence rule."""
     from perception.checkpoint import load_checkpoint, store_detection
     from perception.detector import GraspDetector
 
     source = tmp_path / "flip.pt"
     shutil.copy(rgbd_checkpoint, source)
-    store_detection(source, {"presence_threshold": 0.5, "seg_flip": True})
+    store_detection(source, {"presence_threshold": 0.5, "seg_flip": True, "presence_rule": "normalised"})
     out = tmp_path / "verified.pt"
     assert main(_verifier_args(source, synth_dir, out, "--choose", str(synth_dir), "--widths", "8,8,16,24")) == 0
     assert "segmented with the mirror image" in capsys.readouterr().out
     assert load_checkpoint(out)["detection"]["seg_flip"] is True
+    assert load_checkpoint(out)["detection"]["presence_rule"] == "normalised"  # the source's rule, kept
     assert GraspDetector.from_checkpoint(out).seg_flip
 
 

@@ -182,6 +182,43 @@ def test_detector_thresholds_presence_times_the_verifiers_probability(tmp_path) 
     assert len(GraspDetector.from_checkpoint(base).detect(rgb, depth_m=depth)) == 1
 
 
+def test_the_normalised_rule_treats_segmentation_and_verifier_as_independent_experts(tmp_path) -> None:
+    """presence_rule "normalised": presence = q_c v_c / sum_k q_k v_k over every class (background too), with q the
+    segmentation's mean class probabilities over the mask and v the verifier's; a threshold above the
+    segmentation's own presence can then still keep an object the verifier is sure of, which the product drops.
+    The rule is read from the checkpoint's record (product when none), and an unknown one is one line."""
+    base = save_checkpoint(tmp_path / "c.pt", model=_mouse_everywhere(), class_names=CLASSES)
+    v = [0.05, 0.05, 0.85, 0.05]
+    verifier = _sure_of(v)
+    out = with_verifier(base, tmp_path / "v.pt", {"config": verifier.config, "state_dict": verifier.state_dict(),
+                                                   "command": "cell verifier ..."})
+    rng = np.random.default_rng(1)
+    rgb = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    depth = (0.6 + 0.01 * rng.random((48, 64))).astype(np.float32)
+    e2 = math.exp(2)
+    q = [1 / (e2 + 3), 1 / (e2 + 3), e2 / (e2 + 3), 1 / (e2 + 3)]  # every pixel: the same softmax
+    joint = [a * b for a, b in zip(q, v, strict=True)]
+    expected = joint[2] / sum(joint)
+    assert expected > q[2]  # the verifier's agreement raises it above the segmentation's own 0.711
+    assert GraspDetector.from_checkpoint(out).presence_rule == "product"
+    found = GraspDetector.from_checkpoint(out, presence_rule="normalised").detect(rgb, depth_m=depth)
+    assert [d.class_name for d in found] == ["mouse"]
+    assert found[0].presence == pytest.approx(expected, rel=1e-4)
+    assert found[0].verifier_probability == pytest.approx(0.85, rel=1e-4)
+    store_detection(out, {"presence_threshold": 0.8, "presence_rule": "normalised"})
+    det = GraspDetector.from_checkpoint(out)
+    assert det.presence_rule == "normalised" and "normalised" in det.describe()
+    assert len(det.detect(rgb, depth_m=depth)) == 1  # 0.91 >= 0.8, though the segmentation alone says 0.711
+    assert GraspDetector.from_checkpoint(out, presence_rule="product").detect(rgb, depth_m=depth) == []  # 0.60
+    # Without a verifier both rules are the segmentation's presence.
+    store_detection(base, {"presence_threshold": 0.7, "presence_rule": "normalised"})
+    alone = GraspDetector.from_checkpoint(base).detect(rgb, depth_m=depth)
+    assert len(alone) == 1 and alone[0].presence == pytest.approx(q[2], rel=1e-4)
+    store_detection(out, {"presence_threshold": 0.5, "presence_rule": "max"})
+    with pytest.raises(PerceptionError, match="presence_rule must be one of product, normalised"):
+        GraspDetector.from_checkpoint(out)
+
+
 def test_a_frame_s_depth_channels_are_computed_once_for_network_and_verifier(tmp_path, monkeypatch) -> None:
     """The detector hands the network and the verifier the same depth channels, computed once per frame; the
     verifier given them gives what it gives from the depth itself."""
