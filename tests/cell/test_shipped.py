@@ -109,8 +109,8 @@ def test_family_checkpoint_is_rgbd_and_says_how_it_was_made():
     """The family checkpoint beside the default one: RGB-D, started from the default checkpoint's weights,
     its last phase trained on family instances from the training seed range only (the held-out sets draw
     theirs from 1000000 up), with a crop verifier trained by `cell verifier` and a presence threshold chosen
-    on held-out images with it and with the segmentation averaged with the mirror image's (seg_flip), which
-    its detector then does too."""
+    on held-out images with it, with the segmentation averaged with the mirror image's (seg_flip) and the
+    normalised presence rule, which its detector then uses too."""
     path = shipped_checkpoint_path().with_name(FAMILIES)
     assert path.stat().st_size <= 30 * 1024 * 1024
     ck = load_checkpoint(path)
@@ -120,8 +120,10 @@ def test_family_checkpoint_is_rgbd_and_says_how_it_was_made():
     assert len(seeds) > 1000 and max(seeds) < 1_000_000
     assert ck["verifier"]["command"].startswith("cell verifier") and ck["verifier"]["config"]["input"] == "rgbd"
     assert "fam-val-mixed3" in ck["detection"]["data"] and ck["detection"]["seg_flip"] is True
+    assert ck["detection"]["presence_rule"] == "normalised"
     det = GraspDetector.from_checkpoint(path)
     assert det.needs_depth and det.presence_threshold is not None and det.verifier is not None and det.seg_flip
+    assert det.presence_rule == "normalised"
 
 
 def test_family_checkpoint_finds_a_novel_instance_in_a_randomised_scene():
