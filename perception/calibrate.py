@@ -8,12 +8,12 @@ which there are at most ``max_false_per_100_images`` (default 1) false detection
 overall, and per class per 100 images that do not hold that class -- the smallest, so that as many
 true objects as possible are still reported (the recall before and after is recorded beside it).
 
-The score thresholded is a detection's presence (`Detection.presence`): the mean probability the
-segmentation gives its class over its mask, times the crop verifier's probability of the class when the
-checkpoint has one (`perception.verifier`). The grasp score cannot serve: on the shipped checkpoint's
-held-out scenes false detections (mostly an object in an unseen tint labelled as another class) had
-grasp scores as high as true ones, so a grasp-score threshold meeting the target kept under 10 % of
-the true objects, while the presence of false detections stayed below that of nearly every true one.
+The score thresholded is a detection's presence (`Detection.presence`): the mean probability the segmentation gives
+its class over its mask, combined with the crop verifier's probabilities when the checkpoint has one
+(`perception.verifier`; by the detector's presence rule, `perception.detector`). The grasp score cannot serve: on
+the shipped checkpoint's held-out scenes false detections (mostly an object in an unseen tint labelled as another
+class) had grasp scores as high as true ones, so a grasp-score threshold meeting the target kept under 10 % of the
+true objects, while the presence of false detections stayed below that of nearly every true one.
 
 One threshold serves every class. Thresholds per class were tried on the family checkpoint's
 held-out scenes and not kept: chosen on 200 images to the same target (the largest recall for at most
@@ -38,7 +38,9 @@ points on the multi-object sets but let 1.33 false detections per 100 images thr
 it was not kept either: the model's class separation, not the score, sets the gap. With a crop verifier,
 fusing the segmentation's mean class distribution over the mask with the verifier's (their product,
 normalised over the classes) instead of multiplying the detected class's two probabilities lost 1.9
-points on the set the threshold is chosen on while gaining 4.8 on the other, so the product stays.
+points on the set the threshold is chosen on while gaining 4.8 on the other, so the product stayed then;
+with the segmentation averaged with the mirror image's it led on all three choice sets at every
+false-detection rate measured, and the family checkpoint ships it (the ``normalised`` presence rule).
 
 `cell train` chooses it on its validation split at the end of training and stores it in the best
 checkpoint (``detection``); `cell eval --set-threshold` chooses it on another data set and stores it.

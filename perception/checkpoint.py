@@ -3,9 +3,10 @@
 Contents: ``format`` (version), ``state_dict`` (model weights), ``model_config`` (the resolved
 config, see `perception.model.resolve_config`), ``class_names`` (index 0 = background),
 ``metrics``, ``command`` (the command line that trained it), ``seed``, ``epoch``, optionally
-``detection`` (the calibrated presence threshold, see `perception.calibrate`, and ``seg_flip``, whether
-it was chosen with the mirror image's segmentation averaged in, which the detector then does too; a checkpoint
-without one reports every detection), optionally ``verifier`` (a crop verifier, `perception.verifier`) and, for
+``detection`` (the calibrated presence threshold, see `perception.calibrate`; ``seg_flip``, whether
+it was chosen with the mirror image's segmentation averaged in, and ``presence_rule``, how a verifier's
+probabilities were combined, which the detector then does too; a checkpoint without a threshold reports every
+detection), optionally ``verifier`` (a crop verifier, `perception.verifier`) and, for
 resuming, ``optimizer`` / ``scheduler`` / ``scaler`` state dicts.
 Saved atomically (write to a temporary file beside the target, then `os.replace`), loaded with
 ``torch.load(weights_only=True)`` so a checkpoint cannot run code.
@@ -176,9 +177,13 @@ def store_detection(path: str | Path, detection: dict[str, Any]) -> Path:
 def with_verifier(source: str | Path, path: str | Path, verifier: dict[str, Any]) -> Path:
     """Write the checkpoint at `source` to `path` (atomically) with a crop verifier (``verifier``: ``config``,
     ``state_dict`` and plain ``metrics``, ``command``, see `perception.verifier`) in place of any it had.
-    Its presence threshold is dropped: it was chosen on another score and must be chosen again."""
+    Its presence threshold is dropped: it was chosen on another score and must be chosen again. How the source's
+    detector segments and combines presences (``seg_flip``, ``presence_rule``) is kept, so that a threshold chosen
+    later (`cell eval --set-threshold`) is chosen with them."""
     ckpt = load_checkpoint(source)
-    ckpt.pop("detection", None)
+    settings = {k: v for k, v in (ckpt.pop("detection", None) or {}).items() if k in ("seg_flip", "presence_rule")}
+    if settings:
+        ckpt["detection"] = settings
     ckpt["verifier"] = {
         "config": _plain(verifier["config"]),
         "state_dict": {k: v.detach().cpu() for k, v in verifier["state_dict"].items()},

@@ -11,11 +11,11 @@ reports every object found, as before calibration existed. A checkpoint with a c
 probabilities by its ``presence_rule``, and its threshold is chosen on the result:
 
 - ``product``: the segmentation's presence times the verifier's probability of the class;
-- ``normalised``: the two as independent experts, the product normalised over every class (background
-  included): q_c v_c / sum_k q_k v_k, with q the segmentation's mean class probabilities over the object's
-  mask and v the verifier's. An object the segmentation splits between two look-alike classes (a stapler
-  partly called a spectacle case) but the verifier names keeps a high presence, where the plain product
-  halves it. Without a verifier both rules give the segmentation's presence.
+- ``normalised``: the two class distributions multiplied and normalised over every class (background included; a
+  product of experts with a flat class prior): q_c v_c / sum_k q_k v_k, with q the segmentation's mean class
+  probabilities over the object's mask and v the verifier's. An object the segmentation splits between two
+  look-alike classes (a stapler partly called a spectacle case) but the verifier names keeps a high presence, where
+  the plain product halves it. Without a verifier both rules give the segmentation's presence.
 
 A checkpoint whose threshold was chosen with ``seg_flip`` (the segmentation averaged with its mirror image's,
 `AttentionGraspNet.encode`) or with a presence rule detects with them.
@@ -145,11 +145,17 @@ class GraspDetector:
         detection = dict(ckpt.get("detection") or {})
         recorded_flip = bool(detection.get("seg_flip", False))
         recorded_rule = str(detection.get("presence_rule", "product"))
+        if recorded_rule not in PRESENCE_RULES:
+            raise PerceptionError(
+                f"{path}: its detection record names the presence rule {recorded_rule!r}, not one of "
+                f"{', '.join(PRESENCE_RULES)}; choose its threshold again with `cell eval --checkpoint {path} --data "
+                "HELD_OUT --set-threshold --presence-rule product|normalised`"
+            )
         verifier = None
         if ckpt.get("verifier") and with_verifier:
             verifier = verifier_from_entry(ckpt["verifier"], str(path))
         elif ckpt.get("verifier"):
-            detection = {}  # chosen on presence x verifier, it means nothing for presence alone
+            detection = {}  # chosen on presences with the verifier, it means nothing for presence alone
         info = {
             "backbone": ckpt["model_config"].get("backbone"),
             "epoch": ckpt.get("epoch"),
@@ -299,29 +305,38 @@ class GraspDetector:
             x, class_id, min_object_px=min_px, depth_planes=planes, seg_flip=self.seg_flip
         )
         q = {c: p.cpu().numpy() for c, p in found[0].items()}
-        classes = list(q)
+        presence = {c: float(q[c][c]) for c in q}
         threshold = self.presence_threshold
-        # Without a verifier, or with the plain product (<= the segmentation's presence), an object below the
-        # threshold on the segmentation's presence alone cannot pass it: dropped before the crops and grasp pass.
-        if threshold is not None and (self.verifier is None or self.presence_rule == "product"):
-            classes = [c for c in classes if q[c][c] >= threshold]
-        presence = {c: float(q[c][c]) for c in classes}
-        verified: dict[int, float | None] = dict.fromkeys(classes)
-        if self.verifier is not None and classes:
-            host = None if planes is None else planes[0].cpu().numpy()
-            v = self.verifier.class_distributions(
-                net_rgb, None, [(labels[0] == c).cpu().numpy() for c in classes],
-                planes=None if host is None else (host[0], host[1]),
-            )
-            for c, vc in zip(classes, v, strict=True):
-                verified[c] = float(vc[c])
-                joint = q[c] * vc
-                if self.presence_rule == "normalised":
-                    presence[c] = float(joint[c] / max(float(joint.sum()), 1e-30))
-                else:
-                    presence[c] = float(joint[c])
-        keep = [c for c in classes if threshold is None or presence[c] >= threshold]
-        objects = self.model.object_grasps(enc, labels, 0, keep, presence, top_k=top_k)
+        host = None if planes is None or self.verifier is None else planes[0].cpu().numpy()
+        crop_planes = None if host is None else (host[0], host[1])
+        verified: dict[int, float | None] = dict.fromkeys(q)
+        if self.verifier is None or self.presence_rule == "product":
+            # The product is at most the segmentation's presence, so an object below the threshold on that alone
+            # cannot pass it: dropped before the grasp pass; the others' crops are then verified in score order.
+            classes = [c for c in q if threshold is None or presence[c] >= threshold]
+            objects = self.model.object_grasps(enc, labels, 0, classes, presence, top_k=top_k)
+            if self.verifier is not None and objects:
+                probs = self.verifier.class_probabilities(
+                    net_rgb, None, [np.asarray(o.mask, bool) for o in objects], [o.class_id for o in objects],
+                    planes=crop_planes,
+                )
+                for o, p in zip(objects, probs, strict=True):
+                    verified[o.class_id], presence[o.class_id] = p, o.presence * p
+        else:
+            # Normalised: the verifier's agreement can raise an object above its segmentation's presence, so every
+            # object found is verified, and only those at the threshold go on to the grasp pass.
+            classes = list(q)
+            if classes:
+                dists = self.verifier.class_distributions(
+                    net_rgb, None, [(labels[0] == c).cpu().numpy() for c in classes], planes=crop_planes
+                )
+                for c, v in zip(classes, dists, strict=True):
+                    joint = q[c].astype(np.float64) * v.astype(np.float64)
+                    verified[c] = float(v[c])
+                    presence[c] = float(joint[c] / max(float(joint.sum()), 1e-300))
+            kept = [c for c in classes if threshold is None or presence[c] >= threshold]
+            objects = self.model.object_grasps(enc, labels, 0, kept, presence, top_k=top_k)
+        objects = [o for o in objects if threshold is None or presence[o.class_id] >= threshold]
         labels_np = labels[0].cpu().numpy()
         inv = 1.0 / scale
 
@@ -334,9 +349,8 @@ class GraspDetector:
             if scale != 1.0:  # back to the frame's pixels
                 mask = cv2.resize(np.asarray(mask, np.uint8), (W, H), interpolation=cv2.INTER_NEAREST).astype(bool)
                 grasp, alts = up(grasp), tuple((sc, up(g)) for sc, g in alts)
-            detections.append(
-                Detection(self.class_names[o.class_id], o.score, mask, grasp, alts, o.presence, verified[o.class_id])
-            )
+            detections.append(Detection(self.class_names[o.class_id], o.score, mask, grasp, alts,
+                                        presence[o.class_id], verified[o.class_id]))
         if scale == 1.0:
             return detections, labels_np
         labels_full = cv2.resize(labels_np.astype(np.int32), (W, H), interpolation=cv2.INTER_NEAREST)

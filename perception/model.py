@@ -563,7 +563,12 @@ class AttentionGraspNet(nn.Module):
             for c in wanted:
                 if int(counts[c]) >= max(1, min_object_px):
                     rows, cols = (labels == c).nonzero(as_tuple=True)
-                    probs[c] = torch.softmax(seg_logits[b][:, rows, cols].float(), 0).mean(1)
+                    on = seg_logits[b][:, rows, cols].float()  # (K, n)
+                    p = torch.softmax(on, 0).mean(1)
+                    # Its own class as 1 / sum_k exp(logit_k - logit_c), the presence's form before the
+                    # distribution was kept, so that a threshold chosen then meets the same value to the bit.
+                    p[c] = (1.0 / torch.exp(on - on[c]).sum(0)).mean()
+                    probs[c] = p
             found.append(probs)
         return enc, labels_all, found
 

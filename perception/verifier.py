@@ -6,8 +6,9 @@ swapped between classes at that scale, and a threshold on presence alone cannot 
 true object. The verifier is a small CNN that sees one detection at a time: the image, depth and the
 detection's mask cropped around the mask and scaled to `crop_px` (so every object fills the crop), plus the
 crop's side in network-input pixels (the object's size), and gives a probability per class (0 = no object).
-With a verifier a detection's presence is the segmentation's presence times the verifier's probability of
-the detected class, and the checkpoint's presence threshold is chosen on that product.
+With a verifier a detection's presence combines the segmentation's with the verifier's probabilities by the
+detector's presence rule (`perception.detector`: their product for the detected class, or the two class
+distributions multiplied and normalised), and the checkpoint's presence threshold is chosen on the result.
 
 It is trained (`cell verifier`) on crops of a trained detector's training folders: every ground-truth object
 (its mask eroded or dilated by a pixel at random) and the detector's own detections on a sample of the images,

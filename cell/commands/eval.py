@@ -79,6 +79,9 @@ def run(
     device = resolve_device(device)
     det = GraspDetector.from_checkpoint(ckpt, device=device, seg_flip=seg_flip, presence_rule=presence_rule)
     recorded = det.info.get("detection") or {}
+    if presence_rule is not None and det.verifier is None:
+        log.warning("--presence-rule combines a crop verifier's probabilities with the segmentation's; %s has no "
+                    "verifier, so presence is the segmentation's either way", ckpt)
     if det.presence_threshold is not None and not set_threshold:
         was_flip = bool(recorded.get("seg_flip", False))
         if det.seg_flip != was_flip:

@@ -11,7 +11,8 @@ through `GraspDetector`, as the grasp trial runs it (`detect_with_labels(rgb, No
 folded, the 640x480 frame resized to the width it was trained at and the results mapped back), on a
 multi-object scene rendered by the simulated cell (`cell.wiring.build_sim_world`, a target among
 distractors), and on a 480x480 crop of it (the latency budget's size), there also with the checkpoint's
-other `seg_flip` setting (the mirror image segmented too, see `AttentionGraspNet.encode`). All on the CPU with
+other `seg_flip` setting (the mirror image segmented too, see `AttentionGraspNet.encode`) and, for a checkpoint with
+a crop verifier, its other presence rule (`perception.detector.PRESENCE_RULES`). All on the CPU with
 `torch.set_num_threads(2)`, medians over N runs after warm-up.
 
 Baseline measured in the same run: a plain VGG16 conv stack (`perception.backbones.build_backbone
@@ -45,7 +46,7 @@ from cell.commands.train import load_train_config
 from cell.config import load_config, shipped_checkpoint_path, shipped_config_path
 from drivers.sim import OBJECT_CLASSES
 from perception.backbones import build_backbone
-from perception.detector import GraspDetector
+from perception.detector import PRESENCE_RULES, GraspDetector
 from perception.grasp import GraspRect
 from perception.model import AttentionGraspNet, build_model, depth_channels
 from perception.targets import encode_grasps
@@ -240,6 +241,13 @@ def main() -> int:
     r["detector_seg_flip"] = detector.seg_flip
     r["detector_detect_480_other_flip_median_ms"] = _ms(_timed(
         lambda: other.detect_with_labels(crop, None, TOP_K, depth_m=crop_depth), runs, warmup))
+    # The other presence rule, where there is a verifier to combine (the threshold stays: the timing is the point).
+    r["detector_presence_rule"] = detector.presence_rule if detector.verifier is not None else None
+    if detector.verifier is not None:
+        rule = copy.copy(detector)
+        rule.presence_rule = next(p for p in PRESENCE_RULES if p != detector.presence_rule)
+        r["detector_detect_480_other_rule_median_ms"] = _ms(_timed(
+            lambda: rule.detect_with_labels(crop, None, TOP_K, depth_m=crop_depth), runs, warmup))
     r["detector_detections"] = sorted(d.class_name for d in detector.detect(rgb, depth))
     if detector.needs_depth:  # each RGB-D frame pays it once (the network and the verifier share the result)
         _, net_depth = detector.at_input_size(rgb, depth.astype(np.float32))
@@ -262,7 +270,7 @@ def main() -> int:
     r["baseline"] = base_key
     base = r[f"{base_key}_median_ms"]
     for key in ("light_latency", "vgg16_latency", "mobilenet_v2_latency", "detector_detect", "detector_detect_target",
-                "detector_detect_480", "detector_detect_480_other_flip",
+                "detector_detect_480", "detector_detect_480_other_flip", "detector_detect_480_other_rule",
                 "detector_depth_channels", "light_train_step_b1_480", "light_train_step_b8_240"):
         if f"{key}_median_ms" in r:
             r[f"{key}_vs_baseline"] = r[f"{key}_median_ms"] / base
@@ -319,6 +327,11 @@ def main() -> int:
         row(f"{which} detector, the same crop, seg flip {'off' if r['detector_seg_flip'] else 'on'}",
             "detector_detect_480_other_flip_median_ms"),
     ]
+    if r["detector_presence_rule"] is not None:
+        rows[-2] = (rows[-2][0], rows[-2][1], rows[-2][2] + f"; presence rule {r['detector_presence_rule']}")
+        other_rule = next(p for p in PRESENCE_RULES if p != r["detector_presence_rule"])
+        rows.append(row(f"{which} detector, the same crop, presence rule {other_rule}",
+                        "detector_detect_480_other_rule_median_ms"))
     if "detector_depth_channels_median_ms" in r:
         rows.append(row(f"depth channels of the {w}x{h} frame at the network's size, once a frame",
                         "detector_depth_channels_median_ms", f"{net_depth.shape[1]}x{net_depth.shape[0]}"))

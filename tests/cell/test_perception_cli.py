@@ -319,6 +319,11 @@ def test_train_then_eval(synth_dir, tmp_path, capsys, caplog):
     assert main(["eval", "--checkpoint", str(out / "best.pt"), "--data", str(synth_dir), "--seg-flip", "off",
                  "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["seg_flip"] is False and "chosen with --seg-flip on" in caplog.text
+    # Without a verifier the presence rule changes nothing, and says so.
+    assert main(["eval", "--checkpoint", str(out / "best.pt"), "--data", str(synth_dir), "--max-images", "2",
+                 "--presence-rule", "normalised", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["presence_rule"] == "normalised"
+    assert "has no verifier, so presence is the segmentation's either way" in caplog.text
     assert main(["eval", "--checkpoint", str(out / "best.pt"), "--data", str(synth_dir), "--set-threshold",
                  "--max-false-per-100", "0", "--seg-flip", "off", "--json"]) == 0
     capsys.readouterr()
@@ -530,6 +535,9 @@ def test_verifier_writes_the_checkpoint_with_its_threshold(rgbd_checkpoint, synt
     assert load_checkpoint(out)["detection"]["presence_rule"] == "normalised"
     assert GraspDetector.from_checkpoint(out).presence_rule == "normalised"
     store_detection(out, {"presence_threshold": 0.5, "presence_rule": "normalised"})  # one there is to warn about
+    caplog.clear()
+    assert main(["eval", "--checkpoint", str(out), "--data", str(synth_dir), "--max-images", "2", "--json"]) == 0
+    assert "presence-rule" not in caplog.text  # the recorded rule: nothing to warn about
     assert main(["eval", "--checkpoint", str(out), "--data", str(synth_dir), "--presence-rule", "product",
                  "--json"]) == 0
     assert "chosen with --presence-rule normalised" in caplog.text

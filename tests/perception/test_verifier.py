@@ -1,5 +1,5 @@
 """The crop verifier: crops around a mask, its depth planes against the network's, training (and resuming it to
-the same weights), and the detector multiplying presence by the verifier's probability before its threshold."""
+the same weights), and the detector combining presence with the verifier's probabilities before its threshold."""
 
 from __future__ import annotations
 
@@ -163,6 +163,13 @@ def test_detector_thresholds_presence_times_the_verifiers_probability(tmp_path) 
                                                    "command": "cell verifier ..."})
     ck = load_checkpoint(out)
     assert "detection" not in ck and ck["verifier"]["command"] == "cell verifier ..."
+    # How the source segments and combines presences is kept without its threshold.
+    store_detection(base, {"presence_threshold": 0.5, "seg_flip": True, "presence_rule": "normalised"})
+    kept = with_verifier(base, tmp_path / "kept.pt", {"config": verifier.config, "state_dict": verifier.state_dict()})
+    assert load_checkpoint(kept)["detection"] == {"seg_flip": True, "presence_rule": "normalised"}
+    det = GraspDetector.from_checkpoint(kept)
+    assert det.presence_threshold is None and det.seg_flip and det.presence_rule == "normalised"
+    store_detection(base, {"presence_threshold": 0.5})
     assert load_checkpoint(base)["detection"]["presence_threshold"] == 0.5  # the source is left as it was
     rng = np.random.default_rng(0)
     rgb = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
@@ -215,8 +222,74 @@ def test_the_normalised_rule_treats_segmentation_and_verifier_as_independent_exp
     alone = GraspDetector.from_checkpoint(base).detect(rgb, depth_m=depth)
     assert len(alone) == 1 and alone[0].presence == pytest.approx(q[2], rel=1e-4)
     store_detection(out, {"presence_threshold": 0.5, "presence_rule": "max"})
-    with pytest.raises(PerceptionError, match="presence_rule must be one of product, normalised"):
+    with pytest.raises(PerceptionError, match=r"v\.pt: its detection record names the presence rule 'max', not one of "
+                       "product, normalised; choose its threshold again"):
         GraspDetector.from_checkpoint(out)
+    with pytest.raises(PerceptionError, match="presence_rule must be one of product, normalised, got 'max'"):
+        GraspDetector.from_checkpoint(base, presence_rule="max")
+
+
+def _two_objects(tmp_path, rule: str, threshold: float | None) -> tuple[GraspDetector, dict, dict]:
+    """A detector whose segmentation finds a cup (left) and a mouse (right) with the given mean class
+    probabilities, and whose verifier is sure of the cup and takes the mouse for a cup."""
+    base = save_checkpoint(tmp_path / f"two-{rule}.pt", model=_mouse_everywhere(), class_names=CLASSES)
+    verifier = _sure_of([0.25, 0.25, 0.25, 0.25])
+    out = with_verifier(base, tmp_path / f"two-{rule}-v.pt", {"config": verifier.config,
+                                                               "state_dict": verifier.state_dict()})
+    if threshold is not None:
+        store_detection(out, {"presence_threshold": threshold, "presence_rule": rule})
+    det = GraspDetector.from_checkpoint(out, presence_rule=rule)
+    q = {1: [0.05, 0.6, 0.3, 0.05], 2: [0.05, 0.2, 0.7, 0.05]}
+    v = {1: [0.05, 0.9, 0.03, 0.02], 2: [0.1, 0.6, 0.2, 0.1]}
+    labels = torch.zeros(1, 48, 64, dtype=torch.long)
+    labels[0, 10:30, 5:25], labels[0, 10:30, 38:58] = 1, 2
+    real = det.model.segment_objects
+
+    def segment(x, target_class=None, **kw):
+        enc, _, _ = real(x, target_class, **kw)
+        found = {c: torch.tensor(q[c]) for c in (1, 2) if target_class in (None, c)}
+        return enc, labels, [found]
+
+    def distributions(rgb, depth_m, masks, *, planes=None):
+        return np.array([v[1] if m[:, :32].any() else v[2] for m in masks], np.float32)
+
+    det.model.segment_objects = segment
+    det.verifier.class_distributions = distributions
+    return det, q, v
+
+
+def test_presence_rules_on_two_objects_the_verifier_agrees_with_on_one(tmp_path) -> None:
+    """Two objects: the product keeps each object's own two probabilities multiplied (in double precision, as
+    before the rules existed); the normalised rule raises the cup the verifier confirms and drops the mouse it
+    takes for a cup, though the segmentation alone puts the mouse above the threshold. Detections stay in
+    descending grasp score, the verifier's probability of each class is reported, and a target looks at its
+    class alone."""
+    rng = np.random.default_rng(2)
+    rgb = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    depth = (0.6 + 0.01 * rng.random((48, 64))).astype(np.float32)
+    det, q, v = _two_objects(tmp_path, "product", None)
+    found = det.detect(rgb, depth_m=depth)
+    assert sorted(d.class_name for d in found) == ["cup", "mouse"]
+    assert [d.score for d in found] == sorted((d.score for d in found), reverse=True)
+    for d in found:
+        c = CLASSES.index(d.class_name)
+        assert d.presence == float(np.float32(q[c][c])) * float(np.float32(v[c][c]))  # to the bit
+        assert d.verifier_probability == pytest.approx(v[c][c])
+    det, q, v = _two_objects(tmp_path, "normalised", None)
+    found = {d.class_name: d for d in det.detect(rgb, depth_m=depth)}
+    for name, d in found.items():
+        c = CLASSES.index(name)
+        joint = np.array(q[c]) * np.array(v[c])
+        assert d.presence == pytest.approx(joint[c] / joint.sum(), rel=1e-5)
+    assert found["cup"].presence > 0.95 and found["mouse"].presence < 0.55
+    # At 0.6: the product keeps neither (0.54 and 0.14), the normalised rule the cup alone (0.98; the mouse 0.52,
+    # though its segmentation says 0.7).
+    det, _, _ = _two_objects(tmp_path, "product", 0.6)
+    assert det.detect(rgb, depth_m=depth) == []
+    det, _, _ = _two_objects(tmp_path, "normalised", 0.6)
+    assert [d.class_name for d in det.detect(rgb, depth_m=depth)] == ["cup"]
+    assert det.detect(rgb, depth_m=depth, target="mouse") == []
+    assert [d.class_name for d in det.detect(rgb, depth_m=depth, target="cup")] == ["cup"]
 
 
 def test_a_frame_s_depth_channels_are_computed_once_for_network_and_verifier(tmp_path, monkeypatch) -> None:
