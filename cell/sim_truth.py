@@ -79,6 +79,21 @@ class SimTruth:
         ok = detection.class_name == target and bool(truths) and rectangle_match(detection.grasp, truths)
         return bool(ok), iou
 
+    def score_miss(self, predicted: np.ndarray, target: str) -> float | None:
+        from drivers.sim import OBJECT_CLASSES
+
+        masks = self._masks or self.world.render_masks(self.width_px, self.height_px)
+        cid = OBJECT_CLASSES.index(target) if target in OBJECT_CLASSES else -1
+        true_mask = masks.class_id == cid
+        if not true_mask.any():
+            return None
+        pred = np.asarray(predicted, bool)
+        if pred.shape != true_mask.shape:
+            import cv2
+
+            pred = cv2.resize(pred.astype(np.uint8), true_mask.shape[::-1], interpolation=cv2.INTER_NEAREST) > 0
+        return float(np.logical_and(pred, true_mask).sum() / np.logical_or(pred, true_mask).sum())
+
     def target_lifted(self, target: str) -> bool:
         poses = self.world.object_poses()
         if target not in poses or target not in self._start_z:

@@ -62,6 +62,10 @@ class GroundTruth(Protocol):
     def score_detection(self, detection: Any, labels: np.ndarray, target: str) -> tuple[bool, float]:
         """(the chosen grasp matches a true grasp of the target and the class is right, mask IoU)."""
 
+    def score_miss(self, predicted: np.ndarray, target: str) -> float | None:
+        """For a trial that found no target: the IoU of the segmentation's target pixels (`predicted`, (H, W)
+        bool) with the true mask, or None when the target is not in view (no detection to miss)."""
+
     def truth_mask(self) -> np.ndarray | None:
         """(H, W) class ids of the last capture, or None."""
 
@@ -89,7 +93,7 @@ class TrialDevices:
     arm: Arm
     gripper: Gripper
     camera: Camera
-    detector: Any  # perception.GraspDetector (or anything with detect_with_labels and class_names)
+    detector: Any  # perception.GraspDetector (or anything with detect_with_labels, class_names, class_id)
     planner: MotionPlanner
     T_base_camera: np.ndarray  # (4, 4) from the calibration file, never the simulator's truth
     table_z_m: float
@@ -150,7 +154,9 @@ class GraspTrial(StepTask):
         self.outcome = TrialOutcome(trial, self.target, scene or cfg.scene)
         self.rec = recorder
         self.truth = truth
-        self.label_detected = label_detected  # real cell: asks the operator whether the detection was right
+        # Real cell: asks the operator whether the detection was right (True / False / None: unknown); for a target
+        # not found, whether it was there to be found (False: a missed detection; None: not in view).
+        self.label_detected = label_detected
         self.frame: Frame | None = None
         self.points_m: np.ndarray | None = None
         self.detections: list = []
@@ -253,6 +259,13 @@ class GraspTrial(StepTask):
                 self.set_result("not found; capturing again")
                 return "capture"
             seen = ", ".join(sorted({d.class_name for d in self.detections})) or "nothing"
+            if self.truth is not None and self.labels is not None:
+                # A target in view that was not found is a missed detection (the paper's detection rate counts
+                # it), not a trial without a detection to judge.
+                iou = self.truth.score_miss(np.asarray(self.labels) == self.dev.detector.class_id(self.target),
+                                            self.target)
+                if iou is not None:
+                    self.outcome.detected, self.outcome.detected_known, self.outcome.target_iou = False, True, iou
             raise TaskFailedError("target_not_found", f"no {self.target} in {self.captures} captures (saw {seen})")
         self.target_det = max(mine, key=lambda d: d.score)
         if self.truth is not None and self.labels is not None:
@@ -544,7 +557,10 @@ class GraspTrial(StepTask):
             for r in self.records:
                 durations[r.state] = durations.get(r.state, 0.0) + r.duration_s
             o.state_durations_s = durations
-            if self.label_detected is not None and self.target_det is not None and not o.detected_known:
+            # The operator judges a detection, or (target_not_found) says whether the target was in view: a
+            # missed detection then, as in the simulator.
+            asked = self.target_det is not None or o.reason == "target_not_found"
+            if self.label_detected is not None and asked and not o.detected_known:
                 answer = self.label_detected(self)
                 if answer is not None:
                     o.detected, o.detected_known = bool(answer), True

@@ -329,6 +329,12 @@ def _reset_cell(cfg, devices, planner, world, truth, n: int, prompt: bool) -> No
 
 
 def _label_answer(trial) -> bool | None:
+    """The operator's label: the detection right or wrong; for a target not found, False (a missed detection)
+    when it was in view, else None (nothing to miss)."""
+    if trial.target_det is None:
+        a = _ask(f"trial {trial.outcome.trial}: the {trial.target} was not found; was it in the camera's view? "
+                 "[y/n/skip]")
+        return False if a in ("y", "yes") else None
     a = _ask(f"trial {trial.outcome.trial}: was the {trial.target} detected correctly? [y/n/skip]")
     return True if a in ("y", "yes") else (False if a in ("n", "no") else None)
 

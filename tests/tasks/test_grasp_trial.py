@@ -3,6 +3,8 @@ runs recorded to rerun, faults ending in the right reason, bad input, resume."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -472,3 +474,71 @@ def test_a_trial_failed_in_grasp_logs_the_failure_before_the_safe_stop(trial_rig
     assert t_failed < last_motion  # the safe stop's motion home came after the failure
     o = _outcome(path)
     assert o["truth_lifted"] is True  # held 15 cm up when the grasp state failed
+
+
+class _Blind:
+    """The trial rig's detector reporting nothing, its segmentation as it was (a threshold that dropped the
+    target, say)."""
+
+    def __init__(self, detector):
+        self._detector = detector
+
+    def __getattr__(self, name):
+        return getattr(self._detector, name)
+
+    def detect_with_labels(self, *args, **kwargs):
+        _, labels = self._detector.detect_with_labels(*args, **kwargs)
+        return [], labels
+
+
+def test_a_target_in_view_but_not_found_is_a_missed_detection(trial_rig):
+    """In the simulator a target that is in view but never found counts as a detection missed (detected known and
+    false, as the paper's detection rate counts it), with the IoU of the segmentation's target pixels; a target
+    not in the scene at all leaves the detection unknown."""
+    import dataclasses
+
+    from cell.sim_truth import SimTruth
+    from tasks.grasp import GraspTrial
+
+    task, tdev, reset, world = trial_rig
+    blind = dataclasses.replace(tdev, detector=_Blind(tdev.detector))
+    K = tdev.camera.intrinsics
+    reset(11)
+    truth = SimTruth(world, K.width_px, K.height_px, tdev.model.description.gripper.stroke_m)
+    truth.new_scene()
+    o = GraspTrial(blind, task, truth=truth).run_trial()
+    assert o.final_state == "failed" and o.reason == "target_not_found" and o.reason_state == "select_target"
+    assert o.detected_known and not o.detected
+    assert 0.5 < o.target_iou <= 1.0  # the network did segment the cup; only its report was withheld
+    reset(11)
+    truth.new_scene()
+    o = GraspTrial(tdev, dataclasses.replace(task, target="mouse"), truth=truth).run_trial()  # a cup alone
+    assert o.reason == "target_not_found" and not o.detected_known and math.isnan(o.target_iou)
+
+
+def test_the_operators_label_covers_a_target_not_found(trial_rig, monkeypatch):
+    """Real cell with --label: a target not found is put to the operator too; in view, it is a missed detection
+    (as in the simulator), out of view nothing to miss; a detection is judged as before."""
+    import dataclasses
+    from types import SimpleNamespace
+
+    from cell.commands import run as run_command
+    from tasks.grasp import GraspTrial
+
+    task, tdev, reset, _ = trial_rig
+    blind = dataclasses.replace(tdev, detector=_Blind(tdev.detector))
+    asked = []
+    reset(11)
+    o = GraspTrial(blind, task, label_detected=lambda trial: asked.append(trial.target_det) or False).run_trial()
+    assert o.reason == "target_not_found" and asked == [None] and o.detected_known and not o.detected
+    reset(11)
+    o = GraspTrial(blind, task, label_detected=lambda trial: None).run_trial()
+    assert not o.detected_known
+    questions = []
+    for answer, found, expected in (("y", None, False), ("n", None, None), ("skip", None, None),
+                                    ("y", object(), True), ("n", object(), False), ("skip", object(), None)):
+        monkeypatch.setattr(run_command, "_ask", lambda q, a=answer: questions.append(q) or a)
+        trial = SimpleNamespace(target="cup", target_det=found, outcome=SimpleNamespace(trial=3))
+        assert run_command._label_answer(trial) is expected
+    assert "the cup was not found; was it in the camera's view?" in questions[0]
+    assert "was the cup detected correctly?" in questions[-1]
