@@ -118,6 +118,8 @@ def run(
     base = res["baseline"]
     print(f"checkpoint {ckpt} ({det.describe()})")
     print(f"data       {data} ({split}), {res['n_images']} images, {res['n_pairs']} (image, class) pairs")
+    if not res["n_pairs"]:
+        return _print_false_detections_only(res, device)
     print(f"image-wise accuracy (J 0.25, 30 deg): {res['image_accuracy'] * 100:.2f}%"
           + (f" ({res['image_accuracy_without_threshold'] * 100:.2f}% without the presence threshold)"
              if "image_accuracy_without_threshold" in res else "")
@@ -159,3 +161,19 @@ def _pct(x: float) -> str:
 
 def _num(x: float) -> str:
     return "n/a" if x != x else f"{x:.2f}"
+
+
+def _print_false_detections_only(res: dict, device: str) -> int:
+    """The figures of data without any class object: false detections, mIoU, latency."""
+    fd = res["false_detections"]
+    raw = res.get("false_detections_without_threshold")
+    print("no class object in this data: no accuracy to measure, only what the detector reports that is not there")
+    print(f"segmentation mIoU: {res['miou'] * 100:.2f}")
+    print(f"false detections: {fd['per_100_images']:.2f} per 100 images, {fd['count']} on {fd['images']} images"
+          + (f" ({raw['per_100_images']:.2f} without the presence threshold)" if raw else ""))
+    for name, v in fd["per_class"].items():
+        if v["count"]:
+            print(f"  {name:<16} {v['count']}")
+    if res.get("latency_ms_median") is not None:
+        print(f"latency median {res['latency_ms_median']:.1f} ms per image on {device}")
+    return 0

@@ -508,7 +508,9 @@ def make_splits(
     """Write ``splits/<kind>_train.txt`` and ``splits/<kind>_test.txt`` (sorted keys) under the root.
 
     kind: "image" (shuffle images), "object" (shuffle objects: no object in both sets) or "all"
-    (both). Returns {"image_train": path, ...}. Deterministic for a given seed.
+    (both; the object-wise one is left out, with a warning, where the folder holds a single object, such as a
+    folder of scenes without any class object). Returns {"image_train": path, ...}. Deterministic for a given
+    seed.
     """
     kinds = {"all": _SPLIT_KINDS, "image": ("image",), "object": ("object",)}
     if kind not in kinds:
@@ -540,6 +542,10 @@ def make_splits(
                     "object-wise split equals an image-wise one",
                     root,
                 )
+            if len(objects) < 2 and kind == "all":
+                log.warning("%s holds a single object (%s): no object-wise split is written, only the image-wise one",
+                            root, ", ".join(objects))
+                continue
             if len(objects) < 2:
                 raise PerceptionError(
                     f"object-wise split needs at least 2 objects, found {objects}; add an objects.txt "

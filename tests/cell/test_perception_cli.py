@@ -3,6 +3,7 @@
 import argparse
 import dataclasses
 import json
+import math
 import shutil
 from pathlib import Path
 
@@ -560,6 +561,28 @@ def test_verifier_crops_and_chooses_with_the_checkpoints_mirror_setting_and_rule
     assert load_checkpoint(out)["detection"]["seg_flip"] is True
     assert load_checkpoint(out)["detection"]["presence_rule"] == "normalised"  # the source's rule, kept
     assert GraspDetector.from_checkpoint(out).seg_flip
+
+
+def test_scenes_without_any_class_give_their_false_detections(rgbd_checkpoint, tmp_path, capsys):
+    """A folder of empty scenes (--empty-fraction 1: the table and clutter, no class object) is written with its
+    image-wise split alone, and `cell eval` reports what the detector finds there that is not: false detections
+    per 100 images, no accuracy."""
+    out = tmp_path / "empty"
+    assert main(["dataset", "synth", "--out", str(out), "--images", "4", "--scene", "multi", "--seed", "3",
+                 "--width", "128", "--height", "96", "--objects", "sampled", "--randomise",
+                 "--empty-fraction", "1"]) == 0
+    assert (out / "splits" / "image_test.txt").exists() and not (out / "splits" / "object_test.txt").exists()
+    assert set((out / "objects.txt").read_text().split()[1::2]) == {"none"}
+    capsys.readouterr()
+    assert main(["eval", "--checkpoint", str(rgbd_checkpoint), "--data", str(out), "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["n_pairs"] == 0 and res["n_images"] == 4 and math.isnan(res["accuracy"])
+    assert res["false_detections"]["images"] == 4 and res["baseline"] is None
+    fd = res["false_detections"]
+    assert fd["per_100_images"] == pytest.approx(100.0 * fd["count"] / 4)
+    assert main(["eval", "--checkpoint", str(rgbd_checkpoint), "--data", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "no class object in this data" in text and f"{fd['per_100_images']:.2f} per 100 images" in text
 
 
 def test_an_interrupted_verifier_resumes_to_the_same_weights(rgbd_checkpoint, synth_dir, tmp_path, monkeypatch,

@@ -206,6 +206,21 @@ def test_object_split_has_no_shared_object(tmp_path):
     assert train[0].object_id in objs_train
 
 
+def test_a_folder_of_one_object_gets_the_image_wise_split_alone(tmp_path, caplog):
+    """A folder whose images all hold the same object (scenes without any class object are all "none") cannot be
+    split object-wise: asked for every split it writes the image-wise one and says why the other is missing;
+    asked for the object-wise one alone it is one line."""
+    root = write_cornell(tmp_path / "c", n_images=6, size=(48, 64), per_folder=6)
+    stems = sorted(p.name.removesuffix("r.png") for p in root.glob("*/*r.png"))
+    (root / "objects.txt").write_text("".join(f"{st} none\n" for st in stems))
+    written = make_splits(root, kind="all", seed=1)
+    assert sorted(written) == ["image_test", "image_train"]
+    assert not (root / "splits" / "object_test.txt").exists()
+    assert "holds a single object (none): no object-wise split" in caplog.text
+    with pytest.raises(PerceptionError, match="object-wise split needs at least 2 objects"):
+        make_splits(root, kind="object")
+
+
 def test_fixed_model_tints_and_family_instances_have_distinct_ids(tmp_path):
     """A fixed model's tint is name@tint<v>, a family instance name#<seed>, so tint 3 and instance seed 3
     never share an id. A fixed-model dataset written when tints were spelled name#<v> reads them as tints;
