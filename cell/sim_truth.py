@@ -79,13 +79,13 @@ class SimTruth:
         ok = detection.class_name == target and bool(truths) and rectangle_match(detection.grasp, truths)
         return bool(ok), iou
 
-    def score_miss(self, predicted: np.ndarray, target: str) -> float | None:
+    def score_miss(self, predicted: np.ndarray, target: str, min_visible_px: int = 1) -> float | None:
         from drivers.sim import OBJECT_CLASSES
 
         masks = self._masks or self.world.render_masks(self.width_px, self.height_px)
         cid = OBJECT_CLASSES.index(target) if target in OBJECT_CLASSES else -1
         true_mask = masks.class_id == cid
-        if not true_mask.any():
+        if int(true_mask.sum()) < max(1, int(min_visible_px)):
             return None
         pred = np.asarray(predicted, bool)
         if pred.shape != true_mask.shape:

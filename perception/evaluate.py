@@ -21,8 +21,8 @@ with a threshold, ``false_detections_without_threshold``, ``recall_without_thres
 ``accuracy_without_threshold``, ``image_accuracy_without_threshold`` and
 ``per_class_accuracy_without_threshold`` give the figures had every detection been reported.
 
-Data without a single class object (scenes of the empty table, say), with masks, gives the false detections
-and mIoU alone: ``n_pairs`` 0 and NaN for every accuracy figure and ``recall``.
+Data whose masks hold no class object at all (scenes of the empty table, say) gives the false detections and
+mIoU alone: ``n_pairs`` 0, None for every accuracy figure, ``recall`` and ``baseline``.
 
 ``baseline``: the same accuracy figures for the no-learning baseline (`perception.baseline`: the
 ground-truth mask's centroid, closing across its short axis) on the same pairs; None without masks.
@@ -245,10 +245,13 @@ def summarise(collected: Collected, threshold: float | None) -> dict[str, Any]:
             image_of.append(i)
             found += d is not None
             found_raw += c in every
-    if not pairs and not any(r.present is not None for r in collected.records):
-        raise PerceptionError("evaluate found no ground-truth grasp owned by an object class in the dataset")
-    if not pairs:  # scenes without class objects: only false detections (and mIoU) to report
-        return _no_pairs(collected, threshold)
+    if not pairs:
+        masked = [r for r in collected.records if r.present is not None]
+        if masked and not any(r.present for r in masked):  # no class object at all: false detections to report
+            return _no_pairs(collected, threshold)
+        raise PerceptionError("evaluate found no ground-truth grasp owned by an object class in the dataset"
+                              + (" (its masks hold class objects, but no grasp rectangle belongs to one)"
+                                 if masked else ""))
     net = _accuracy(pairs, pair_classes, image_of, names)
     image_ok = net.pop("_image_ok")
     conf = collected.confusion
@@ -288,15 +291,15 @@ def summarise(collected: Collected, threshold: float | None) -> dict[str, Any]:
 
 
 def _no_pairs(collected: Collected, threshold: float | None) -> dict[str, Any]:
-    """`summarise` for data with masks but no (image, object) pair: NaN accuracies, the false detections."""
+    """`summarise` for data whose masks hold no class object: no accuracies (None), the false detections."""
     nan = math.nan
-    none = {"accuracy": nan, "image_accuracy": nan, "per_class_accuracy": {}, "n_pairs": 0,
-            "accuracy_jaccard": {f"{t:.2f}": nan for t in JACCARD_THRESHOLDS},
-            "accuracy_angle": {f"{t:g}": nan for t in ANGLE_THRESHOLDS_DEG}}
+    none = {"accuracy": None, "image_accuracy": None, "per_class_accuracy": {}, "n_pairs": 0,
+            "accuracy_jaccard": {f"{t:.2f}": None for t in JACCARD_THRESHOLDS},
+            "accuracy_angle": {f"{t:g}": None for t in ANGLE_THRESHOLDS_DEG}}
     conf = collected.confusion
     result: dict[str, Any] = {
         **none,
-        "recall": nan,
+        "recall": None,
         "miou": mean_iou(conf) if conf is not None else nan,
         "miou_objects": mean_iou(conf, include_background=False) if conf is not None else nan,
         "latency_ms_median": float(np.median(collected.latencies_ms)) if collected.latencies_ms else None,

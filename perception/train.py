@@ -751,6 +751,11 @@ def _validate(
     det = as_detector(net, val_set, run.class_names, run.device)
     collected = collect(det, val_set, measure_latency=False)
     val = summarise(collected, None)
+    if not val["n_pairs"]:
+        raise PerceptionError(
+            f"the validation images ({len(val_set)}) hold no class object with a grasp, so no epoch can be judged; "
+            "train on folders with objects (scenes without any are for `cell eval`'s false detections)"
+        )
     if run.cfg.best_by == "recall_at_threshold":
         try:
             cal = choose_threshold(collected)

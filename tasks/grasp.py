@@ -62,9 +62,10 @@ class GroundTruth(Protocol):
     def score_detection(self, detection: Any, labels: np.ndarray, target: str) -> tuple[bool, float]:
         """(the chosen grasp matches a true grasp of the target and the class is right, mask IoU)."""
 
-    def score_miss(self, predicted: np.ndarray, target: str) -> float | None:
+    def score_miss(self, predicted: np.ndarray, target: str, min_visible_px: int = 1) -> float | None:
         """For a trial that found no target: the IoU of the segmentation's target pixels (`predicted`, (H, W)
-        bool) with the true mask, or None when the target is not in view (no detection to miss)."""
+        bool) with the true mask, or None when fewer than `min_visible_px` of the target are in view (no
+        detection to miss)."""
 
     def truth_mask(self) -> np.ndarray | None:
         """(H, W) class ids of the last capture, or None."""
@@ -259,11 +260,14 @@ class GraspTrial(StepTask):
                 self.set_result("not found; capturing again")
                 return "capture"
             seen = ", ".join(sorted({d.class_name for d in self.detections})) or "nothing"
-            if self.truth is not None and self.labels is not None:
-                # A target in view that was not found is a missed detection (the paper's detection rate counts
-                # it), not a trial without a detection to judge.
+            if self.truth is not None and self.labels is not None and self.target_det is None:
+                # A target in view that was never found is a missed detection (the paper's detection rate counts
+                # it), not a trial without a detection to judge; one found before a grasp retry keeps its score.
+                # In view: at least as many true pixels as the detector needs to report an object.
+                h, w = np.shape(self.labels)[:2]
+                min_px = max(1, round(float(getattr(self.dev.detector, "min_object_fraction", 0.0)) * h * w))
                 iou = self.truth.score_miss(np.asarray(self.labels) == self.dev.detector.class_id(self.target),
-                                            self.target)
+                                            self.target, min_px)
                 if iou is not None:
                     self.outcome.detected, self.outcome.detected_known, self.outcome.target_iou = False, True, iou
             raise TaskFailedError("target_not_found", f"no {self.target} in {self.captures} captures (saw {seen})")

@@ -111,6 +111,10 @@ def run(
     rgbd = resolve_config({"n_classes": 2, **cfg.model})["input"] == "rgbd"
     names = list(dict.fromkeys(str(Path(t)) for t in tests))  # a folder named twice is one column set
     test_sets = {name: open_dataset(name, "all", load_depth=rgbd) for name in names}
+    for name, test_set in test_sets.items():  # refused before any row trains, not after the first
+        if not any(s.grasps for s in (test_set[i] for i in range(len(test_set)))):
+            raise ConfigError(f"--tests {name}: no image there holds a grasp rectangle, so no row can be scored on "
+                              "it; name a folder with objects (for false detections alone, use `cell eval`)")
     # Every row trains and validates on the same lists: the data is read once.
     sets = open_training_data(data, "image", val_max_images=cfg.val_max_images, seed=cfg.seed, load_depth=rgbd)
     table = []

@@ -40,7 +40,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", metavar="RUN_DIR", help="continue a run folder's trial numbering")
     p.add_argument("--yes", action="store_true", help="real cell: start motion without asking")
     p.add_argument("--no-prompt", action="store_true", help="real cell: do not ask to place objects before each trial")
-    p.add_argument("--label", action="store_true", help="real cell: ask after each trial if the detection was right")
+    p.add_argument("--label", action="store_true",
+                   help="real cell: ask after each trial if the detection was right (or, for a target not found, "
+                        "whether it was in view)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
 
 
@@ -172,6 +174,10 @@ def execute(cfg: CellConfig, *, argv: list[str] | None = None, resume: Path | No
         raise ConfigError(f"--target {task.target!r} is not a class of {ckpt.name}{closest(task.target, classes)}; "
                           f"valid targets: {', '.join(classes)}")
     cal_path, cal_source, calib = _load_calibration(cfg)
+    if cfg.is_sim and cfg.sim.randomise.camera_pose:
+        print("cell: warning: sim.randomise.camera_pose moves the tripod camera every scene, but the trials use the "
+              "calibration's T_base_camera: grasps will miss by up to centimetres; leave it off for trials (it is for "
+              "rendering training data)", file=sys.stderr)
     model = build_robot_model(cfg)
     planner = build_planner(cfg, model)
     devices = build_devices(cfg, model)

@@ -103,7 +103,7 @@ def open_training_data(
         if not (Path(d) / "splits" / f"{split_kind}_train.txt").is_file():
             raise PerceptionError(
                 f"{d}: no splits/{split_kind}_train.txt; write the split lists with `cell dataset synth` "
-                "or perception.datasets.make_splits"
+                "or perception.datasets.make_splits (an object-wise split needs two objects or more in the folder)"
             )
         train_parts.append(CornellDataset(d, split="train", split_kind=split_kind, load_depth=load_depth))
         val_parts.append(CornellDataset(d, split="test", split_kind=split_kind, load_depth=load_depth))

@@ -11,8 +11,11 @@ grasp pose, planning and recording per second of (simulated) motion, measured in
 
 `--sampled` rehearses on family instances from seeds kept out of every training set here
 (`sim.objects: sampled`, instance seeds 1000000-1100000: the novel-instance range of the README's
-held-out sets); `--randomise` also randomises the table, lights, camera pose and intrinsics and adds 0-4
-clutter objects; `--checkpoint` runs another checkpoint than the shipped one.
+held-out sets); `--randomise` also randomises the table, lights and intrinsics (each frame reports its own, as
+a real camera does) and adds 0-4 clutter objects, but keeps the camera where the calibration has it: the trial's
+grasps go through the calibration's T_base_camera, which a tripod moved by centimetres would invalidate, so
+jittering it would measure the calibration's error, not the perception. `--checkpoint` runs another checkpoint
+than the shipped one.
 """
 
 from __future__ import annotations
@@ -49,7 +52,8 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--variants", default="", help="sim colour variants the objects wear (e.g. 2: the unseen tint)")
     ap.add_argument("--sampled", action="store_true", help="family instances from held-out seeds")
-    ap.add_argument("--randomise", action="store_true", help="randomised tables, lights, camera and clutter")
+    ap.add_argument("--randomise", action="store_true",
+                    help="randomised tables, lights, intrinsics and clutter (the camera stays where it is calibrated)")
     ap.add_argument("--checkpoint", help="a checkpoint other than the shipped one")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
@@ -68,7 +72,8 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as logs:
         base = load_config(shipped_config_path("sim.yaml"), [f"paths.logs_dir={logs}", *overrides])
         if args.randomise:
-            base = dataclasses.replace(base, sim=dataclasses.replace(base.sim, randomise=SimRandomisation.everything()))
+            looks = SimRandomisation.everything(camera_pose=False)  # the calibration holds for the trials
+            base = dataclasses.replace(base, sim=dataclasses.replace(base.sim, randomise=looks))
         for o in objects:
             for s in scenes:
                 task = dataclasses.replace(base.task, target=o, scene=s, trials=args.trials_per_object,

@@ -3,7 +3,6 @@
 import argparse
 import dataclasses
 import json
-import math
 import shutil
 from pathlib import Path
 
@@ -576,10 +575,10 @@ def test_scenes_without_any_class_give_their_false_detections(rgbd_checkpoint, t
     capsys.readouterr()
     assert main(["eval", "--checkpoint", str(rgbd_checkpoint), "--data", str(out), "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
-    assert res["n_pairs"] == 0 and res["n_images"] == 4 and math.isnan(res["accuracy"])
+    assert res["n_pairs"] == 0 and res["n_images"] == 4 and res["accuracy"] is None
     assert res["false_detections"]["images"] == 4 and res["baseline"] is None
     fd = res["false_detections"]
-    assert fd["per_100_images"] == pytest.approx(100.0 * fd["count"] / 4)
+    assert fd["count"] == sum(v["count"] for v in fd["per_class"].values())
     assert main(["eval", "--checkpoint", str(rgbd_checkpoint), "--data", str(out)]) == 0
     text = capsys.readouterr().out
     assert "no class object in this data" in text and f"{fd['per_100_images']:.2f} per 100 images" in text

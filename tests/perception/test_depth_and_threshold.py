@@ -225,6 +225,25 @@ def test_summary_counts_false_detections_at_the_threshold() -> None:
     assert set(strict["per_class_accuracy_without_threshold"].values()) == {1.0}
 
 
+def test_a_summary_of_scenes_without_class_objects_is_their_false_detections() -> None:
+    """Images whose masks hold no class object give no accuracy (None) and their false detections; images whose
+    masks hold objects but no grasp of one are refused in one line, as data without masks is."""
+    recs = Collected(class_names=list(CLASSES), records=[
+        ImageRecord(f"e{i}", [_det("mouse", 0.9)] if i < 2 else [], {}, set(), {}) for i in range(10)])
+    res = summarise(recs, 0.5)
+    assert res["n_pairs"] == 0 and res["accuracy"] is None and res["recall"] is None and res["baseline"] is None
+    assert res["false_detections"]["count"] == 2 and res["false_detections"]["per_100_images"] == pytest.approx(20.0)
+    assert summarise(recs, 0.95)["false_detections"]["count"] == 0
+    assert res["false_detections_without_threshold"]["count"] == 2
+    recs.records[3].present = {1}  # a cup in the mask, no grasp owned by it
+    with pytest.raises(PerceptionError, match="masks hold class objects, but no grasp rectangle belongs to one"):
+        summarise(recs, 0.5)
+    for r in recs.records:
+        r.present = None
+    with pytest.raises(PerceptionError, match="no ground-truth grasp owned by an object class"):
+        summarise(recs, 0.5)
+
+
 def test_detector_drops_detections_below_the_stored_threshold(tmp_path) -> None:
     """A checkpoint's stored threshold makes the detector drop objects whose presence (the mean probability of
     their class over their mask) is below it; an old checkpoint without one reports them all and says so."""

@@ -173,6 +173,17 @@ def test_on_failure_stop_ends_the_run_after_a_failed_trial(tmp_path, monkeypatch
     assert [f.name for f in (tmp_path / "logs").glob("run-*/trial-*.rrd")] == ["trial-001.rrd"]
 
 
+def test_a_camera_jittered_every_scene_is_warned_about(tmp_path, monkeypatch, capsys):
+    """sim.randomise.camera_pose moves the camera every scene while the trial keeps the calibration: the run
+    says so in one line and goes on."""
+    monkeypatch.chdir(tmp_path)
+    rc = main(["run", "--sim", "--target", "cup", "--trials", "1", "--set", "sim.randomise.camera_pose=true",
+               "--json"])
+    err = capsys.readouterr().err
+    assert rc == 0 and "warning: sim.randomise.camera_pose moves the tripod camera every scene" in err
+    assert "Traceback" not in err
+
+
 @pytest.mark.parametrize(
     ("argv", "needle"),
     [
@@ -542,3 +553,54 @@ def test_the_operators_label_covers_a_target_not_found(trial_rig, monkeypatch):
         assert run_command._label_answer(trial) is expected
     assert "the cup was not found; was it in the camera's view?" in questions[0]
     assert "was the cup detected correctly?" in questions[-1]
+
+
+class _FoundOnce(_Blind):
+    """Finds the target on the first capture only."""
+
+    calls = 0
+
+    def detect_with_labels(self, *args, **kwargs):
+        self.calls += 1
+        detections, labels = self._detector.detect_with_labels(*args, **kwargs)
+        return (detections if self.calls == 1 else []), labels
+
+
+class _EmptyFirstClose:
+    """A gripper whose first close reports nothing held (a grasp missed), then the real one."""
+
+    def __init__(self, gripper):
+        self._gripper, self.closes = gripper, 0
+
+    def __getattr__(self, name):
+        return getattr(self._gripper, name)
+
+    def close(self, *args, **kwargs):
+        import dataclasses
+
+        self.closes += 1
+        state = self._gripper.close(*args, **kwargs)
+        return dataclasses.replace(state, holding=False) if self.closes == 1 else state
+
+
+def test_a_target_found_before_a_grasp_retry_keeps_its_detection_score(trial_rig):
+    """Found on the first capture, missed by the gripper, not found on the capture of the retry: the trial fails
+    with target_not_found, yet its detection is the one scored when it was found, not a missed one."""
+    import dataclasses
+
+    from cell.sim_truth import SimTruth
+    from tasks.grasp import GraspTrial
+
+    task, tdev, reset, world = trial_rig
+    dev = dataclasses.replace(tdev, detector=_FoundOnce(tdev.detector), gripper=_EmptyFirstClose(tdev.gripper))
+    K = tdev.camera.intrinsics
+    reset(11)
+    truth = SimTruth(world, K.width_px, K.height_px, tdev.model.description.gripper.stroke_m)
+    truth.new_scene()
+    scored = []
+    first = truth.score_detection
+    truth.score_detection = lambda *a, **k: scored.append(first(*a, **k)) or scored[-1]
+    o = GraspTrial(dev, task, truth=truth).run_trial()
+    assert dev.gripper.closes >= 1 and o.reason == "target_not_found"
+    assert len(scored) == 1 and scored[0][0] is True
+    assert o.detected_known and o.detected and o.target_iou == pytest.approx(scored[0][1])
