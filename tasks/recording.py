@@ -177,6 +177,9 @@ class RerunTrialRecorder:
             "target_iou": float(outcome.target_iou), "duration_s": float(outcome.duration_s),
             "motion_s": float(outcome.motion_s), "compute_s": float(outcome.compute_s),
             "opening_m": float(outcome.opening_m),
+            # This recording counts a target in view that was never found as a detection missed (older ones
+            # left such trials unknown), so that a report can tell the two countings apart.
+            "misses_counted": True,
         }
         if outcome.truth_lifted is not None:
             fields["truth_lifted"] = bool(outcome.truth_lifted)

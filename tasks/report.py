@@ -96,6 +96,7 @@ class TrialRecord:
     sim: bool
     checkpoint_sha256: str
     state_durations_s: dict[str, float] = field(default_factory=dict)
+    misses_counted: bool = False  # a target in view never found is a missed detection (older recordings: unknown)
 
 
 def find_recordings(run_dirs: Sequence[str | Path]) -> list[Path]:
@@ -277,6 +278,7 @@ def read_trial(path: str | Path) -> TrialRecord:
         sim=bool(meta.get("sim", False)),
         checkpoint_sha256=str(meta.get("checkpoint_sha256") or "unknown"),
         state_durations_s=durations,
+        misses_counted=bool(outcome.get("misses_counted", False)),
     )
 
 
@@ -360,6 +362,10 @@ def summarize(trials: list[TrialRecord], skipped: list[dict[str, str]]) -> dict[
             if value not in r[key]:
                 r[key].append(value)
     checkpoints = dict(Counter(t.checkpoint_sha256 for t in trials).most_common())
+    # Simulated trials whose target was never found, recorded before such a target counted as missed: their
+    # detection stays unknown, so the detected rate leaves them out.
+    uncounted = sum(1 for t in trials if t.sim and t.reason == "target_not_found" and not t.detected_known
+                    and not t.misses_counted)
     return {
         "trials_counted": len(trials),
         "skipped": skipped,
@@ -371,6 +377,7 @@ def summarize(trials: list[TrialRecord], skipped: list[dict[str, str]]) -> dict[
         "state_trials": state_trials,
         "runs": list(runs.values()),
         "checkpoints": checkpoints,
+        "uncounted_misses": uncounted,
         "layout_version": LAYOUT_VERSION,
     }
 
@@ -412,6 +419,11 @@ def to_markdown(report: dict[str, Any]) -> str:
                    f"| {r['trials_single']} | {r['trials_multi']} |")
     out += ["", "Detected counts only trials where it is known (the simulator, or `--label` on the cell); "
             "mIoU is the mean IoU (%) of the target's predicted mask where ground truth exists.", ""]
+    n = report.get("uncounted_misses", 0)
+    if n:
+        out += [f"{n} simulated trial{'s' * (n != 1)} ended in target_not_found in recordings from before a target "
+                "never found counted as a missed detection: their detection is unknown, so the detected rates "
+                "above leave them out (run them again to count them).", ""]
     out += ["## Failures by reason", ""]
     if report["failures"]:
         out += ["| reason | trials | in state |", "| --- | ---: | --- |"]

@@ -34,6 +34,7 @@ class Trial:
     durations: dict[str, float] = field(default_factory=lambda: {s: 0.1 * (i + 1) for i, s in enumerate(STATES)})
     sim: bool = True
     seed: int = 0
+    misses_counted: bool | None = True  # None: a recording from before the field existed
 
 
 def write_trial(
@@ -125,6 +126,7 @@ def write_trial(
             target_iou=float(t.target_iou) if t.sim else math.nan, duration_s=t.duration_s,
             motion_s=t.duration_s * 0.9, compute_s=t.duration_s * 0.05, opening_m=0.06,
             **({"truth_lifted": t.lifted} if t.sim else {}),
+            **({} if t.misses_counted is None else {"misses_counted": t.misses_counted}),
         ))
     rec.disconnect()  # writes the footer: the file is closed as the recorder closes it
     return path

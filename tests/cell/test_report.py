@@ -397,3 +397,26 @@ def test_report_equals_what_a_simulated_run_printed(tmp_path, monkeypatch, capsy
     if row["miou"] is not None:
         assert math.isclose(row["miou"], printed["miou"], rel_tol=1e-9)
     assert rep["failures"] == printed["failures"]
+
+
+def test_older_recordings_of_a_target_never_found_are_named_not_counted(tmp_path, capsys):
+    """A simulated target_not_found recorded before such a target counted as missed (no misses_counted, detection
+    unknown) is left out of the detected rate and named beside the table; one recorded since is counted."""
+    d = tmp_path / "run-old"
+    write_trial(d, Trial(1))
+    write_trial(d, Trial(2, detected=False, detected_known=False, lifted=False, reason="target_not_found",
+                         reason_state="select_target", misses_counted=None))
+    write_trial(d, Trial(3, detected=False, detected_known=True, lifted=False, reason="target_not_found",
+                         reason_state="select_target"))
+    code, rep, _ = report_json(capsys, str(d))
+    assert code == 0 and rep["uncounted_misses"] == 1
+    assert rep["rows"][0]["detected_single"] == 0.5  # trials 1 and 3; trial 2 unknown
+    assert main(["report", str(d)]) == 0
+    out = capsys.readouterr().out
+    assert "1 simulated trial ended in target_not_found in recordings from before" in out
+    new = tmp_path / "run-new"
+    write_trial(new, Trial(3, detected=False, detected_known=True, lifted=False, reason="target_not_found",
+                           reason_state="select_target"))
+    code, rep, _ = report_json(capsys, str(new))
+    assert code == 0 and rep["uncounted_misses"] == 0 and rep["rows"][0]["detected_single"] == 0.0
+    assert main(["report", str(new)]) == 0 and "recordings from before" not in capsys.readouterr().out

@@ -485,6 +485,7 @@ def test_a_trial_failed_in_grasp_logs_the_failure_before_the_safe_stop(trial_rig
     assert t_failed < last_motion  # the safe stop's motion home came after the failure
     o = _outcome(path)
     assert o["truth_lifted"] is True  # held 15 cm up when the grasp state failed
+    assert o["misses_counted"] is True  # a report can tell this recording's counting from older ones
 
 
 class _Blind:
