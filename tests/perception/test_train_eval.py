@@ -239,6 +239,18 @@ def test_resume_continues_from_last_checkpoint(tmp_path: Path) -> None:
         train(other, data, data, tmp_path, resume=True, progress=False)
 
 
+def test_a_validation_split_without_any_class_object_is_refused(tmp_path: Path) -> None:
+    """Validation images whose masks hold no class object give no accuracy to judge an epoch by: one line, and no
+    best.pt claimed."""
+    data = ListDataset(_scenes(2), CLASSES)
+    empty = ListDataset([Sample(image=s.image, mask=np.zeros_like(s.mask), key=f"empty{i}")
+                         for i, s in enumerate(_scenes(2))], CLASSES)
+    cfg = TrainConfig(model=TINY_CFG, epochs=1, lr=1e-3, batch_size=2, input_size=64, augment=False)
+    with pytest.raises(PerceptionError, match=r"validation images \(2\) hold no class object with a grasp"):
+        train(cfg, data, empty, tmp_path, progress=False)
+    assert not (tmp_path / "best.pt").exists()
+
+
 def test_keep_epochs_writes_each_epochs_weights(tmp_path: Path) -> None:
     """keep_epochs writes epoch<N>.pt every epoch: that epoch's weights (the last one's equal last.pt's), without
     the optimiser state, loadable as a detector."""
