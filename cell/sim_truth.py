@@ -61,38 +61,39 @@ class SimTruth:
             rects.append(rect)
         return rects
 
-    def score_detection(self, detection: Any, labels: np.ndarray, target: str) -> tuple[bool, float]:
-        from drivers.sim import OBJECT_CLASSES
-        from perception.metrics import rectangle_match
-
-        masks = self._masks or self.world.render_masks(self.width_px, self.height_px)
-        cid = OBJECT_CLASSES.index(target) if target in OBJECT_CLASSES else -1
-        true_mask = masks.class_id == cid
-        pred = np.asarray(detection.mask, bool)
-        if pred.shape != true_mask.shape:
-            import cv2
-
-            pred = cv2.resize(pred.astype(np.uint8), true_mask.shape[::-1], interpolation=cv2.INTER_NEAREST) > 0
-        union = np.logical_or(pred, true_mask).sum()
-        iou = float(np.logical_and(pred, true_mask).sum() / union) if union else float("nan")
-        truths = self.true_grasps(target)
-        ok = detection.class_name == target and bool(truths) and rectangle_match(detection.grasp, truths)
-        return bool(ok), iou
-
-    def score_miss(self, predicted: np.ndarray, target: str, min_visible_px: int = 1) -> float | None:
+    def _true_mask(self, target: str) -> np.ndarray:
+        """(H, W) bool: the target's pixels in the last capture's truth."""
         from drivers.sim import OBJECT_CLASSES
 
         masks = self._masks or self.world.render_masks(self.width_px, self.height_px)
         cid = OBJECT_CLASSES.index(target) if target in OBJECT_CLASSES else -1
-        true_mask = masks.class_id == cid
-        if int(true_mask.sum()) < max(1, int(min_visible_px)):
-            return None
+        return masks.class_id == cid
+
+    @staticmethod
+    def _iou(predicted: np.ndarray, true_mask: np.ndarray) -> float:
+        """IoU of a predicted mask (resized to the truth's size where it differs) with the true one; NaN when
+        both are empty."""
         pred = np.asarray(predicted, bool)
         if pred.shape != true_mask.shape:
             import cv2
 
             pred = cv2.resize(pred.astype(np.uint8), true_mask.shape[::-1], interpolation=cv2.INTER_NEAREST) > 0
-        return float(np.logical_and(pred, true_mask).sum() / np.logical_or(pred, true_mask).sum())
+        union = np.logical_or(pred, true_mask).sum()
+        return float(np.logical_and(pred, true_mask).sum() / union) if union else float("nan")
+
+    def score_detection(self, detection: Any, labels: np.ndarray, target: str) -> tuple[bool, float]:
+        from perception.metrics import rectangle_match
+
+        iou = self._iou(detection.mask, self._true_mask(target))
+        truths = self.true_grasps(target)
+        ok = detection.class_name == target and bool(truths) and rectangle_match(detection.grasp, truths)
+        return bool(ok), iou
+
+    def score_miss(self, predicted: np.ndarray, target: str, min_visible_px: int = 1) -> float | None:
+        true_mask = self._true_mask(target)
+        if int(true_mask.sum()) < max(1, int(min_visible_px)):
+            return None
+        return self._iou(predicted, true_mask)
 
     def target_lifted(self, target: str) -> bool:
         poses = self.world.object_poses()

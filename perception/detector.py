@@ -218,6 +218,11 @@ class GraspDetector:
         """Class names that can be detected (all but background)."""
         return self.class_names[1:]
 
+    def min_object_px(self, shape: Sequence[int]) -> int:
+        """The pixels an object needs to be reported in an image of `shape` (H, W, ...): `min_object_fraction` of
+        them, at least 1."""
+        return max(1, round(self.min_object_fraction * shape[0] * shape[1]))
+
     def class_id(self, name: str) -> int:
         """Index of an object class name; PerceptionError listing the classes when unknown."""
         if name in self.class_names[1:]:
@@ -299,8 +304,7 @@ class GraspDetector:
         if net_depth is not None:
             planes = depth_channels(torch.from_numpy(np.ascontiguousarray(net_depth))[None].to(self.device))
         x = self._to_tensor(net_rgb)
-        h, w = net_rgb.shape[:2]
-        min_px = max(1, round(self.min_object_fraction * h * w))
+        min_px = self.min_object_px(net_rgb.shape)
         enc, labels, found = self.model.segment_objects(
             x, class_id, min_object_px=min_px, depth_planes=planes, seg_flip=self.seg_flip
         )
@@ -322,6 +326,7 @@ class GraspDetector:
                 )
                 for o, p in zip(objects, probs, strict=True):
                     verified[o.class_id], presence[o.class_id] = p, o.presence * p
+                objects = [o for o in objects if threshold is None or presence[o.class_id] >= threshold]
         else:
             # Normalised: the verifier's agreement can raise an object above its segmentation's presence, so every
             # object found is verified, and only those at the threshold go on to the grasp pass.
@@ -336,7 +341,6 @@ class GraspDetector:
                     presence[c] = float(joint[c] / max(float(joint.sum()), 1e-300))
             kept = [c for c in classes if threshold is None or presence[c] >= threshold]
             objects = self.model.object_grasps(enc, labels, 0, kept, presence, top_k=top_k)
-        objects = [o for o in objects if threshold is None or presence[o.class_id] >= threshold]
         labels_np = labels[0].cpu().numpy()
         inv = 1.0 / scale
 

@@ -254,19 +254,8 @@ def summarise(collected: Collected, threshold: float | None) -> dict[str, Any]:
                                  if masked else ""))
     net = _accuracy(pairs, pair_classes, image_of, names)
     image_ok = net.pop("_image_ok")
-    conf = collected.confusion
-    result: dict[str, Any] = {
-        **net,
-        "recall": found / len(pairs),
-        "miou": mean_iou(conf) if conf is not None else math.nan,
-        "miou_objects": mean_iou(conf, include_background=False) if conf is not None else math.nan,
-        "latency_ms_median": float(np.median(collected.latencies_ms)) if collected.latencies_ms else None,
-        "n_images": len(collected.records),
-        "presence_threshold": threshold,
-        "false_detections": false_detections(collected, threshold),
-    }
+    result: dict[str, Any] = {**net, "recall": found / len(pairs), **_beside_accuracy(collected, threshold)}
     if threshold is not None:
-        result["false_detections_without_threshold"] = false_detections(collected, None)
         result["recall_without_threshold"] = found_raw / len(pairs)
         raw = _accuracy(raw_pairs, pair_classes, image_of, names)
         raw.pop("_image_ok")
@@ -290,27 +279,31 @@ def summarise(collected: Collected, threshold: float | None) -> dict[str, Any]:
     return result
 
 
-def _no_pairs(collected: Collected, threshold: float | None) -> dict[str, Any]:
-    """`summarise` for data whose masks hold no class object: no accuracies (None), the false detections."""
-    nan = math.nan
-    none = {"accuracy": None, "image_accuracy": None, "per_class_accuracy": {}, "n_pairs": 0,
-            "accuracy_jaccard": {f"{t:.2f}": None for t in JACCARD_THRESHOLDS},
-            "accuracy_angle": {f"{t:g}": None for t in ANGLE_THRESHOLDS_DEG}}
+def _beside_accuracy(collected: Collected, threshold: float | None) -> dict[str, Any]:
+    """What `summarise` reports whether or not there are pairs: mIoU, latency, image count, the threshold and the
+    false detections at it (and without it, with one)."""
     conf = collected.confusion
-    result: dict[str, Any] = {
-        **none,
-        "recall": None,
-        "miou": mean_iou(conf) if conf is not None else nan,
-        "miou_objects": mean_iou(conf, include_background=False) if conf is not None else nan,
+    out: dict[str, Any] = {
+        "miou": mean_iou(conf) if conf is not None else math.nan,
+        "miou_objects": mean_iou(conf, include_background=False) if conf is not None else math.nan,
         "latency_ms_median": float(np.median(collected.latencies_ms)) if collected.latencies_ms else None,
         "n_images": len(collected.records),
         "presence_threshold": threshold,
         "false_detections": false_detections(collected, threshold),
-        "baseline": None,
     }
     if threshold is not None:
-        result["false_detections_without_threshold"] = false_detections(collected, None)
-    return result
+        out["false_detections_without_threshold"] = false_detections(collected, None)
+    return out
+
+
+def _no_pairs(collected: Collected, threshold: float | None) -> dict[str, Any]:
+    """`summarise` for data whose masks hold no class object: no accuracies (None), the false detections."""
+    return {
+        "accuracy": None, "image_accuracy": None, "per_class_accuracy": {}, "n_pairs": 0,
+        "accuracy_jaccard": {f"{t:.2f}": None for t in JACCARD_THRESHOLDS},
+        "accuracy_angle": {f"{t:g}": None for t in ANGLE_THRESHOLDS_DEG},
+        "recall": None, **_beside_accuracy(collected, threshold), "baseline": None,
+    }
 
 
 def evaluate(

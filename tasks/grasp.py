@@ -94,7 +94,8 @@ class TrialDevices:
     arm: Arm
     gripper: Gripper
     camera: Camera
-    detector: Any  # perception.GraspDetector (or anything with detect_with_labels, class_names, class_id)
+    # perception.GraspDetector, or anything with its detect_with_labels, class_names, class_id, min_object_px
+    detector: Any
     planner: MotionPlanner
     T_base_camera: np.ndarray  # (4, 4) from the calibration file, never the simulator's truth
     table_z_m: float
@@ -264,10 +265,9 @@ class GraspTrial(StepTask):
                 # A target in view that was never found is a missed detection (the paper's detection rate counts
                 # it), not a trial without a detection to judge; one found before a grasp retry keeps its score.
                 # In view: at least as many true pixels as the detector needs to report an object.
-                h, w = np.shape(self.labels)[:2]
-                min_px = max(1, round(float(getattr(self.dev.detector, "min_object_fraction", 0.0)) * h * w))
-                iou = self.truth.score_miss(np.asarray(self.labels) == self.dev.detector.class_id(self.target),
-                                            self.target, min_px)
+                labels = np.asarray(self.labels)
+                iou = self.truth.score_miss(labels == self.dev.detector.class_id(self.target), self.target,
+                                            self.dev.detector.min_object_px(labels.shape))
                 if iou is not None:
                     self.outcome.detected, self.outcome.detected_known, self.outcome.target_iou = False, True, iou
             raise TaskFailedError("target_not_found", f"no {self.target} in {self.captures} captures (saw {seen})")
