@@ -6,7 +6,8 @@ a `type` registered in `drivers.registry` plus that driver's own settings), the 
 cell is simulated, paths and task settings.
 
 Paths: `paths.calibration_file` and `paths.checkpoint` are relative to the config file's folder;
-`paths.logs_dir` is relative to the directory `cell` runs in.
+`paths.logs_dir` is relative to the directory `cell` runs in. `paths.checkpoint` may also name a checkpoint
+shipped with the package (`SHIPPED_CHECKPOINTS`: `light`, `families-rgbd`); empty means `light`.
 """
 
 from __future__ import annotations
@@ -27,22 +28,31 @@ from drivers.registry import KINDS
 from tasks.config import TaskConfig
 
 __all__ = [
+    "DEFAULT_CHECKPOINT",
+    "SHIPPED_CHECKPOINTS",
     "CellConfig",
     "DeviceConfig",
     "PathsConfig",
     "apply_override",
     "load_config",
     "read_yaml",
+    "resolve_checkpoint",
     "shipped_checkpoint_path",
     "shipped_config_path",
 ]
+
+# The checkpoints installed with the package, by the name a config or a --checkpoint option may give. `light`
+# knows the simulator's ten fixed models; `families-rgbd` was trained on sampled object families and randomised
+# scenes, needs depth, and is the one meant for objects and tables it has never seen (the README's Perception).
+SHIPPED_CHECKPOINTS: dict[str, str] = {"light": "light.pt", "families-rgbd": "families-rgbd.pt"}
+DEFAULT_CHECKPOINT = "light"
 
 @dataclass(frozen=True)
 class PathsConfig(ConfigSection):
     SECTION: ClassVar[str] = "paths"
 
     calibration_file: str = "calibration.yaml"
-    checkpoint: str = ""  # empty: the checkpoint shipped with the package
+    checkpoint: str = ""  # a file, or a shipped checkpoint's name (SHIPPED_CHECKPOINTS); empty: DEFAULT_CHECKPOINT
     logs_dir: str = "logs"
 
 
@@ -99,10 +109,9 @@ class CellConfig:
 
     @property
     def checkpoint_path(self) -> Path:
-        """The configured checkpoint, or the one shipped with the package when `paths.checkpoint` is empty."""
-        if self.paths.checkpoint:
-            return self.resolve(self.paths.checkpoint)
-        return shipped_checkpoint_path()
+        """The configured checkpoint: a file relative to the config's folder, or a shipped one by name (empty:
+        the default shipped one)."""
+        return resolve_checkpoint(self.paths.checkpoint, self.source.parent)
 
     @property
     def logs_dir(self) -> Path:
@@ -120,9 +129,30 @@ class CellConfig:
         return out
 
 
-def shipped_checkpoint_path() -> Path:
-    """The grasp network checkpoint installed with the package."""
-    return Path(str(resources.files("cell") / "checkpoints" / "light.pt"))
+def shipped_checkpoint_path(name: str = DEFAULT_CHECKPOINT) -> Path:
+    """A grasp network checkpoint installed with the package, by its name in `SHIPPED_CHECKPOINTS`."""
+    if name not in SHIPPED_CHECKPOINTS:
+        raise ConfigError(f"no shipped checkpoint is named {name!r}{closest(name, list(SHIPPED_CHECKPOINTS))}; "
+                          f"shipped: {', '.join(SHIPPED_CHECKPOINTS)}")
+    return Path(str(resources.files("cell") / "checkpoints" / SHIPPED_CHECKPOINTS[name]))
+
+
+def resolve_checkpoint(value: str | Path | None, base: Path | None = None) -> Path:
+    """Where a checkpoint option or `paths.checkpoint` points: empty or None, the default shipped checkpoint; a
+    shipped checkpoint's name (`light`, `families-rgbd`), that one (write `./light` for a file so named); anything
+    else, a file path, relative to `base` (the working folder when None). The file is not checked here."""
+    text = "" if value is None else str(value).strip()
+    if not text:
+        return shipped_checkpoint_path()
+    if text in SHIPPED_CHECKPOINTS:
+        return shipped_checkpoint_path(text)
+    p = Path(text).expanduser()
+    p = p if p.is_absolute() or base is None else base / p
+    hint = closest(text, SHIPPED_CHECKPOINTS)
+    if hint and not p.exists() and "/" not in text and "\\" not in text:
+        raise ConfigError(f"checkpoint {text!r}: no such file, and no shipped checkpoint is named so{hint}; "
+                          f"shipped: {', '.join(SHIPPED_CHECKPOINTS)}")
+    return p
 
 
 def shipped_config_path(name: str) -> Path:

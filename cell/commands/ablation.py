@@ -58,10 +58,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     from cell.args import command_line
     from cell.commands.train import load_train_config
+    from cell.config import resolve_checkpoint
 
     cfg = load_train_config(args.config, args.epochs)
+    init = None if not args.init else resolve_checkpoint(args.init)
     return run(cfg, args.data, args.test, args.out, variants=args.variants, device=args.device, resume=args.resume,
-               init=args.init, init_part=args.init_part, command=command_line(args), seeds=args.seeds)
+               init=init, init_part=args.init_part, command=command_line(args), seeds=args.seeds)
 
 
 def row_config(cfg: TrainConfig, variant: str) -> TrainConfig:

@@ -21,7 +21,8 @@ EXAMPLE = (
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", metavar="CKPT", help="checkpoint file (default: the shipped one)")
+    p.add_argument("--checkpoint", metavar="CKPT",
+                   help="checkpoint file, or a shipped checkpoint's name: light (the default), families-rgbd")
     p.add_argument("--data", required=True, metavar="DIR", help="dataset folder (Cornell or OCID_grasp layout)")
     p.add_argument("--split", choices=("all", "image", "object"), default="all",
                    help="evaluate every image (default) or the test list of the image-/object-wise split")
@@ -46,8 +47,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    return run(args.checkpoint, args.data, split=args.split, max_images=args.max_images, device=args.device,
-               as_json=args.json, set_threshold=args.set_threshold, max_false_per_100=args.max_false_per_100,
+    from cell.config import SHIPPED_CHECKPOINTS, resolve_checkpoint
+    from cell.core.errors import ConfigError
+
+    if args.set_threshold and (not args.checkpoint or args.checkpoint.strip() in SHIPPED_CHECKPOINTS):
+        shipped = resolve_checkpoint(args.checkpoint)
+        raise ConfigError(f"--set-threshold writes into the checkpoint, and {shipped.name} is the one installed with "
+                          f"the package: copy it (cp {shipped} my.pt) and give --checkpoint my.pt")
+    return run(resolve_checkpoint(args.checkpoint), args.data, split=args.split, max_images=args.max_images,
+               device=args.device, as_json=args.json, set_threshold=args.set_threshold,
+               max_false_per_100=args.max_false_per_100,
                seg_flip=None if args.seg_flip is None else args.seg_flip == "on", presence_rule=args.presence_rule)
 
 

@@ -34,6 +34,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_config_args(p)
     p.add_argument("--target", help="class to grasp (from the checkpoint's class list); default task.target")
     p.add_argument("--trials", type=int, help="number of trials; default task.trials")
+    p.add_argument("--checkpoint", metavar="CKPT",
+                   help="the grasp network: a checkpoint file, or a shipped one's name (light, families-rgbd); "
+                        "default paths.checkpoint")
     p.add_argument("--scene", choices=("single", "multi"), help="simulator: the target alone or among 2-5 others")
     p.add_argument("--seed", type=int, help="simulator: scene seed (same seeds, same scenes); default task.seed")
     p.add_argument("--speed", type=float, help="speed scale in (0, 1] (robot.speed_scale)")
@@ -63,6 +66,16 @@ def main(args: argparse.Namespace) -> int:
     cfg = dataclasses.replace(cfg, task=dataclasses.replace(task, **changes))
     if args.speed is not None:
         cfg = dataclasses.replace(cfg, robot=dataclasses.replace(cfg.robot, speed_scale=args.speed))
+    if args.checkpoint is not None:
+        from cell.config import SHIPPED_CHECKPOINTS, resolve_checkpoint
+
+        value = args.checkpoint.strip()
+        if not value:
+            raise ConfigError("--checkpoint is empty: give a checkpoint file or a shipped checkpoint's name ("
+                              f"{', '.join(SHIPPED_CHECKPOINTS)})")
+        if value not in SHIPPED_CHECKPOINTS:  # a file on the command line is relative to the working folder
+            value = str(resolve_checkpoint(value).absolute())
+        cfg = dataclasses.replace(cfg, paths=dataclasses.replace(cfg.paths, checkpoint=value))
     return run(cfg, argv=getattr(args, "argv", []), resume=resume, yes=args.yes, prompt=not args.no_prompt,
                label=args.label, as_json=args.json, command=command_line(args))
 
@@ -153,6 +166,7 @@ def execute(cfg: CellConfig, *, argv: list[str] | None = None, resume: Path | No
     Ctrl-C). `emit(kind, value)` hears of the start ("start", line) and of each trial ("trial", outcome)."""
     import torch
 
+    from cell.config import SHIPPED_CHECKPOINTS
     from cell.wiring import build_devices, build_planner, build_robot_model
     from perception.detector import GraspDetector
     from tasks.grasp import GraspTrial, TrialDevices
@@ -161,7 +175,8 @@ def execute(cfg: CellConfig, *, argv: list[str] | None = None, resume: Path | No
     task = cfg.task
     ckpt = cfg.checkpoint_path
     if not ckpt.is_file():
-        raise ConfigError(f"checkpoint {ckpt} not found: set paths.checkpoint or train one with `cell train`")
+        raise ConfigError(f"checkpoint {ckpt} not found: give --checkpoint (or paths.checkpoint) a checkpoint file or "
+                          f"a shipped one's name ({', '.join(SHIPPED_CHECKPOINTS)}), or train one with `cell train`")
     torch.set_num_threads(task.perception_threads)
     try:
         detector = GraspDetector.from_checkpoint(ckpt)

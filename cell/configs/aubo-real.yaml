@@ -58,7 +58,10 @@ devices:
 
 paths:
   calibration_file: calibration.yaml
-  checkpoint: ""
+  # The grasp network: a checkpoint file (relative to this file) or a shipped one's name. families-rgbd was
+  # trained on sampled object families over randomised tables and lights (needs the camera's depth); the default
+  # light.pt knows only the simulator's ten models and finds almost none of anything else.
+  checkpoint: families-rgbd
   logs_dir: logs
 
 task:

@@ -6,7 +6,14 @@ import pytest
 import yaml
 
 from cell.cli import main
-from cell.config import apply_override, load_config, shipped_config_path
+from cell.config import (
+    DEFAULT_CHECKPOINT,
+    apply_override,
+    load_config,
+    resolve_checkpoint,
+    shipped_checkpoint_path,
+    shipped_config_path,
+)
 from cell.core.errors import ConfigError
 
 REAL = shipped_config_path("aubo-real.yaml")
@@ -122,3 +129,66 @@ def test_cli_config_errors_exit_2_without_traceback(capsys, argv_tail):
     assert "Traceback" not in out + err
     lines = [ln for ln in (out + err).splitlines() if "FAIL" in ln or "error" in ln]
     assert len(lines) == 1
+
+
+def test_shipped_checkpoints_are_named_and_files_resolve_against_the_config_folder(tmp_path):
+    """`paths.checkpoint` (and every --checkpoint) takes a shipped checkpoint's name or a file: empty is the default
+    `light`, a name is the package's file, anything else a path relative to the config's folder."""
+    assert resolve_checkpoint("") == shipped_checkpoint_path() == shipped_checkpoint_path(DEFAULT_CHECKPOINT)
+    assert shipped_checkpoint_path().name == "light.pt"
+    fam = resolve_checkpoint("families-rgbd", tmp_path)
+    assert fam.name == "families-rgbd.pt" and fam.is_file() and fam.parent == shipped_checkpoint_path().parent
+    assert resolve_checkpoint("runs/x.pt", tmp_path) == tmp_path / "runs" / "x.pt"
+    assert resolve_checkpoint(str(tmp_path / "y.pt"), Path("/elsewhere")) == tmp_path / "y.pt"
+    assert resolve_checkpoint("./light", tmp_path) == tmp_path / "light"  # a file so named, not the shipped one
+    data = _real_data()
+    data["paths"]["checkpoint"] = "families-rgbd"
+    assert load_config(_write(tmp_path, data)).checkpoint_path == fam
+    data["paths"]["checkpoint"] = "mine.pt"
+    assert load_config(_write(tmp_path, data)).checkpoint_path == tmp_path / "mine.pt"
+
+
+def test_a_misspelt_shipped_checkpoint_name_is_one_line_naming_the_shipped_ones(tmp_path, capsys):
+    with pytest.raises(ConfigError, match=r"'famlies-rgbd'.*did you mean 'families-rgbd'.*shipped: light, families"):
+        resolve_checkpoint("famlies-rgbd", tmp_path)
+    with pytest.raises(ConfigError, match="no shipped checkpoint is named 'vgg'"):
+        shipped_checkpoint_path("vgg")
+    (tmp_path / "famlies-rgbd").write_bytes(b"")  # a file of that name is the user's own
+    assert resolve_checkpoint("famlies-rgbd", tmp_path) == tmp_path / "famlies-rgbd"
+    code = main(["eval", "--checkpoint", "famlies-rgbd", "--data", str(tmp_path / "none")])
+    out, err = capsys.readouterr()
+    assert code == 2 and "Traceback" not in out + err
+    assert "did you mean 'families-rgbd'" in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("given", [[], ["--checkpoint", "light"], ["--checkpoint", "families-rgbd"]])
+def test_set_threshold_refuses_to_write_into_a_shipped_checkpoint(tmp_path, capsys, given):
+    """`cell eval --set-threshold` stores into the checkpoint it evaluates: never the one installed with the
+    package by default or by name (a copy, given as a file, is the way)."""
+    name = "light.pt" if given in ([], ["--checkpoint", "light"]) else "families-rgbd.pt"
+    shipped = shipped_checkpoint_path().with_name(name)
+    before = shipped.stat().st_mtime_ns, shipped.stat().st_size
+    code = main(["eval", *given, "--data", str(tmp_path), "--set-threshold"])
+    out, err = capsys.readouterr()
+    assert code == 2 and "Traceback" not in out + err
+    assert f"{name} is the one installed with the package" in err and "--checkpoint my.pt" in err
+    assert (shipped.stat().st_mtime_ns, shipped.stat().st_size) == before
+
+
+def test_run_checkpoint_option_names_a_shipped_one_or_a_file_from_the_working_folder(tmp_path, monkeypatch, capsys):
+    """`cell run --checkpoint` overrides paths.checkpoint: a shipped name stays a name (the run folder records it
+    as given), a file is relative to the working folder, not to the config's."""
+    import cell.commands.run as run_cmd
+
+    seen = []
+    monkeypatch.setattr(run_cmd, "run", lambda cfg, **kw: seen.append(cfg) or 0)
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", "--sim", "--checkpoint", "families-rgbd", "--trials", "1"]) == 0
+    assert seen[-1].paths.checkpoint == "families-rgbd"
+    assert seen[-1].checkpoint_path == resolve_checkpoint("families-rgbd")
+    assert main(["run", "--sim", "--checkpoint", "runs/mine.pt"]) == 0
+    assert seen[-1].checkpoint_path == tmp_path / "runs" / "mine.pt"
+    for bad, words in (("", "--checkpoint is empty"), ("famlies-rgbd", "did you mean 'families-rgbd'")):
+        assert main(["run", "--sim", "--checkpoint", bad]) == 2
+        err = capsys.readouterr().err
+        assert words in err and "Traceback" not in err
