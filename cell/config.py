@@ -7,7 +7,7 @@ cell is simulated, paths and task settings.
 
 Paths: `paths.calibration_file` and `paths.checkpoint` are relative to the config file's folder;
 `paths.logs_dir` is relative to the directory `cell` runs in. `paths.checkpoint` may also name a checkpoint
-shipped with the package (`SHIPPED_CHECKPOINTS`: `light`, `families-rgbd`); empty means `light`.
+shipped with the package (`SHIPPED_CHECKPOINTS`: `families-rgbd`, `light`); empty means `families-rgbd`.
 """
 
 from __future__ import annotations
@@ -41,11 +41,12 @@ __all__ = [
     "shipped_config_path",
 ]
 
-# The checkpoints installed with the package, by the name a config or a --checkpoint option may give. `light`
-# knows the simulator's ten fixed models; `families-rgbd` was trained on sampled object families and randomised
-# scenes, needs depth, and is the one meant for objects and tables it has never seen (the README's Perception).
-SHIPPED_CHECKPOINTS: dict[str, str] = {"light": "light.pt", "families-rgbd": "families-rgbd.pt"}
-DEFAULT_CHECKPOINT = "light"
+# The checkpoints installed with the package, by the name a config or a --checkpoint option may give.
+# `families-rgbd`, the default, was trained on sampled object families over randomised scenes and needs depth: it
+# is meant for objects and tables it has never seen, and on the simulator's ten fixed models it grasps as well as
+# `light` (the README's Table V), an RGB checkpoint that knows only those ten models.
+SHIPPED_CHECKPOINTS: dict[str, str] = {"families-rgbd": "families-rgbd.pt", "light": "light.pt"}
+DEFAULT_CHECKPOINT = "families-rgbd"
 
 @dataclass(frozen=True)
 class PathsConfig(ConfigSection):
@@ -139,7 +140,7 @@ def shipped_checkpoint_path(name: str = DEFAULT_CHECKPOINT) -> Path:
 
 def resolve_checkpoint(value: str | Path | None, base: Path | None = None) -> Path:
     """Where a checkpoint option or `paths.checkpoint` points: empty or None, the default shipped checkpoint; a
-    shipped checkpoint's name (`light`, `families-rgbd`), that one (write `./light` for a file so named); anything
+    shipped checkpoint's name (`families-rgbd`, `light`), that one (write `./light` for a file so named); anything
     else, a file path, relative to `base` (the working folder when None). The file is not checked here."""
     text = "" if value is None else str(value).strip()
     if not text:

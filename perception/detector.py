@@ -39,7 +39,7 @@ from cell.core.errors import PerceptionError
 from perception.checkpoint import model_from_checkpoint, network_and_classes, recorded_training_objects
 from perception.grasp import Detection, GraspRect
 from perception.model import AttentionGraspNet, depth_channels
-from perception.verifier import CropVerifier, verifier_from_entry
+from perception.verifier import CropVerifier, depth_planes, verifier_from_entry
 
 __all__ = ["MIN_OBJECT_FRACTION", "PRESENCE_RULES", "Detection", "GraspDetector", "fuse_batchnorm"]
 
@@ -299,7 +299,7 @@ class GraspDetector:
         H, W = rgb.shape[:2]
         net_rgb, net_depth = self.at_input_size(rgb, self._checked_depth(depth_m, (H, W)))
         scale = net_rgb.shape[1] / W
-        # The depth's channels (a median over the frame) once for the network and the verifier.
+        # The depth's channels (relative to the median over the frame) for the network, holes kept.
         planes = None
         if net_depth is not None:
             planes = depth_channels(torch.from_numpy(np.ascontiguousarray(net_depth))[None].to(self.device))
@@ -311,8 +311,14 @@ class GraspDetector:
         q = {c: p.cpu().numpy() for c, p in found[0].items()}
         presence = {c: float(q[c][c]) for c in q}
         threshold = self.presence_threshold
-        host = None if planes is None or self.verifier is None else planes[0].cpu().numpy()
-        crop_planes = None if host is None else (host[0], host[1])
+        # The verifier's own planes: the depth with its holes filled (`perception.verifier.depth_planes`).
+        crop_planes = None
+        if self.verifier is not None and self.verifier.input == "rgbd" and planes is not None:
+            if np.isfinite(net_depth).all() and (net_depth > 0).all():  # no hole: the network's planes are the same
+                host = planes[0].cpu().numpy()
+                crop_planes = (host[0], host[1])
+            else:
+                crop_planes = depth_planes(net_depth)
         verified: dict[int, float | None] = dict.fromkeys(q)
         if self.verifier is None or self.presence_rule == "product":
             # The product is at most the segmentation's presence, so an object below the threshold on that alone

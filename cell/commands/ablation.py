@@ -61,7 +61,7 @@ def main(args: argparse.Namespace) -> int:
     from cell.config import resolve_checkpoint
 
     cfg = load_train_config(args.config, args.epochs)
-    init = None if not args.init else resolve_checkpoint(args.init)
+    init = None if not args.init else str(resolve_checkpoint(args.init))
     return run(cfg, args.data, args.test, args.out, variants=args.variants, device=args.device, resume=args.resume,
                init=init, init_part=args.init_part, command=command_line(args), seeds=args.seeds)
 

@@ -9,6 +9,8 @@ import json
 import logging
 from pathlib import Path
 
+from cell.core.errors import ConfigError
+
 log = logging.getLogger(__name__)
 
 HELP = ("evaluate a checkpoint: accuracy at Jaccard 0.20-0.35 and angle 10-30 deg beside a no-learning baseline, "
@@ -22,7 +24,7 @@ EXAMPLE = (
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", metavar="CKPT",
-                   help="checkpoint file, or a shipped checkpoint's name: light (the default), families-rgbd")
+                   help="checkpoint file, or a shipped checkpoint's name: families-rgbd (the default), light")
     p.add_argument("--data", required=True, metavar="DIR", help="dataset folder (Cornell or OCID_grasp layout)")
     p.add_argument("--split", choices=("all", "image", "object"), default="all",
                    help="evaluate every image (default) or the test list of the image-/object-wise split")
@@ -43,12 +45,47 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="how a crop verifier's class probabilities combine with the segmentation's: their product, "
                         "or that product normalised over the classes; default: the checkpoint's rule, recorded with "
                         "its threshold. With --set-threshold it is stored with the threshold chosen")
+    p.add_argument("--sensor-depth", action="store_true",
+                   help="give each image's depth what the simulated camera adds (sim.yaml's camera: noise, "
+                        "quantisation, holes at depth edges and at random pixels; seeded per image), as a stereo "
+                        "camera reports it, instead of the depth as rendered")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+class SensorDepth:
+    """A dataset whose images' depth carries what the simulated stereo camera adds to a render
+    (`drivers.sim.camera.apply_depth_model` with the shipped sim.yaml's camera settings): noise, quantisation, NaN
+    at depth edges and at random pixels, drawn from a generator seeded by the image's index, so a run repeats.
+    Everything else is the wrapped dataset's."""
+
+    SEED = 20261222
+
+    def __init__(self, dataset) -> None:
+        from cell.config import load_config, shipped_config_path
+
+        self._dataset = dataset
+        self._camera = load_config(shipped_config_path("sim.yaml")).devices["camera"].settings
+
+    def __len__(self) -> int:
+        return len(self._dataset)
+
+    def __getattr__(self, name: str):
+        return getattr(self._dataset, name)
+
+    def __getitem__(self, i: int):
+        import numpy as np
+
+        from drivers.sim.camera import apply_depth_model
+
+        s = self._dataset[i]
+        if s.depth_m is None:
+            return s
+        rng = np.random.default_rng([self.SEED, int(i)])
+        return s.replace(depth_m=apply_depth_model(np.asarray(s.depth_m, np.float32), self._camera, rng))
 
 
 def main(args: argparse.Namespace) -> int:
     from cell.config import SHIPPED_CHECKPOINTS, resolve_checkpoint
-    from cell.core.errors import ConfigError
 
     if args.set_threshold and (not args.checkpoint or args.checkpoint.strip() in SHIPPED_CHECKPOINTS):
         shipped = resolve_checkpoint(args.checkpoint)
@@ -57,7 +94,8 @@ def main(args: argparse.Namespace) -> int:
     return run(resolve_checkpoint(args.checkpoint), args.data, split=args.split, max_images=args.max_images,
                device=args.device, as_json=args.json, set_threshold=args.set_threshold,
                max_false_per_100=args.max_false_per_100,
-               seg_flip=None if args.seg_flip is None else args.seg_flip == "on", presence_rule=args.presence_rule)
+               seg_flip=None if args.seg_flip is None else args.seg_flip == "on", presence_rule=args.presence_rule,
+               sensor_depth=args.sensor_depth)
 
 
 def run(
@@ -72,10 +110,12 @@ def run(
     max_false_per_100: float | None = None,
     seg_flip: bool | None = None,
     presence_rule: str | None = None,
+    sensor_depth: bool = False,
 ) -> int:
     """Evaluate `checkpoint` (None: the shipped one) on the dataset folder `data` and print the tables
     (or one JSON object); with `set_threshold` first choose its presence threshold on `data` and store it, with
-    the `seg_flip` and `presence_rule` it was chosen with (None: the checkpoint's settings)."""
+    the `seg_flip` and `presence_rule` it was chosen with (None: the checkpoint's settings). With `sensor_depth` each
+    image's depth gets the simulated camera's effects (`SensorDepth`)."""
     from cell.config import shipped_checkpoint_path
     from perception.calibrate import MAX_FALSE_PER_100_IMAGES, choose_threshold
     from perception.checkpoint import store_detection
@@ -101,7 +141,15 @@ def run(
         if det.verifier is not None and det.presence_rule != was_rule:
             log.warning("the checkpoint's presence threshold was chosen with --presence-rule %s; the figures at it "
                         "with --presence-rule %s are not what it was chosen for", was_rule, det.presence_rule)
+    if sensor_depth and not det.needs_depth:
+        raise ConfigError(f"--sensor-depth changes the depth, and {ckpt.name} takes none (an RGB checkpoint); "
+                          "leave it out")
+    if sensor_depth and set_threshold:
+        raise ConfigError("--sensor-depth with --set-threshold: choose the threshold on the data as rendered (the "
+                          "checkpoint records no sensor model with it); leave one out")
     ds = open_dataset(data, split, load_depth=det.needs_depth)
+    if sensor_depth:
+        ds = SensorDepth(ds)
     collected = collect(det, ds, max_images=max_images, progress=not as_json)
     threshold = det.presence_threshold
     calibration = None
@@ -116,6 +164,7 @@ def run(
     res["split"] = split
     res["seg_flip"] = det.seg_flip
     res["presence_rule"] = det.presence_rule
+    res["sensor_depth"] = bool(sensor_depth)
     if calibration is not None:
         res["calibration"] = calibration.to_dict()
     if as_json:
@@ -126,7 +175,8 @@ def run(
         det = GraspDetector.from_checkpoint(ckpt, device=device)  # describe() then names the new threshold
     base = res["baseline"]
     print(f"checkpoint {ckpt} ({det.describe()})")
-    print(f"data       {data} ({split}), {res['n_images']} images, {res['n_pairs']} (image, class) pairs")
+    print(f"data       {data} ({split}), {res['n_images']} images, {res['n_pairs']} (image, class) pairs"
+          + (", depth as the simulated camera reports it (--sensor-depth)" if sensor_depth else ""))
     if not res["n_pairs"]:
         return _print_false_detections_only(res, device)
     print(f"image-wise accuracy (J 0.25, 30 deg): {res['image_accuracy'] * 100:.2f}%"

@@ -35,7 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--target", help="class to grasp (from the checkpoint's class list); default task.target")
     p.add_argument("--trials", type=int, help="number of trials; default task.trials")
     p.add_argument("--checkpoint", metavar="CKPT",
-                   help="the grasp network: a checkpoint file, or a shipped one's name (light, families-rgbd); "
+                   help="the grasp network: a checkpoint file, or a shipped one's name (families-rgbd, light); "
                         "default paths.checkpoint")
     p.add_argument("--scene", choices=("single", "multi"), help="simulator: the target alone or among 2-5 others")
     p.add_argument("--seed", type=int, help="simulator: scene seed (same seeds, same scenes); default task.seed")

@@ -58,9 +58,9 @@ devices:
 
 paths:
   calibration_file: calibration.yaml
-  # The grasp network: a checkpoint file (relative to this file) or a shipped one's name. families-rgbd was
-  # trained on sampled object families over randomised tables and lights (needs the camera's depth); the default
-  # light.pt knows only the simulator's ten models and finds almost none of anything else.
+  # The grasp network: a checkpoint file (relative to this file) or a shipped one's name. families-rgbd (the
+  # default) was trained on sampled object families over randomised tables and lights and needs the camera's
+  # depth; light (RGB) knows only the simulator's ten models and finds almost nothing else.
   checkpoint: families-rgbd
   logs_dir: logs
 

@@ -6,11 +6,11 @@ training steps.
 Architecture rows: models from the shipped training configs (`cell/configs/train-light.yaml`: ResNet-18 at
 width 0.5; `train-vgg16.yaml`: the paper's VGG16) plus MobileNetV2, all with fusion + attention at C3,
 random weights and 11 classes (background + the simulator's 10 objects): forward passes in eval mode at
-480x480. Detector rows: the SHIPPED checkpoint (`cell/checkpoints/light.pt`; another with `--checkpoint`)
-through `GraspDetector`, as the grasp trial runs it (`detect_with_labels(rgb, None, top_k)`, BatchNorm
-folded, the 640x480 frame resized to the width it was trained at and the results mapped back), on a
-multi-object scene rendered by the simulated cell (`cell.wiring.build_sim_world`, a target among
-distractors), and on a 480x480 crop of it (the latency budget's size), there also with the checkpoint's
+480x480. Detector rows: the default shipped checkpoint (`cell/checkpoints/families-rgbd.pt`; another with
+`--checkpoint`) through `GraspDetector`, as the grasp trial runs it (`detect_with_labels(rgb, None, top_k)`,
+BatchNorm folded, the 640x480 frame resized to the width it was trained at and the results mapped back), on a
+frame of a multi-object scene from the simulated cell's camera (a target among distractors; its depth with
+the camera's noise and holes), and on a 480x480 crop of it (the latency budget's size), there also with the checkpoint's
 other `seg_flip` setting (the mirror image segmented too, see `AttentionGraspNet.encode`) and, for a checkpoint with
 a crop verifier, its other presence rule (`perception.detector.PRESENCE_RULES`). All on the CPU with
 `torch.set_num_threads(2)`, medians over N runs after warm-up.
@@ -170,20 +170,22 @@ def _train_step_time(cfg: dict[str, Any], lr: float, batch: int, size_px: int, r
 
 
 def _rendered_frame() -> tuple[np.ndarray, np.ndarray]:
-    """A 640x480 RGB frame of a multi-object scene and its depth (m), rendered by the simulated cell."""
-    from cell.wiring import build_sim_world
+    """A 640x480 RGB frame of a multi-object scene and its depth (m), as the simulated cell's camera gives the
+    trial (lens, colour noise, the depth's noise and holes)."""
+    from cell.wiring import build_devices
     from drivers.sim import sample_scene
 
     cfg = load_config(shipped_config_path("sim.yaml"))
-    world = build_sim_world(cfg)
-    try:
-        scene = sample_scene(world.spec, mode="multi", target=TARGET, seed=SCENE_SEED)
-        world.reset(scene, arm_q_rad=cfg.robot.home_rad)
-        w, h = DETECT_SIZE_PX
-        out = world.render(w, h, rgb=True, depth=True)
-        return out.rgb, out.depth_m
-    finally:
-        world.close()
+    devices = build_devices(cfg)
+    with devices.camera:
+        world = devices.context.sim_world
+        world.reset(sample_scene(world.spec, mode="multi", target=TARGET, seed=SCENE_SEED),
+                    arm_q_rad=cfg.robot.home_rad)
+        frame = devices.camera.capture()
+    if frame.rgb.shape[:2][::-1] != DETECT_SIZE_PX:
+        raise SystemExit(f"the simulated camera gives {frame.rgb.shape[1]}x{frame.rgb.shape[0]}, the benchmark "
+                         f"expects {DETECT_SIZE_PX[0]}x{DETECT_SIZE_PX[1]}")
+    return frame.rgb, frame.depth_m
 
 
 def main() -> int:

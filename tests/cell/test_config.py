@@ -133,9 +133,10 @@ def test_cli_config_errors_exit_2_without_traceback(capsys, argv_tail):
 
 def test_shipped_checkpoints_are_named_and_files_resolve_against_the_config_folder(tmp_path):
     """`paths.checkpoint` (and every --checkpoint) takes a shipped checkpoint's name or a file: empty is the default
-    `light`, a name is the package's file, anything else a path relative to the config's folder."""
+    `families-rgbd`, a name is the package's file, anything else a path relative to the config's folder."""
     assert resolve_checkpoint("") == shipped_checkpoint_path() == shipped_checkpoint_path(DEFAULT_CHECKPOINT)
-    assert shipped_checkpoint_path().name == "light.pt"
+    assert shipped_checkpoint_path().name == "families-rgbd.pt"
+    assert resolve_checkpoint("light", tmp_path) == shipped_checkpoint_path().with_name("light.pt")
     fam = resolve_checkpoint("families-rgbd", tmp_path)
     assert fam.name == "families-rgbd.pt" and fam.is_file() and fam.parent == shipped_checkpoint_path().parent
     assert resolve_checkpoint("runs/x.pt", tmp_path) == tmp_path / "runs" / "x.pt"
@@ -149,7 +150,7 @@ def test_shipped_checkpoints_are_named_and_files_resolve_against_the_config_fold
 
 
 def test_a_misspelt_shipped_checkpoint_name_is_one_line_naming_the_shipped_ones(tmp_path, capsys):
-    with pytest.raises(ConfigError, match=r"'famlies-rgbd'.*did you mean 'families-rgbd'.*shipped: light, families"):
+    with pytest.raises(ConfigError, match=r"'famlies-rgbd'.*did you mean 'families-rgbd'.*shipped: families-rgbd, li"):
         resolve_checkpoint("famlies-rgbd", tmp_path)
     with pytest.raises(ConfigError, match="no shipped checkpoint is named 'vgg'"):
         shipped_checkpoint_path("vgg")
@@ -165,7 +166,7 @@ def test_a_misspelt_shipped_checkpoint_name_is_one_line_naming_the_shipped_ones(
 def test_set_threshold_refuses_to_write_into_a_shipped_checkpoint(tmp_path, capsys, given):
     """`cell eval --set-threshold` stores into the checkpoint it evaluates: never the one installed with the
     package by default or by name (a copy, given as a file, is the way)."""
-    name = "light.pt" if given in ([], ["--checkpoint", "light"]) else "families-rgbd.pt"
+    name = "light.pt" if given == ["--checkpoint", "light"] else "families-rgbd.pt"
     shipped = shipped_checkpoint_path().with_name(name)
     before = shipped.stat().st_mtime_ns, shipped.stat().st_size
     code = main(["eval", *given, "--data", str(tmp_path), "--set-threshold"])

@@ -358,6 +358,47 @@ def test_rgbd_train_and_eval_read_the_depth(synth_dir, tmp_path, capsys):
     capsys.readouterr()
     assert main(["eval", "--checkpoint", str(out / "best.pt"), "--data", str(synth_dir), "--max-images", "2"]) == 0
     assert "RGB-D input" in capsys.readouterr().out
+    # --sensor-depth: the same images, their depth as the simulated stereo camera reports it, the same every run.
+    runs = []
+    for _ in range(2):
+        assert main(["eval", "--checkpoint", str(out / "best.pt"), "--data", str(synth_dir), "--max-images", "3",
+                     "--sensor-depth", "--json"]) == 0
+        runs.append(json.loads(capsys.readouterr().out))
+    assert runs[0]["sensor_depth"] is True and runs[0]["miou"] == runs[1]["miou"]
+    assert main(["eval", "--checkpoint", str(out / "best.pt"), "--data", str(synth_dir), "--max-images", "1",
+                 "--sensor-depth"]) == 0
+    assert "as the simulated camera reports it" in capsys.readouterr().out
+    code = main(["eval", "--checkpoint", str(out / "best.pt"), "--data", str(synth_dir), "--sensor-depth",
+                 "--set-threshold"])
+    err = capsys.readouterr().err
+    assert code == 2 and "--sensor-depth with --set-threshold" in err and "Traceback" not in err
+    code = main(["eval", "--checkpoint", "light", "--data", str(synth_dir), "--sensor-depth"])
+    err = capsys.readouterr().err
+    assert code == 2 and "light.pt takes none (an RGB checkpoint)" in err and "Traceback" not in err
+
+
+def test_sensor_depth_gives_the_rendered_depth_a_stereo_camera_s_holes_and_noise(synth_dir):
+    """`SensorDepth` (cell eval --sensor-depth): each image's depth gets holes at its depth edges and noise of
+    about the simulated camera's millimetre, the same for the same image, and the rest of the sample unchanged."""
+    import numpy as np
+
+    from cell.commands.eval import SensorDepth
+    from perception.datasets import open_dataset
+
+    ds = open_dataset(synth_dir, "all", load_depth=True)
+    sensed = SensorDepth(ds)
+    assert len(sensed) == len(ds) and sensed.class_names == ds.class_names
+    a, b, clean = sensed[1], sensed[1], ds[1]
+    assert np.array_equal(a.depth_m, b.depth_m, equal_nan=True) and np.array_equal(a.image, clean.image)
+    holes = np.isnan(a.depth_m)
+    assert 0.002 < holes.mean() < 0.2 and not np.isnan(clean.depth_m).any()
+    jump = np.zeros(holes.shape, bool)
+    jump[:, 1:] |= np.abs(np.diff(clean.depth_m, axis=1)) > 0.02
+    assert holes[jump].mean() > 0.9  # the stereo shadow at the objects' edges
+    err = (a.depth_m - clean.depth_m)[~holes]
+    assert 0.0002 < float(np.std(err)) < 0.003
+    assert not np.array_equal(sensed[2].depth_m[~np.isnan(sensed[2].depth_m)], ds[2].depth_m[~np.isnan(
+        sensed[2].depth_m)])
 
 
 def test_ablation_trains_each_row_and_writes_the_table(synth_dir, tmp_path, capsys):

@@ -2,6 +2,7 @@
 preflight that loads them."""
 
 import numpy as np
+import pytest
 
 from calibration import load_calibration
 from cell.cli import main
@@ -10,9 +11,17 @@ from perception.checkpoint import load_checkpoint
 from perception.detector import GraspDetector
 
 
-def test_shipped_checkpoint_is_small_and_says_how_it_was_made():
-    """The shipped checkpoint is at most 30 MB and records its training command, seed and metrics."""
-    path = shipped_checkpoint_path()
+def test_default_checkpoint_is_the_family_one():
+    """What `paths.checkpoint: ""` (every shipped config but the real-cell template, which names it) and a command
+    without a checkpoint option use: the family checkpoint, trained to generalise."""
+    assert shipped_checkpoint_path() == shipped_checkpoint_path("families-rgbd")
+    assert load_config(shipped_config_path("sim.yaml")).checkpoint_path == shipped_checkpoint_path()
+    assert load_config(shipped_config_path("aubo-real.yaml")).checkpoint_path == shipped_checkpoint_path()
+
+
+def test_light_checkpoint_is_small_and_says_how_it_was_made():
+    """The light checkpoint is at most 30 MB and records its training command, seed and metrics."""
+    path = shipped_checkpoint_path("light")
     assert path.stat().st_size <= 30 * 1024 * 1024
     ck = load_checkpoint(path)
     assert ck["command"].startswith("cell train")
@@ -24,8 +33,10 @@ def test_shipped_checkpoint_is_small_and_says_how_it_was_made():
     assert len(seen) == 40 and not any(o.endswith(("#2", "@tint2")) for o in seen)
 
 
-def test_shipped_checkpoint_detects_in_a_simulated_frame():
-    """The shipped detector finds the target in a rendered single-object scene, at full camera resolution."""
+@pytest.mark.parametrize("name", ["families-rgbd", "light"])
+def test_shipped_checkpoint_detects_in_a_simulated_frame(name):
+    """Each shipped detector finds the target in a rendered single-object scene, at full camera resolution, from
+    the simulated camera's frame (its depth with a stereo camera's holes)."""
     from cell.wiring import build_devices
     from drivers.sim import sample_scene
 
@@ -36,7 +47,8 @@ def test_shipped_checkpoint_detects_in_a_simulated_frame():
         world.reset(sample_scene(world.spec, mode="single", target="cup", seed=11), arm_q_rad=cfg.robot.home_rad)
         frame = devices.camera.capture()
         truth = world.render_masks().class_id
-    det = GraspDetector.from_checkpoint(shipped_checkpoint_path())
+    assert np.isnan(frame.depth_m).any()  # the camera's holes
+    det = GraspDetector.from_checkpoint(shipped_checkpoint_path(name))
     found = det.detect(frame.rgb, frame.depth_m, target="cup")  # the depth as the trial passes it
     assert len(found) == 1 and found[0].class_name == "cup"
     assert found[0].mask.shape == frame.rgb.shape[:2]
@@ -50,8 +62,9 @@ def test_shipped_checkpoint_detects_in_a_simulated_frame():
 HELD_OUT = (("cup", 9001), ("stapler", 9002), ("screwdriver", 9003), ("tape", 9004), ("spectacle-case", 9005))
 
 
-def test_shipped_checkpoint_meets_the_rectangle_metric_on_held_out_scenes():
-    """On 5 rendered single-object scenes from held-out seeds, at full camera resolution, the shipped
+@pytest.mark.parametrize("name", ["families-rgbd", "light"])
+def test_shipped_checkpoint_meets_the_rectangle_metric_on_held_out_scenes(name):
+    """On 5 rendered single-object scenes from held-out seeds, at full camera resolution, each shipped
     detector's grasp for the object matches a true grasp (Jaccard > 0.25, angle < 30 deg) in at least 4."""
     from cell.wiring import build_sim_world
     from drivers.sim import sample_scene
@@ -59,7 +72,7 @@ def test_shipped_checkpoint_meets_the_rectangle_metric_on_held_out_scenes():
     from perception.metrics import rectangle_match
 
     cfg = load_config(shipped_config_path("sim.yaml"))
-    det = GraspDetector.from_checkpoint(shipped_checkpoint_path())
+    det = GraspDetector.from_checkpoint(shipped_checkpoint_path(name))
     world = build_sim_world(cfg)
     hits = []
     try:
@@ -102,11 +115,11 @@ def test_check_sim_is_all_ok(capsys):
         assert any(line.startswith(component) and " ok " in line for line in out.splitlines()), component
 
 
-FAMILIES = "families-rgbd.pt"  # the RGB-D checkpoint trained on object families (see the README)
+FAMILIES = "families-rgbd.pt"  # the default, RGB-D, trained on object families (see the README)
 
 
 def test_family_checkpoint_is_rgbd_and_says_how_it_was_made():
-    """The family checkpoint beside the default one: RGB-D, started from the default checkpoint's weights,
+    """The family checkpoint, the default: RGB-D, started from the light checkpoint's weights,
     its last phase trained on family instances from the training seed range only (the held-out sets draw
     theirs from 1000000 up), with a crop verifier trained by `cell verifier` and a presence threshold chosen
     on held-out images with it, with the segmentation averaged with the mirror image's (seg_flip) and the
@@ -131,8 +144,6 @@ def test_family_checkpoint_finds_a_novel_instance_in_a_randomised_scene():
     camera, the family checkpoint finds the target given the frame's depth, with its grasp centre on it;
     without the depth it says in one line that it needs it."""
     import dataclasses
-
-    import pytest
 
     from cell.core.errors import PerceptionError
     from cell.wiring import build_sim_world

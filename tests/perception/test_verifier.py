@@ -20,6 +20,7 @@ from perception.verifier import (
     CropVerifier,
     crop_view,
     depth_planes,
+    fill_depth_holes,
     gather_crops,
     majority_label,
     train_verifier,
@@ -52,17 +53,38 @@ def test_crop_centres_the_mask_and_scales_it_to_the_crop() -> None:
 
 
 def test_depth_planes_are_heights_over_the_table_in_the_networks_units() -> None:
-    """The verifier's depth is the network's: an object 5 cm above a table at 0.70 m reads -1 (DEPTH_SCALE_M),
-    the table 0, a hole 0 and invalid, a reading far off the table clipped to 10."""
+    """The verifier's depth is the network's channels of the depth with its holes filled: an object 5 cm above a
+    table at 0.70 m reads -1 (DEPTH_SCALE_M), the table 0, a reading far off the table clipped to 10, and a hole
+    reads as its nearest reading (valid); an image without any reading gives zeros in both."""
     d = np.full((20, 30), 0.70, np.float32)
     d[5:10, 5:10] = 0.65
-    d[0, 0], d[0, 1], d[19, 29] = np.nan, 0.0, 5.0
+    d[0, 0], d[0, 1], d[19, 29], d[7, 7], d[3, 20] = np.nan, 0.0, 5.0, np.inf, -1.0
     rel, valid = depth_planes(d)
-    assert rel[7, 7] == pytest.approx(-0.05 / DEPTH_SCALE_M) and rel[15, 15] == 0.0 and rel[19, 29] == 10.0
-    assert valid[0, 0] == valid[0, 1] == 0.0 and rel[0, 0] == 0.0 and valid[15, 15] == 1.0
-    net = depth_channels(torch.from_numpy(d)[None]).numpy()[0]
+    assert rel[6, 6] == pytest.approx(-0.05 / DEPTH_SCALE_M) and rel[15, 15] == 0.0 and rel[19, 29] == 10.0
+    assert rel[7, 7] == pytest.approx(-0.05 / DEPTH_SCALE_M)  # a hole on the object reads as the object
+    assert rel[0, 0] == rel[0, 1] == rel[3, 20] == 0.0 and valid.min() == 1.0  # holes on the table, as the table
+    net = depth_channels(torch.from_numpy(fill_depth_holes(d))[None]).numpy()[0]
     assert np.array_equal(rel, net[0]) and np.array_equal(valid, net[1])
     assert depth_planes(np.full((4, 4), np.nan, np.float32))[1].sum() == 0
+
+
+def test_depth_holes_take_the_nearest_reading() -> None:
+    """Each hole (NaN, inf, <= 0) takes the depth of the reading nearest to it; readings are kept, and depth
+    without a hole or without any reading comes back unchanged."""
+    d = np.full((9, 12), 0.70, np.float32)
+    d[:, 8:] = 0.60
+    d[4, 2], d[4, 10], d[0, 7], d[8, 9] = np.nan, 0.0, -np.inf, np.nan
+    out = fill_depth_holes(d)
+    assert out.dtype == np.float32 and np.isfinite(out).all()
+    assert out[4, 2] == np.float32(0.70) and out[4, 10] == out[8, 9] == np.float32(0.60)
+    assert out[0, 7] == np.float32(0.70)  # column 6 is nearer than column 8
+    keep = np.isfinite(d) & (d > 0)
+    assert np.array_equal(out[keep], d[keep])
+    clean = np.full((5, 5), 0.5, np.float32)
+    assert np.array_equal(fill_depth_holes(clean), clean)
+    assert np.isnan(fill_depth_holes(np.full((3, 3), np.nan, np.float32))).all()
+    with pytest.raises(PerceptionError, match=r"\(H, W\)"):
+        fill_depth_holes(np.zeros((2, 3, 1), np.float32))
 
 
 def test_majority_label_is_background_when_the_mask_lies_mostly_on_the_table() -> None:
@@ -333,6 +355,40 @@ def test_a_frame_s_depth_channels_are_computed_once_for_network_and_verifier(tmp
     (plain,) = GraspDetector.from_checkpoint(out_rgb).detect(frame, depth_m=frame_depth)
     assert plain.verifier_probability == pytest.approx(
         rgb_verifier.class_probabilities(rgb, None, [np.ones((48, 64), bool)], [2])[0], rel=1e-6)
+
+
+def test_the_verifier_sees_a_camera_s_depth_holes_filled(tmp_path, monkeypatch) -> None:
+    """A frame whose depth has holes (a stereo camera's): the network keeps them, the verifier's crops take each
+    hole's nearest reading, so it is shown the filled depth's planes and gives what it gives the filled depth."""
+    import perception.model as model_module
+    import perception.verifier as verifier_module
+
+    base = save_checkpoint(tmp_path / "c.pt", model=_mouse_everywhere(), class_names=CLASSES,
+                           preprocess={"input_width_px": 64})
+    torch.manual_seed(3)
+    verifier = CropVerifier(4, input="rgbd").eval()
+    out = with_verifier(base, tmp_path / "v.pt", {"config": verifier.config, "state_dict": verifier.state_dict()})
+    rng = np.random.default_rng(4)
+    rgb = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    depth = np.full((48, 64), 0.70, np.float32)
+    depth[10:30, 20:50] = 0.64
+    holed = depth.copy()
+    holed[rng.random(depth.shape) < 0.15] = np.nan
+    holed[10:30, 19:21] = 0.0  # an edge hole
+    shown, network = [], []
+    crop = verifier_module.crop_view
+    monkeypatch.setattr(verifier_module, "crop_view", lambda img, planes, *a, **k: shown.append(planes) or crop(
+        img, planes, *a, **k))
+    encode = model_module.AttentionGraspNet.encode
+    monkeypatch.setattr(model_module.AttentionGraspNet, "encode", lambda self, x, *a, depth_planes=None, **k: (
+        network.append(depth_planes), encode(self, x, *a, depth_planes=depth_planes, **k))[1])
+    (found,) = GraspDetector.from_checkpoint(out).detect(rgb, depth_m=holed)
+    (rel, valid), expected = shown[0], depth_planes(holed)
+    assert np.array_equal(rel, expected[0]) and valid.min() == 1.0  # every hole read as its nearest reading
+    assert network[0][0, 1].numpy().min() == 0.0  # while the network sees the holes as holes
+    monkeypatch.undo()
+    filled = verifier.class_probabilities(rgb, fill_depth_holes(holed), [np.ones((48, 64), bool)], [2])[0]
+    assert found.verifier_probability == pytest.approx(filled, rel=1e-6)
 
 
 def test_the_verifier_sees_the_frame_as_the_network_does(tmp_path) -> None:
