@@ -314,6 +314,17 @@ def test_presence_rules_on_two_objects_the_verifier_agrees_with_on_one(tmp_path)
     assert [d.class_name for d in det.detect(rgb, depth_m=depth, target="cup")] == ["cup"]
 
 
+def _random_rgbd_verifier(tmp_path) -> tuple:
+    """(checkpoint, verifier, base checkpoint): the everywhere-mouse network at 64 px input, with an RGB-D verifier
+    of random weights (its output depends on what it is shown) and, in the base checkpoint, without it."""
+    base = save_checkpoint(tmp_path / "c.pt", model=_mouse_everywhere(), class_names=CLASSES,
+                           preprocess={"input_width_px": 64})
+    torch.manual_seed(3)
+    verifier = CropVerifier(4, input="rgbd").eval()
+    out = with_verifier(base, tmp_path / "v.pt", {"config": verifier.config, "state_dict": verifier.state_dict()})
+    return out, verifier, base
+
+
 def test_a_frame_s_depth_channels_are_computed_once_for_network_and_verifier(tmp_path, monkeypatch) -> None:
     """The detector hands the network and the verifier the same depth channels, computed once per frame; the
     verifier given them gives what it gives from the depth itself."""
@@ -321,11 +332,7 @@ def test_a_frame_s_depth_channels_are_computed_once_for_network_and_verifier(tmp
     import perception.model as model_module
     import perception.verifier as verifier_module
 
-    base = save_checkpoint(tmp_path / "c.pt", model=_mouse_everywhere(), class_names=CLASSES,
-                           preprocess={"input_width_px": 64})
-    torch.manual_seed(3)
-    verifier = CropVerifier(4, input="rgbd").eval()
-    out = with_verifier(base, tmp_path / "v.pt", {"config": verifier.config, "state_dict": verifier.state_dict()})
+    out, verifier, base = _random_rgbd_verifier(tmp_path)
     rng = np.random.default_rng(2)
     frame = rng.integers(0, 255, (96, 128, 3), dtype=np.uint8)  # twice the network's input width
     frame_depth = (0.6 + 0.05 * rng.random((96, 128))).astype(np.float32)
@@ -363,11 +370,7 @@ def test_the_verifier_sees_a_camera_s_depth_holes_filled(tmp_path, monkeypatch) 
     import perception.model as model_module
     import perception.verifier as verifier_module
 
-    base = save_checkpoint(tmp_path / "c.pt", model=_mouse_everywhere(), class_names=CLASSES,
-                           preprocess={"input_width_px": 64})
-    torch.manual_seed(3)
-    verifier = CropVerifier(4, input="rgbd").eval()
-    out = with_verifier(base, tmp_path / "v.pt", {"config": verifier.config, "state_dict": verifier.state_dict()})
+    out, verifier, _ = _random_rgbd_verifier(tmp_path)
     rng = np.random.default_rng(4)
     rgb = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
     depth = np.full((48, 64), 0.70, np.float32)
@@ -394,11 +397,7 @@ def test_the_verifier_sees_a_camera_s_depth_holes_filled(tmp_path, monkeypatch) 
 def test_the_verifier_sees_the_frame_as_the_network_does(tmp_path) -> None:
     """A frame wider than the network's input is cropped for the verifier after the resize, at network-input
     pixels: its probability is the one the verifier gives the resized image, depth and mask."""
-    model = _mouse_everywhere()
-    base = save_checkpoint(tmp_path / "c.pt", model=model, class_names=CLASSES, preprocess={"input_width_px": 64})
-    torch.manual_seed(3)
-    verifier = CropVerifier(4, input="rgbd").eval()  # random weights: its output depends on what it is shown
-    out = with_verifier(base, tmp_path / "v.pt", {"config": verifier.config, "state_dict": verifier.state_dict()})
+    out, verifier, _ = _random_rgbd_verifier(tmp_path)
     rng = np.random.default_rng(1)
     rgb = rng.integers(0, 255, (96, 128, 3), dtype=np.uint8)
     depth = (0.6 + 0.05 * rng.random((96, 128))).astype(np.float32)
