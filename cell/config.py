@@ -34,6 +34,8 @@ __all__ = [
     "DeviceConfig",
     "PathsConfig",
     "apply_override",
+    "checkpoint_option",
+    "expand_user",
     "load_config",
     "read_yaml",
     "resolve_checkpoint",
@@ -101,7 +103,7 @@ class CellConfig:
 
     def resolve(self, relative: str) -> Path:
         """A path from the config, relative to the config file's folder."""
-        p = Path(relative).expanduser()
+        p = expand_user(relative)
         return p if p.is_absolute() else (self.source.parent / p)
 
     @property
@@ -147,13 +149,33 @@ def resolve_checkpoint(value: str | Path | None, base: Path | None = None) -> Pa
         return shipped_checkpoint_path()
     if text in SHIPPED_CHECKPOINTS:
         return shipped_checkpoint_path(text)
-    p = Path(text).expanduser()
+    p = expand_user(text)
     p = p if p.is_absolute() or base is None else base / p
     hint = closest(text, SHIPPED_CHECKPOINTS)
     if hint and not p.exists() and "/" not in text and "\\" not in text:
         raise ConfigError(f"checkpoint {text!r}: no such file, and no shipped checkpoint is named so{hint}; "
                           f"shipped: {', '.join(SHIPPED_CHECKPOINTS)}")
     return p
+
+
+def checkpoint_option(value: str | None, option: str, base: Path | None = None) -> Path | None:
+    """A checkpoint command-line option: None when it was not given, else `resolve_checkpoint` of it; an option
+    given empty is refused (only an omitted one means a default)."""
+    if value is None:
+        return None
+    if not value.strip():
+        raise ConfigError(f"{option} is empty: give a checkpoint file or a shipped checkpoint's name "
+                          f"({', '.join(SHIPPED_CHECKPOINTS)})")
+    return resolve_checkpoint(value, base)
+
+
+def expand_user(text: str | Path) -> Path:
+    """`Path(text).expanduser()`, with a `~user` that names no user one `ConfigError` line instead of a
+    RuntimeError."""
+    try:
+        return Path(text).expanduser()
+    except RuntimeError as e:
+        raise ConfigError(f"{str(text)!r}: cannot expand its '~' ({e}); give the path in full") from None
 
 
 def shipped_config_path(name: str) -> Path:

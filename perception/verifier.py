@@ -57,8 +57,9 @@ _MIN_GT_PX = 15  # ground-truth parts smaller than this are not cropped
 
 
 def fill_depth_holes(depth_m: np.ndarray) -> np.ndarray:
-    """(H, W) metres with holes (NaN, inf or <= 0) -> float32 (H, W), each hole given the nearest reading's depth
-    (Euclidean distance); the input unchanged (as float32) when it has no hole or no reading at all."""
+    """(H, W) metres with holes (NaN, inf or <= 0) -> float32 (H, W), each hole given the depth of the nearest
+    reading (OpenCV's 5x5 distance transform: the Euclidean nearest to within a fraction of a pixel); the input
+    unchanged (as float32) when it has no hole or no reading at all."""
     d = np.asarray(depth_m, np.float32)
     if d.ndim != 2:
         raise PerceptionError(f"depth must be (H, W) metres, got shape {d.shape}")
@@ -66,7 +67,7 @@ def fill_depth_holes(depth_m: np.ndarray) -> np.ndarray:
     if not holes.any() or holes.all():
         return d
     # The label of every pixel is that of its nearest reading (a zero of `holes`); its depth is that reading's.
-    _, label = cv2.distanceTransformWithLabels(holes.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE,
+    _, label = cv2.distanceTransformWithLabels(holes.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_5,
                                                labelType=cv2.DIST_LABEL_PIXEL)
     reading = np.zeros(int(label.max()) + 1, np.float32)
     reading[label[~holes]] = d[~holes]
@@ -79,10 +80,10 @@ def depth_planes(depth_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(H, W) metres -> (relative depth, validity), float32: the network's two depth channels
     (`perception.model.depth_channels`) of the depth with its holes filled (`fill_depth_holes`).
 
-    The verifier was trained on rendered depth, which has none: on the held-out sets with the simulated camera's
-    holes and noise (edge and random holes) the family checkpoint found 74-80 % of its targets with the holes in
-    its crops and 85-93 % (as on clean depth) with them filled. The segmentation network, trained with holes,
-    keeps them."""
+    The verifier was trained on rendered depth, which has none: on the four family held-out sets with the simulated
+    camera's noise and holes (`cell eval --sensor-depth`) the family checkpoint scored 73.8-80.9 % with the holes
+    in its crops and 84.3-92.8 % (as on clean depth) with them filled. The segmentation network, trained with
+    holes, keeps them."""
     filled = fill_depth_holes(depth_m)
     planes = depth_channels(torch.from_numpy(np.ascontiguousarray(filled))[None])[0].numpy()
     return planes[0], planes[1]

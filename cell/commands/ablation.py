@@ -58,10 +58,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     from cell.args import command_line
     from cell.commands.train import load_train_config
-    from cell.config import resolve_checkpoint
+    from cell.config import checkpoint_option
 
     cfg = load_train_config(args.config, args.epochs)
-    init = None if not args.init else str(resolve_checkpoint(args.init))
+    given = checkpoint_option(args.init, "--init")
+    init = None if given is None else str(given)
     return run(cfg, args.data, args.test, args.out, variants=args.variants, device=args.device, resume=args.resume,
                init=init, init_part=args.init_part, command=command_line(args), seeds=args.seeds)
 

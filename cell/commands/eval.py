@@ -17,7 +17,7 @@ HELP = ("evaluate a checkpoint: accuracy at Jaccard 0.20-0.35 and angle 10-30 de
         "mIoU, per class, false detections, latency")
 EXAMPLE = (
     "cell eval --checkpoint runs/light/best.pt --data data/synth-test-single\n"
-    "cell eval --data data/cornell --split object --json   # the shipped checkpoint\n"
+    "cell eval --checkpoint light --data data/cornell --split object --json   # a shipped checkpoint (RGB)\n"
     "cell eval --checkpoint runs/light/best.pt --data data/synth-val --set-threshold   # store a presence threshold"
 )
 
@@ -55,8 +55,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 class SensorDepth:
     """A dataset whose images' depth carries what the simulated stereo camera adds to a render
     (`drivers.sim.camera.apply_depth_model` with the shipped sim.yaml's camera settings): noise, quantisation, NaN
-    at depth edges and at random pixels, drawn from a generator seeded by the image's index, so a run repeats.
-    Everything else is the wrapped dataset's."""
+    at depth edges and at random pixels, drawn from a generator seeded by the image's key, so an image gets the same
+    holes in every run and split. Everything else is the wrapped dataset's."""
 
     SEED = 20261222
 
@@ -70,9 +70,13 @@ class SensorDepth:
         return len(self._dataset)
 
     def __getattr__(self, name: str):
+        if name.startswith("_"):  # not delegated (and no recursion before __init__ has set _dataset)
+            raise AttributeError(name)
         return getattr(self._dataset, name)
 
     def __getitem__(self, i: int):
+        import zlib
+
         import numpy as np
 
         from drivers.sim.camera import apply_depth_model
@@ -80,18 +84,22 @@ class SensorDepth:
         s = self._dataset[i]
         if s.depth_m is None:
             return s
-        rng = np.random.default_rng([self.SEED, int(i)])
+        rng = np.random.default_rng([self.SEED, zlib.crc32(str(s.key).encode())])
         return s.replace(depth_m=apply_depth_model(np.asarray(s.depth_m, np.float32), self._camera, rng))
 
 
 def main(args: argparse.Namespace) -> int:
-    from cell.config import SHIPPED_CHECKPOINTS, resolve_checkpoint
+    import shlex
 
-    if args.set_threshold and (not args.checkpoint or args.checkpoint.strip() in SHIPPED_CHECKPOINTS):
-        shipped = resolve_checkpoint(args.checkpoint)
+    from cell.config import SHIPPED_CHECKPOINTS, checkpoint_option, shipped_checkpoint_path
+
+    ckpt = checkpoint_option(args.checkpoint, "--checkpoint")
+    if args.set_threshold and (ckpt is None or args.checkpoint.strip() in SHIPPED_CHECKPOINTS):
+        # By name or by default: the package's own file (a path given in full is taken as meant).
+        shipped = ckpt or shipped_checkpoint_path()
         raise ConfigError(f"--set-threshold writes into the checkpoint, and {shipped.name} is the one installed with "
-                          f"the package: copy it (cp {shipped} my.pt) and give --checkpoint my.pt")
-    return run(resolve_checkpoint(args.checkpoint), args.data, split=args.split, max_images=args.max_images,
+                          f"the package: copy it (cp {shlex.quote(str(shipped))} my.pt) and give --checkpoint my.pt")
+    return run(ckpt, args.data, split=args.split, max_images=args.max_images,
                device=args.device, as_json=args.json, set_threshold=args.set_threshold,
                max_false_per_100=args.max_false_per_100,
                seg_flip=None if args.seg_flip is None else args.seg_flip == "on", presence_rule=args.presence_rule,

@@ -67,14 +67,12 @@ def main(args: argparse.Namespace) -> int:
     if args.speed is not None:
         cfg = dataclasses.replace(cfg, robot=dataclasses.replace(cfg.robot, speed_scale=args.speed))
     if args.checkpoint is not None:
-        from cell.config import SHIPPED_CHECKPOINTS, resolve_checkpoint
+        from cell.config import SHIPPED_CHECKPOINTS, checkpoint_option
 
         value = args.checkpoint.strip()
-        if not value:
-            raise ConfigError("--checkpoint is empty: give a checkpoint file or a shipped checkpoint's name ("
-                              f"{', '.join(SHIPPED_CHECKPOINTS)})")
+        path = checkpoint_option(args.checkpoint, "--checkpoint")
         if value not in SHIPPED_CHECKPOINTS:  # a file on the command line is relative to the working folder
-            value = str(resolve_checkpoint(value).absolute())
+            value = str(path.absolute())
         cfg = dataclasses.replace(cfg, paths=dataclasses.replace(cfg.paths, checkpoint=value))
     return run(cfg, argv=getattr(args, "argv", []), resume=resume, yes=args.yes, prompt=not args.no_prompt,
                label=args.label, as_json=args.json, command=command_line(args))
@@ -177,6 +175,8 @@ def execute(cfg: CellConfig, *, argv: list[str] | None = None, resume: Path | No
     if not ckpt.is_file():
         raise ConfigError(f"checkpoint {ckpt} not found: give --checkpoint (or paths.checkpoint) a checkpoint file or "
                           f"a shipped one's name ({', '.join(SHIPPED_CHECKPOINTS)}), or train one with `cell train`")
+    if resume is not None:
+        _check_resumed_checkpoint(resume, ckpt)
     torch.set_num_threads(task.perception_threads)
     try:
         detector = GraspDetector.from_checkpoint(ckpt)
@@ -259,6 +259,17 @@ def execute(cfg: CellConfig, *, argv: list[str] | None = None, resume: Path | No
     finally:
         devices.disconnect()
     return run_dir, outcomes, 0
+
+
+def _check_resumed_checkpoint(run_dir: Path, ckpt: Path) -> None:
+    """A resumed run goes on with the network it was started with: `ConfigError` naming both when the checkpoint
+    now configured is another file (its sha256 differs from the one run.yaml records)."""
+    recorded = (check_run_dir(run_dir).get("checkpoint") or {})
+    sha, now = recorded.get("sha256"), _sha256(ckpt)
+    if sha and sha != now:
+        raise ConfigError(f"--resume {run_dir}: the run was started with the checkpoint {recorded.get('path')} "
+                          f"(sha256 {str(sha)[:12]}), not {ckpt} ({now[:12]}); give --checkpoint that file, or start "
+                          "a new run")
 
 
 def _open_run_dir(cfg, resume, argv, command, ckpt, classes, cal, calib, layout_version) -> tuple[Path, int]:

@@ -60,12 +60,13 @@ def load_train_config(path: str | Path, epochs: int | None = None, variant: str 
 
 def main(args: argparse.Namespace) -> int:
     from cell.args import command_line
-    from cell.config import resolve_checkpoint
+    from cell.config import checkpoint_option
 
     cfg = load_train_config(args.config, args.epochs, args.variant)
     if args.keep_epochs:
         cfg = dataclasses.replace(cfg, keep_epochs=True)
-    init = None if not args.init else str(resolve_checkpoint(args.init))
+    given = checkpoint_option(args.init, "--init")
+    init = None if given is None else str(given)
     return run(cfg, args.data, args.out, split=args.split, resume=args.resume, init=init, device=args.device,
                progress=not args.no_progress, command=command_line(args))
 

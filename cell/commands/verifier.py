@@ -58,13 +58,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     from cell.args import command_line
-    from cell.config import resolve_checkpoint
+    from cell.config import checkpoint_option
 
-    return run(resolve_checkpoint(args.checkpoint), args.data, args.out, choose=args.choose, epochs=args.epochs,
-               detections=args.detections, seed=args.seed, max_false_per_100=args.max_false_per_100,
+    return run(checkpoint_option(args.checkpoint, "--checkpoint"), args.data, args.out, choose=args.choose,
+               epochs=args.epochs, detections=args.detections, seed=args.seed, max_false_per_100=args.max_false_per_100,
                resume=args.resume, progress=not args.no_progress, command=command_line(args),
                widths=_widths(args.widths), continue_verifier=args.continue_verifier, lr=args.lr,
-               verifier_of=None if args.verifier_of is None else resolve_checkpoint(args.verifier_of))
+               verifier_of=checkpoint_option(args.verifier_of, "--verifier-of"))
 
 
 def _widths(text: str | None) -> tuple[int, ...] | None:

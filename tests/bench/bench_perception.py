@@ -43,7 +43,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo is imported: the fram
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from cell.commands.train import load_train_config
-from cell.config import load_config, shipped_checkpoint_path, shipped_config_path
+from cell.config import load_config, resolve_checkpoint, shipped_config_path
 from drivers.sim import OBJECT_CLASSES
 from perception.backbones import build_backbone
 from perception.detector import PRESENCE_RULES, GraspDetector
@@ -169,7 +169,7 @@ def _train_step_time(cfg: dict[str, Any], lr: float, batch: int, size_px: int, r
     return _timed(step, runs, warmup)
 
 
-def _rendered_frame() -> tuple[np.ndarray, np.ndarray]:
+def camera_frame() -> tuple[np.ndarray, np.ndarray]:
     """A 640x480 RGB frame of a multi-object scene and its depth (m), as the simulated cell's camera gives the
     trial (lens, colour noise, the depth's noise and holes)."""
     from cell.wiring import build_devices
@@ -222,12 +222,12 @@ def main() -> int:
         r[f"{name}_latency_median_ms"] = _ms(_forward_latency(models[name], LATENCY_SIZE_PX, runs, warmup, cpu, True))
         r[f"{name}_params_m"] = _n_params(models[name]) / 1e6
 
-    ckpt = args.checkpoint or shipped_checkpoint_path()
+    ckpt = resolve_checkpoint(args.checkpoint)  # a file, or a shipped checkpoint's name; None: the default
     detector = GraspDetector.from_checkpoint(ckpt)
     r["detector_checkpoint"] = str(ckpt)
     r["detector_input_width_px"] = detector.input_width_px
     r["detector_input"] = "rgbd" if detector.needs_depth else "rgb"
-    rgb, depth = _rendered_frame()  # the depth goes in as the trial passes it (an RGB checkpoint ignores it)
+    rgb, depth = camera_frame()  # the depth goes in as the trial passes it (an RGB checkpoint ignores it)
     left = (rgb.shape[1] - LATENCY_SIZE_PX) // 2
     crop = rgb[:, left : left + LATENCY_SIZE_PX]  # (480, 480, 3)
     crop_depth = depth[:, left : left + LATENCY_SIZE_PX]

@@ -1,7 +1,9 @@
-"""Perception thread-count benchmark: the shipped detector on a rendered 640x480 frame, 1 vs 2 torch
+"""Perception thread-count benchmark: a shipped detector on the simulated camera's 640x480 frame, 1 vs 2 torch
 threads, on a quiet machine and with one core kept busy by another process.
 
-    python tests/bench/bench_threads.py [--repeats N] [--json]
+    python tests/bench/bench_threads.py [--repeats N] [--checkpoint CKPT] [--json]
+
+`--checkpoint`: a checkpoint file or a shipped checkpoint's name (default: the default one, `families-rgbd`).
 
 The baseline is 1 thread on the quiet machine, measured in the same run; `task.perception_threads`
 takes its default from these figures.
@@ -32,22 +34,17 @@ def _spin(stop) -> None:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=15)
+    ap.add_argument("--checkpoint", help="a checkpoint file or a shipped checkpoint's name")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     import torch
 
-    from cell.config import load_config, shipped_checkpoint_path, shipped_config_path
-    from cell.wiring import build_sim_world
-    from drivers.sim import sample_scene
+    from cell.config import resolve_checkpoint
     from perception.detector import GraspDetector
+    from tests.bench.bench_perception import camera_frame
 
-    cfg = load_config(shipped_config_path("sim.yaml"))
-    world = build_sim_world(cfg)
-    world.reset(sample_scene(world.spec, mode="multi", target="cup", seed=5))
-    out = world.render(640, 480, rgb=True, depth=True)
-    rgb, depth = out.rgb, out.depth_m  # depth as the trial passes it (an RGB checkpoint ignores it)
-    world.close()
-    det = GraspDetector.from_checkpoint(shipped_checkpoint_path())
+    rgb, depth = camera_frame()  # as the trial passes it (an RGB checkpoint ignores the depth)
+    det = GraspDetector.from_checkpoint(resolve_checkpoint(args.checkpoint))
 
     def timed(threads: int) -> float:
         torch.set_num_threads(threads)

@@ -54,7 +54,7 @@ def main() -> int:
     ap.add_argument("--sampled", action="store_true", help="family instances from held-out seeds")
     ap.add_argument("--randomise", action="store_true",
                     help="randomised tables, lights, intrinsics and clutter (the camera stays where it is calibrated)")
-    ap.add_argument("--checkpoint", help="a checkpoint other than the shipped one")
+    ap.add_argument("--checkpoint", help="a checkpoint file, or a shipped checkpoint's name (default: the default one)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     objects = [o for o in args.objects.split(",") if o]
@@ -65,7 +65,10 @@ def main() -> int:
     if args.sampled:
         overrides += ["sim.objects=sampled", "sim.instance_seeds=[1000000,1100000]"]
     if args.checkpoint:
-        overrides.append(f"paths.checkpoint={Path(args.checkpoint).resolve()}")
+        from cell.config import SHIPPED_CHECKPOINTS
+
+        name = args.checkpoint.strip()  # a shipped checkpoint's name, or a file from the working folder
+        overrides.append(f"paths.checkpoint={name if name in SHIPPED_CHECKPOINTS else Path(name).resolve()}")
     rows: dict[str, dict[str, list]] = {o: {s: [] for s in scenes} for o in objects}
     outcomes = []
     t_start = time.perf_counter()

@@ -193,3 +193,42 @@ def test_run_checkpoint_option_names_a_shipped_one_or_a_file_from_the_working_fo
         assert main(["run", "--sim", "--checkpoint", bad]) == 2
         err = capsys.readouterr().err
         assert words in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize(
+    ("argv", "words"),
+    [
+        (["eval", "--checkpoint", " ", "--data", "x", "--set-threshold"], "--checkpoint is empty"),
+        (["eval", "--checkpoint", "", "--data", "x"], "--checkpoint is empty"),
+        (["train", "--config", str(shipped_config_path("train-light.yaml")), "--data", "x", "--out", "y", "--init",
+          " "], "--init is empty"),
+        (["verifier", "--checkpoint", "", "--data", "x", "--out", "y.pt"], "--checkpoint is empty"),
+        (["verifier", "--checkpoint", "light", "--data", "x", "--out", "y.pt", "--continue-verifier",
+          "--verifier-of", ""], "--verifier-of is empty"),
+        (["eval", "--checkpoint", "~nosuchuser-of-cell/x.pt", "--data", "x"], "cannot expand its '~'"),
+        (["run", "--sim", "--checkpoint", "~nosuchuser-of-cell/x.pt"], "cannot expand its '~'"),
+    ],
+)
+def test_a_checkpoint_option_given_empty_or_unexpandable_is_one_line(tmp_path, monkeypatch, capsys, argv, words):
+    """Only an omitted checkpoint option means the default: one given empty is refused, like a '~user' that names
+    no user, in one line with exit 2 and nothing written."""
+    monkeypatch.chdir(tmp_path)
+    before = sorted(p.name for p in tmp_path.iterdir())
+    assert main(argv) == 2
+    out, err = capsys.readouterr()
+    assert words in err and len(err.strip().splitlines()) == 1 and "Traceback" not in out + err
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+def test_resume_refuses_a_run_started_with_another_checkpoint(tmp_path, capsys):
+    """`cell run --resume` goes on with the network the run was started with: a run folder whose run.yaml records
+    another checkpoint's sha256 is refused in one line naming it, before any device starts."""
+    run = tmp_path / "run-1"
+    run.mkdir()
+    (run / "run.yaml").write_text(yaml.safe_dump({"checkpoint": {"path": "/old/light.pt", "sha256": "0" * 64},
+                                                     "task": {"target": "cup"}}))
+    assert main(["run", "--sim", "--resume", str(run), "--trials", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "started with the checkpoint /old/light.pt (sha256 000000000000)" in err and "Traceback" not in err
+    assert sorted(p.name for p in run.iterdir()) == ["run.yaml"]
+    assert "resumed" not in (run / "run.yaml").read_text()

@@ -326,8 +326,8 @@ def _random_rgbd_verifier(tmp_path) -> tuple:
 
 
 def test_a_frame_s_depth_channels_are_computed_once_for_network_and_verifier(tmp_path, monkeypatch) -> None:
-    """The detector hands the network and the verifier the same depth channels, computed once per frame; the
-    verifier given them gives what it gives from the depth itself."""
+    """For a frame whose depth has no hole the detector hands the network and the verifier the same depth channels,
+    computed once; the verifier given them gives what it gives from the depth itself."""
     import perception.detector as detector_module
     import perception.model as model_module
     import perception.verifier as verifier_module
@@ -392,6 +392,14 @@ def test_the_verifier_sees_a_camera_s_depth_holes_filled(tmp_path, monkeypatch) 
     monkeypatch.undo()
     filled = verifier.class_probabilities(rgb, fill_depth_holes(holed), [np.ones((48, 64), bool)], [2])[0]
     assert found.verifier_probability == pytest.approx(filled, rel=1e-6)
+    # Holes that are zeros and negative readings alone (a driver that reports no NaN) are holes too.
+    zeroed = depth.copy()
+    zeroed[10:30, 18:22], zeroed[0:4, 0:6] = 0.0, -0.001
+    shown.clear()
+    monkeypatch.setattr(verifier_module, "crop_view", lambda img, planes, *a, **k: shown.append(planes) or crop(
+        img, planes, *a, **k))
+    GraspDetector.from_checkpoint(out).detect(rgb, depth_m=zeroed)
+    assert np.array_equal(shown[0][0], depth_planes(zeroed)[0]) and shown[0][1].min() == 1.0
 
 
 def test_the_verifier_sees_the_frame_as_the_network_does(tmp_path) -> None:
