@@ -81,8 +81,8 @@ def depth_planes(depth_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     (`perception.model.depth_channels`) of the depth with its holes filled (`fill_depth_holes`).
 
     The verifier was trained on rendered depth, which has none: on the four family held-out sets with the simulated
-    camera's noise and holes (`cell eval --sensor-depth`) the family checkpoint scored 73.8-80.9 % with the holes
-    in its crops and 84.3-92.8 % (as on clean depth) with them filled. The segmentation network, trained with
+    camera's noise and holes (`cell eval --sensor-depth`) the family checkpoint scored 74.7-79.4 % with the holes
+    in its crops and 84.5-93.1 % (as on clean depth) with them filled. The segmentation network, trained with
     holes, keeps them."""
     filled = fill_depth_holes(depth_m)
     planes = depth_channels(torch.from_numpy(np.ascontiguousarray(filled))[None])[0].numpy()
