@@ -41,6 +41,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"images per folder whose detections are cropped too (default {DEFAULT_DETECTIONS})")
     p.add_argument("--seed", type=int, default=0, help="seed of the crop sampling and training (default 0)")
     p.add_argument("--widths", metavar="A,B,C,D", help="the verifier's four stage widths (default 16,32,64,128)")
+    p.add_argument("--crop-px", type=int, metavar="N",
+                   help="the side the verifier's crops are scaled to, a multiple of 8 (default 48)")
     p.add_argument("--continue-verifier", action="store_true",
                    help="start from the weights of the verifier CKPT holds (its widths and input) instead of new "
                         "ones, and train it further on --data (folders it has not seen: more data without cropping "
@@ -63,7 +65,7 @@ def main(args: argparse.Namespace) -> int:
     return run(checkpoint_option(args.checkpoint, "--checkpoint"), args.data, args.out, choose=args.choose,
                epochs=args.epochs, detections=args.detections, seed=args.seed, max_false_per_100=args.max_false_per_100,
                resume=args.resume, progress=not args.no_progress, command=command_line(args),
-               widths=_widths(args.widths), continue_verifier=args.continue_verifier, lr=args.lr,
+               widths=_widths(args.widths), crop_px=args.crop_px, continue_verifier=args.continue_verifier, lr=args.lr,
                verifier_of=checkpoint_option(args.verifier_of, "--verifier-of"))
 
 
@@ -97,7 +99,7 @@ def _read_partial(partial: Path, identity: dict) -> dict:
     import torch
 
     from cell.core.errors import PerceptionError
-    from perception.verifier import TRAINING_STATE_KEYS
+    from perception.verifier import TRAINING_STATE_KEYS, VERIFIER_DEFAULTS
 
     if not partial.is_file():
         raise PerceptionError(f"nothing to resume: {str(partial)!r} does not exist; run without --resume")
@@ -111,13 +113,13 @@ def _read_partial(partial: Path, identity: dict) -> dict:
                               "--resume")
     # A run stopped before --continue-verifier and --lr existed trained a new verifier at the default rate.
     run = {"continue_verifier": False, "lr": DEFAULT_LR, "continues": [], "verifier_of": None,
-           "verifier_of_bytes": None, **state["run"]}
+           "verifier_of_bytes": None, "crop_px": VERIFIER_DEFAULTS["crop_px"], **state["run"]}
     differ = [k for k, v in identity.items() if run.get(k) != v]
     if differ:
         was = ", ".join(f"{k} {run.get(k)!r}" for k in differ)
         raise PerceptionError(f"{str(partial)!r} was run with other settings ({was}); give the same --checkpoint, "
-                              "--data, --detections, --seed, --epochs, --widths, --continue-verifier, --verifier-of "
-                              "and --lr to resume, or delete it to start afresh")
+                              "--data, --detections, --seed, --epochs, --widths, --crop-px, --continue-verifier, "
+                              "--verifier-of and --lr to resume, or delete it to start afresh")
     return state
 
 
@@ -182,14 +184,16 @@ def run(
     progress: bool = True,
     command: str = "",
     widths: Sequence[int] | None = None,
+    crop_px: int | None = None,
     continue_verifier: bool = False,
     lr: float = DEFAULT_LR,
     verifier_of: str | Path | None = None,
 ) -> int:
     """Gather crops of `data` with the detector of `checkpoint`, train a verifier, write `out` with it and (with
     `choose`) its presence threshold. With `continue_verifier` the verifier starts from the one `checkpoint`
-    holds, or the one `verifier_of` holds. The training state is kept in OUT.partial after every epoch. Every
-    setting and folder is checked before anything is cropped or written."""
+    holds, or the one `verifier_of` holds (with its crop size; `crop_px` sets a new one's). The training state is
+    kept in OUT.partial after every epoch. Every setting and folder is checked before anything is cropped or
+    written."""
     import torch
 
     from cell.core.errors import PerceptionError
@@ -211,6 +215,8 @@ def run(
         raise PerceptionError(f"--lr must be a positive learning rate such as {DEFAULT_LR:g}, got {lr}")
     asked_widths = widths
     widths = tuple(VERIFIER_DEFAULTS["widths"] if widths is None else widths)
+    if crop_px is not None and (crop_px < 16 or crop_px % 8):
+        raise PerceptionError(f"--crop-px must be a multiple of 8 and at least 16, such as 48 or 64, got {crop_px}")
     CropVerifier(2, widths=widths)  # a bad --widths is one line before anything is read
     checkpoint, out = Path(checkpoint), Path(out)
     if out.resolve() == checkpoint.resolve():
@@ -231,12 +237,17 @@ def run(
     start, continues = _to_continue(source, det, asked_widths, option) if continue_verifier else (None, [])
     if start is not None:
         widths = start.widths
+        if crop_px is not None and crop_px != start.crop_px:
+            raise PerceptionError(f"{option}: --crop-px {crop_px} differs from the continued verifier's "
+                                  f"{start.crop_px}; leave --crop-px out to continue it")
     _writable(out)
     partial = out.with_name(out.name + ".partial")
     identity = _run_identity(checkpoint, data, detections, seed, epochs, widths, continue_verifier, lr, continues,
                              verifier_of)
     if seg_flip:  # other crops: a run stopped before the setting existed cannot be resumed with it
         identity["seg_flip"] = True
+    # The crops' side (a stopped run's state from before --crop-px existed was cropped at the default).
+    identity["crop_px"] = start.crop_px if start is not None else (crop_px or VERIFIER_DEFAULTS["crop_px"])
     state = None
     if resume:
         state = _read_partial(partial, identity)
@@ -261,8 +272,9 @@ def run(
                                   + (" and depth" if rgbd else ""))
 
     torch.manual_seed(seed)  # the verifier's first weights: the same command trains the same verifier
-    verifier = start if start is not None else CropVerifier(len(det.class_names), input="rgbd" if rgbd else "rgb",
-                                                            widths=widths)
+    verifier = start if start is not None else CropVerifier(
+        len(det.class_names), input="rgbd" if rgbd else "rgb", widths=widths,
+        crop_px=VERIFIER_DEFAULTS["crop_px"] if crop_px is None else crop_px)
     print(f"cropping the objects of {len(sets)} folders (and the detections on up to {detections} images of each"
           + (", segmented with the mirror image as the checkpoint records)" if seg_flip else ")"))
     crops = gather_crops(det, verifier, sets, detections_per_dataset=detections, seed=seed, progress=print)

@@ -557,7 +557,7 @@ def test_verifier_writes_the_checkpoint_with_its_threshold(rgbd_checkpoint, synt
     assert "of detections), per class" in text and "epoch 2/2" in text and f"stored in {out}" in text
     ck = load_checkpoint(out)
     assert ck["verifier"]["config"]["input"] == "rgbd" and "cell verifier" in ck["verifier"]["command"]
-    assert ck["verifier"]["config"]["widths"] == [8, 8, 16, 24]
+    assert ck["verifier"]["config"]["widths"] == [8, 8, 16, 24] and ck["verifier"]["config"]["crop_px"] == 48
     metrics = ck["verifier"]["metrics"]
     assert metrics["epoch"] == 2 and sum(metrics["per_class_crops"]) > 8
     assert f"({metrics['detection_crops']} of detections)" in text
@@ -646,7 +646,8 @@ def test_an_interrupted_verifier_resumes_to_the_same_weights(rgbd_checkpoint, sy
     assert main(_verifier_args(rgbd_checkpoint, synth_dir, out)) == 1
     assert "holds an interrupted run" in capsys.readouterr().err
     for other, named in ((["--seed", "1"], "seed 0"), (["--detections", "0"], "detections 3"),
-                         (["--widths", "8,8,8,8"], "widths [16, 32, 64, 128]"), (["--lr", "1e-3"], "lr 0.002")):
+                         (["--widths", "8,8,8,8"], "widths [16, 32, 64, 128]"), (["--lr", "1e-3"], "lr 0.002"),
+                         (["--crop-px", "32"], "crop_px 48")):
         assert main(_verifier_args(rgbd_checkpoint, synth_dir, out, *other, "--resume")) == 1
         err = capsys.readouterr().err
         assert "was run with other settings" in err and named in err, err
@@ -655,6 +656,24 @@ def test_an_interrupted_verifier_resumes_to_the_same_weights(rgbd_checkpoint, sy
     assert "epoch 2/2" in text and "epoch 1/2" not in text  # it went on from the stopped epoch
     a, b = load_checkpoint(whole)["verifier"]["state_dict"], load_checkpoint(out)["verifier"]["state_dict"]
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_verifier_at_another_crop_size_is_trained_and_used_at_it(rgbd_checkpoint, synth_dir, tmp_path, capsys):
+    """--crop-px sets the side the verifier's crops are scaled to: the checkpoint records it, its detector crops at
+    it, and a verifier continued from it keeps it."""
+    from perception.checkpoint import load_checkpoint
+    from perception.detector import GraspDetector
+
+    out = tmp_path / "v32.pt"
+    assert main(_verifier_args(rgbd_checkpoint, synth_dir, out, "--widths", "8,8,16,24", "--crop-px", "32")) == 0
+    assert load_checkpoint(out)["verifier"]["config"]["crop_px"] == 32
+    assert GraspDetector.from_checkpoint(out).verifier.crop_px == 32
+    cont = tmp_path / "cont.pt"
+    assert main(_verifier_args(out, synth_dir, cont, "--continue-verifier", "--epochs", "1", "--lr", "1e-9")) == 0
+    assert load_checkpoint(cont)["verifier"]["config"]["crop_px"] == 32
+    capsys.readouterr()
+    assert main(["eval", "--checkpoint", str(out), "--data", str(synth_dir), "--max-images", "2"]) == 0
+    assert "crop verifier" in capsys.readouterr().out
 
 
 def test_a_verifier_continues_from_the_one_the_checkpoint_holds(rgbd_checkpoint, synth_dir, tmp_path, capsys):
@@ -692,6 +711,8 @@ def test_a_verifier_continues_from_the_one_the_checkpoint_holds(rgbd_checkpoint,
         (_verifier_args(first, synth_dir, tmp_path / "x.pt", "--continue-verifier", "--widths", "16,32,64,128"),
          "differ from the continued verifier's 8,8,16,24"),
         (_verifier_args(first, synth_dir, tmp_path / "x.pt", "--lr", "0"), "--lr must be a positive"),
+        (_verifier_args(first, synth_dir, tmp_path / "x.pt", "--continue-verifier", "--crop-px", "32"),
+         "--crop-px 32 differs from the continued verifier's 48"),
     ):
         assert main(argv) == 1
         err = capsys.readouterr().err
@@ -799,6 +820,7 @@ def test_verifier_bad_inputs_are_one_line_before_anything_is_cropped(rgbd_checkp
          "needs --choose"),
         (_verifier_args(rgbd_checkpoint, synth_dir, tmp_path / "b.pt", "--widths", "8,16"), "four channel counts"),
         (_verifier_args(rgbd_checkpoint, synth_dir, tmp_path / "b.pt", "--widths", "8,x"), "such as 16,32,64,128"),
+        (_verifier_args(rgbd_checkpoint, synth_dir, tmp_path / "b.pt", "--crop-px", "20"), "a multiple of 8"),
         (_verifier_args(rgbd_checkpoint, other_classes, tmp_path / "c.pt"), "differ from the detector's"),
         (_verifier_args(rgbd_checkpoint, synth_dir, tmp_path / "c.pt", "--choose", str(other_classes)),
          "differ from the detector's"),
