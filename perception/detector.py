@@ -314,8 +314,8 @@ class GraspDetector:
         # The verifier's own planes: the depth with its holes filled (`perception.verifier.depth_planes`).
         crop_planes = None
         if self.verifier is not None and self.verifier.input == "rgbd" and planes is not None:
-            if np.isfinite(net_depth).all() and (net_depth > 0).all():  # no hole: the network's planes are the same
-                host = planes[0].cpu().numpy()
+            host = planes[0].cpu().numpy()
+            if host[1].min() == 1.0:  # valid everywhere, no hole to fill: the network's planes are the verifier's
                 crop_planes = (host[0], host[1])
             else:
                 crop_planes = depth_planes(net_depth)

@@ -175,8 +175,9 @@ def execute(cfg: CellConfig, *, argv: list[str] | None = None, resume: Path | No
     if not ckpt.is_file():
         raise ConfigError(f"checkpoint {ckpt} not found: give --checkpoint (or paths.checkpoint) a checkpoint file or "
                           f"a shipped one's name ({', '.join(SHIPPED_CHECKPOINTS)}), or train one with `cell train`")
+    sha = _sha256(ckpt)  # recorded in run.yaml and every trial's meta
     if resume is not None:
-        _check_resumed_checkpoint(resume, ckpt)
+        _check_resumed_checkpoint(resume, ckpt, sha)
     torch.set_num_threads(task.perception_threads)
     try:
         detector = GraspDetector.from_checkpoint(ckpt)
@@ -197,8 +198,8 @@ def execute(cfg: CellConfig, *, argv: list[str] | None = None, resume: Path | No
     planner = build_planner(cfg, model)
     devices = build_devices(cfg, model)
     world = devices.context.sim_world
-    run_dir, first = _open_run_dir(cfg, resume, argv or [], command, ckpt, classes, (cal_path, cal_source), calib,
-                                   LAYOUT_VERSION)
+    run_dir, first = _open_run_dir(cfg, resume, argv or [], command, (ckpt, sha), classes, (cal_path, cal_source),
+                                   calib, LAYOUT_VERSION)
     ws = cfg.workspace
     (cx, cy), (sx, sy) = ws.table_center_xy_m, ws.table_size_m
     region_min, region_max = (cx - sx / 2, cy - sy / 2), (cx + sx / 2, cy + sy / 2)
@@ -209,7 +210,6 @@ def execute(cfg: CellConfig, *, argv: list[str] | None = None, resume: Path | No
     truth = None
     outcomes: list = []
     urdf = model.urdf
-    sha = _sha256(ckpt)
     emit = emit or (lambda kind, value: None)
     try:
         for d in (devices.arm, devices.gripper, devices.camera):
@@ -261,19 +261,20 @@ def execute(cfg: CellConfig, *, argv: list[str] | None = None, resume: Path | No
     return run_dir, outcomes, 0
 
 
-def _check_resumed_checkpoint(run_dir: Path, ckpt: Path) -> None:
+def _check_resumed_checkpoint(run_dir: Path, ckpt: Path, now: str) -> None:
     """A resumed run goes on with the network it was started with: `ConfigError` naming both when the checkpoint
-    now configured is another file (its sha256 differs from the one run.yaml records)."""
+    now configured (sha256 `now`) is another file than the one run.yaml records."""
     recorded = (check_run_dir(run_dir).get("checkpoint") or {})
-    sha, now = recorded.get("sha256"), _sha256(ckpt)
+    sha = recorded.get("sha256")
     if sha and sha != now:
         raise ConfigError(f"--resume {run_dir}: the run was started with the checkpoint {recorded.get('path')} "
                           f"(sha256 {str(sha)[:12]}), not {ckpt} ({now[:12]}); give --checkpoint that file, or start "
                           "a new run")
 
 
-def _open_run_dir(cfg, resume, argv, command, ckpt, classes, cal, calib, layout_version) -> tuple[Path, int]:
-    """A new run folder (or the resumed one) with its run.yaml; the next trial number."""
+def _open_run_dir(cfg, resume, argv, command, checkpoint, classes, cal, calib, layout_version) -> tuple[Path, int]:
+    """A new run folder (or the resumed one) with its run.yaml; the next trial number. `checkpoint`: (path,
+    sha256)."""
     from cell.core.provenance import versions
 
     cal_path, cal_source = cal
@@ -290,7 +291,7 @@ def _open_run_dir(cfg, resume, argv, command, ckpt, classes, cal, calib, layout_
         "layout_version": layout_version,
         "command": command or "cell " + " ".join(argv),
         "versions": versions(),
-        "checkpoint": {"path": str(ckpt), "sha256": _sha256(ckpt), "class_names": classes},
+        "checkpoint": {"path": str(checkpoint[0]), "sha256": checkpoint[1], "class_names": classes},
         "calibration": {"path": str(cal_path), "source": cal_source,
                         "T_base_camera": np.asarray(calib.T_base_camera).round(9).tolist()},
         "config": {**cfg.to_data(), "source": str(cfg.source), "overrides": list(cfg.overrides)},
