@@ -297,7 +297,8 @@ class GraspDetector:
         class_id = None if target is None else self.class_id(target)
         self._to_tensor(rgb)  # validates shape and dtype before any resizing
         H, W = rgb.shape[:2]
-        net_rgb, net_depth = self.at_input_size(rgb, self._checked_depth(depth_m, (H, W)))
+        frame_depth = self._checked_depth(depth_m, (H, W))
+        net_rgb, net_depth = self.at_input_size(rgb, frame_depth)
         scale = net_rgb.shape[1] / W
         # The depth's channels (relative to the median over the frame) for the network, holes kept.
         planes = None
@@ -313,12 +314,25 @@ class GraspDetector:
         threshold = self.presence_threshold
         # The verifier's own planes: the depth with its holes filled (`perception.verifier.depth_planes`).
         crop_planes = None
+        # A verifier whose crops come from the frame (`source: frame`) sees it at its own resolution.
+        from_frame = self.verifier is not None and self.verifier.source == "frame" and scale != 1.0
         if self.verifier is not None and self.verifier.input == "rgbd" and planes is not None:
             host = planes[0].cpu().numpy()
-            if host[1].min() == 1.0:  # valid everywhere, no hole to fill: the network's planes are the verifier's
+            if from_frame:
+                crop_planes = depth_planes(frame_depth)
+            elif host[1].min() == 1.0:  # valid everywhere, no hole to fill: the network's planes are the verifier's
                 crop_planes = (host[0], host[1])
             else:
                 crop_planes = depth_planes(net_depth)
+
+        def verify(masks: list[np.ndarray]) -> np.ndarray:
+            """The verifier's class distributions of the objects under `masks` (network-input pixels)."""
+            if not from_frame:
+                return self.verifier.class_distributions(net_rgb, None, masks, planes=crop_planes)
+            up_masks = [cv2.resize(m.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST).astype(bool)
+                        for m in masks]
+            return self.verifier.class_distributions(rgb, None, up_masks, planes=crop_planes, side_scale=scale)
+
         verified: dict[int, float | None] = dict.fromkeys(q)
         if self.verifier is None or self.presence_rule == "product":
             # The product is at most the segmentation's presence, so an object below the threshold on that alone
@@ -326,11 +340,9 @@ class GraspDetector:
             classes = [c for c in q if threshold is None or presence[c] >= threshold]
             objects = self.model.object_grasps(enc, labels, 0, classes, presence, top_k=top_k)
             if self.verifier is not None and objects:
-                probs = self.verifier.class_probabilities(
-                    net_rgb, None, [np.asarray(o.mask, bool) for o in objects], [o.class_id for o in objects],
-                    planes=crop_planes,
-                )
-                for o, p in zip(objects, probs, strict=True):
+                dists = verify([np.asarray(o.mask, bool) for o in objects])
+                for o, v in zip(objects, dists, strict=True):
+                    p = float(v[o.class_id])
                     verified[o.class_id], presence[o.class_id] = p, o.presence * p
                 objects = [o for o in objects if threshold is None or presence[o.class_id] >= threshold]
         else:
@@ -338,9 +350,7 @@ class GraspDetector:
             # object found is verified, and only those at the threshold go on to the grasp pass.
             classes = list(q)
             if classes:
-                dists = self.verifier.class_distributions(
-                    net_rgb, None, [(labels[0] == c).cpu().numpy() for c in classes], planes=crop_planes
-                )
+                dists = verify([(labels[0] == c).cpu().numpy() for c in classes])
                 for c, v in zip(classes, dists, strict=True):
                     joint = q[c].astype(np.float64) * v.astype(np.float64)
                     verified[c] = float(v[c])

@@ -37,6 +37,7 @@ from perception.checkpoint import load_state
 from perception.model import INPUTS, depth_channels
 
 __all__ = [
+    "SOURCES",
     "TRAINING_STATE_KEYS",
     "VERIFIER_DEFAULTS",
     "CropSet",
@@ -52,7 +53,11 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-VERIFIER_DEFAULTS: dict[str, Any] = {"crop_px": 48, "margin": 1.4, "widths": (16, 32, 64, 128), "input": "rgbd"}
+VERIFIER_DEFAULTS: dict[str, Any] = {"crop_px": 48, "margin": 1.4, "widths": (16, 32, 64, 128), "input": "rgbd",
+                                     "source": "input"}
+# Where the crops are cut from: the image as the network takes it (resized to the checkpoint's input width), or the
+# frame at its own resolution (a 640x480 camera frame has four times the pixels of the 320x240 network input).
+SOURCES = ("input", "frame")
 _MIN_GT_PX = 15  # ground-truth parts smaller than this are not cropped
 
 
@@ -96,17 +101,20 @@ def crop_view(
     *,
     crop_px: int,
     margin: float,
+    side_scale: float = 1.0,
 ) -> tuple[np.ndarray, np.ndarray, float]:
-    """One detection's crop: a square `margin` times the mask's bounding box (plus 6 px) around its centre,
-    scaled to crop_px x crop_px (bilinear). Returns (uint8 (crop_px, crop_px, 4): RGB and the mask at 255,
+    """One detection's crop: a square `margin` times the mask's bounding box (plus 6 / `side_scale` px) around its
+    centre, scaled to crop_px x crop_px (bilinear). Returns (uint8 (crop_px, crop_px, 4): RGB and the mask at 255,
     float16 (crop_px, crop_px, 2): relative depth and validity, zeros for an RGB verifier, log of the side in
-    pixels)."""
+    network-input pixels). `side_scale`: network-input pixels per pixel of `rgb` (1 when cropping the network's
+    input, 0.5 for a frame twice as wide), so that a crop of the frame frames the object as one of the input
+    does and reports the same side."""
     ys, xs = np.nonzero(mask)
     if len(xs) == 0:
         raise PerceptionError("the verifier needs a detection with at least one mask pixel")
     x0, x1, y0, y1 = xs.min(), xs.max() + 1, ys.min(), ys.max() + 1
     cx, cy = (x0 + x1) / 2.0, (y0 + y1) / 2.0
-    side = max(x1 - x0, y1 - y0) * margin + 6.0
+    side = max(x1 - x0, y1 - y0) * margin + 6.0 / side_scale
     k = crop_px / side
     warp = np.array([[k, 0.0, crop_px / 2 - k * cx], [0.0, k, crop_px / 2 - k * cy]], np.float32)
 
@@ -121,7 +129,7 @@ def crop_view(
     else:
         # Nearest: averaging across an object's edge would invent heights between object and table.
         depth = np.stack([cut(planes[0], cv2.INTER_NEAREST), cut(planes[1], cv2.INTER_NEAREST)], 2).astype(np.float16)
-    return image, depth, float(math.log(side))
+    return image, depth, float(math.log(side * side_scale))
 
 
 def _to_input(image: np.ndarray, depth: np.ndarray, rgbd: bool) -> torch.Tensor:
@@ -148,12 +156,15 @@ class CropVerifier(nn.Module):
         margin: float = VERIFIER_DEFAULTS["margin"],
         widths: Sequence[int] = VERIFIER_DEFAULTS["widths"],
         input: str = VERIFIER_DEFAULTS["input"],  # the model config's key
+        source: str = VERIFIER_DEFAULTS["source"],
     ) -> None:
         super().__init__()
         if n_classes < 2:
             raise PerceptionError(f"the verifier needs at least one object class, got n_classes={n_classes}")
         if input not in INPUTS:
             raise PerceptionError(f"verifier input must be one of {', '.join(INPUTS)}, got {input!r}")
+        if source not in SOURCES:
+            raise PerceptionError(f"verifier source must be one of {', '.join(SOURCES)}, got {source!r}")
         if len(widths) != 4 or min(widths) < 1:
             raise PerceptionError(f"verifier widths must be four channel counts, got {list(widths)}")
         if crop_px < 16 or crop_px % 8:
@@ -161,7 +172,7 @@ class CropVerifier(nn.Module):
         if not margin >= 1.0:
             raise PerceptionError(f"verifier margin must be at least 1, got {margin}")
         self.n_classes, self.crop_px, self.margin = int(n_classes), int(crop_px), float(margin)
-        self.widths, self.input = tuple(int(w) for w in widths), input
+        self.widths, self.input, self.source = tuple(int(w) for w in widths), input, source
         a, b, c, d = self.widths
         self.features = nn.Sequential(
             _block(6 if input == "rgbd" else 4, a), nn.MaxPool2d(2),
@@ -187,11 +198,11 @@ class CropVerifier(nn.Module):
     @property
     def config(self) -> dict[str, Any]:
         return {"n_classes": self.n_classes, "crop_px": self.crop_px, "margin": self.margin,
-                "widths": list(self.widths), "input": self.input}
+                "widths": list(self.widths), "input": self.input, "source": self.source}
 
     @classmethod
     def from_config(cls, cfg: dict[str, Any]) -> CropVerifier:
-        known = {"n_classes", "crop_px", "margin", "widths", "input"}
+        known = {"n_classes", "crop_px", "margin", "widths", "input", "source"}
         unknown = sorted(set(cfg) - known)
         if unknown or "n_classes" not in cfg:
             raise PerceptionError(f"verifier config needs n_classes and knows {sorted(known)}; got {sorted(cfg)}")
@@ -210,10 +221,12 @@ class CropVerifier(nn.Module):
         masks: Sequence[np.ndarray],
         *,
         planes: tuple[np.ndarray, np.ndarray] | None = None,
+        side_scale: float = 1.0,
     ) -> np.ndarray:
         """(N, n_classes) float: the probability of every class (0: no object) for the object under masks[i] in
-        one image (network-input pixels). `planes`: the `depth_planes` of depth_m when the caller has them already
-        (then depth_m may be None)."""
+        one image (network-input pixels, or the frame's with `side_scale` its network-input pixels per pixel:
+        `crop_view`). `planes`: the `depth_planes` of depth_m when the caller has them already (then depth_m may
+        be None)."""
         if not masks:
             return np.zeros((0, self.n_classes), np.float32)
         if self.input != "rgbd":
@@ -222,7 +235,8 @@ class CropVerifier(nn.Module):
             if depth_m is None:
                 raise PerceptionError("the checkpoint's verifier takes RGB-D crops; pass the depth image too")
             planes = depth_planes(depth_m)
-        views = [crop_view(rgb, planes, m, crop_px=self.crop_px, margin=self.margin) for m in masks]
+        views = [crop_view(rgb, planes, m, crop_px=self.crop_px, margin=self.margin, side_scale=side_scale)
+                 for m in masks]
         dev = next(self.parameters()).device
         x = _to_input(np.stack([v[0] for v in views]), np.stack([v[1] for v in views]), self.input == "rgbd")
         z = torch.tensor([v[2] for v in views], dtype=torch.float32)
@@ -236,9 +250,10 @@ class CropVerifier(nn.Module):
         class_ids: Sequence[int],
         *,
         planes: tuple[np.ndarray, np.ndarray] | None = None,
+        side_scale: float = 1.0,
     ) -> list[float]:
         """The probability of class_ids[i] for the object under masks[i] (`class_distributions`)."""
-        p = self.class_distributions(rgb, depth_m, masks, planes=planes)
+        p = self.class_distributions(rgb, depth_m, masks, planes=planes, side_scale=side_scale)
         return [float(p[i, int(c)]) for i, c in enumerate(class_ids)]
 
 
@@ -275,19 +290,21 @@ def gather_crops(
     seed: int,
     progress: Callable[[str], None] | None = None,
 ) -> CropSet:
-    """Crops as `verifier` takes them (its size, margin and input) of every ground-truth part of 15 px or more in
-    `datasets` (samples with masks) and of `detector`'s detections (without its threshold) on up to
-    `detections_per_dataset` images of each, in network-input pixels: an image of another width than the
-    detector's input is resized first, as the detector resizes it (`GraspDetector.at_input_size`)."""
+    """Crops as `verifier` takes them (its size, margin, input and source) of every ground-truth part of 15
+    network-input px or more in `datasets` (samples with masks) and of `detector`'s detections (without its
+    threshold) on up to `detections_per_dataset` images of each. With the source ``input`` they are cut in
+    network-input pixels: an image of another width than the detector's input is resized first, as the detector
+    resizes it (`GraspDetector.at_input_size`); with ``frame``, from the image as it is, the detections' masks at its
+    size (as `GraspDetector.detect` returns them)."""
     rng = np.random.default_rng(seed)
     rgbd = verifier.input == "rgbd"
     raw = detector.without_threshold()
     n_classes = len(detector.class_names)
-    kernel = np.ones((3, 3), np.uint8)
     images, depths, sides, labels, from_det = [], [], [], [], []
+    scale = 1.0
 
     def add(img: np.ndarray, planes: Any, m: np.ndarray, label: int, det: bool) -> None:
-        a, b, s = crop_view(img, planes, m, crop_px=verifier.crop_px, margin=verifier.margin)
+        a, b, s = crop_view(img, planes, m, crop_px=verifier.crop_px, margin=verifier.margin, side_scale=scale)
         images.append(a)
         depths.append(b)
         sides.append(s)
@@ -305,6 +322,14 @@ def gather_crops(
                                       "has none")
             depth = None if s.depth_m is None else np.asarray(s.depth_m, np.float32)
             image, truth, depth = detector.at_input_size(s.image, np.asarray(s.mask), depth)
+            if verifier.source == "frame":  # the network's view decides the scale only; crops come from the frame
+                scale = image.shape[1] / s.image.shape[1]
+                image, truth = s.image, np.asarray(s.mask)
+                depth = None if s.depth_m is None else np.asarray(s.depth_m, np.float32)
+            # Erosion and dilation by about one network-input pixel; the smallest part counted in those pixels too.
+            step = max(1, round(1.0 / scale))
+            kernel = np.ones((2 * step + 1, 2 * step + 1), np.uint8)
+            min_px = _MIN_GT_PX / (scale * scale)
             planes = depth_planes(depth) if rgbd else None
             for c in np.unique(truth):
                 if not 0 < c < n_classes:
@@ -312,7 +337,7 @@ def gather_crops(
                 n, parts = cv2.connectedComponents((truth == c).astype(np.uint8))
                 for j in range(1, n):
                     m = (parts == j).astype(np.uint8)
-                    if m.sum() < _MIN_GT_PX:
+                    if m.sum() < min_px:
                         continue
                     u = rng.random()
                     if u < 0.3:

@@ -43,6 +43,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--widths", metavar="A,B,C,D", help="the verifier's four stage widths (default 16,32,64,128)")
     p.add_argument("--crop-px", type=int, metavar="N",
                    help="the side the verifier's crops are scaled to, a multiple of 8 (default 48)")
+    p.add_argument("--crop-source", choices=("input", "frame"),
+                   help="cut the crops from the image as the network takes it (input, the default) or from the "
+                        "frame at its own resolution (frame: more pixels on each object where frames are larger "
+                        "than the network's input, as a 640x480 camera's are)")
     p.add_argument("--continue-verifier", action="store_true",
                    help="start from the weights of the verifier CKPT holds (its widths and input) instead of new "
                         "ones, and train it further on --data (folders it has not seen: more data without cropping "
@@ -65,7 +69,8 @@ def main(args: argparse.Namespace) -> int:
     return run(checkpoint_option(args.checkpoint, "--checkpoint"), args.data, args.out, choose=args.choose,
                epochs=args.epochs, detections=args.detections, seed=args.seed, max_false_per_100=args.max_false_per_100,
                resume=args.resume, progress=not args.no_progress, command=command_line(args),
-               widths=_widths(args.widths), crop_px=args.crop_px, continue_verifier=args.continue_verifier, lr=args.lr,
+               widths=_widths(args.widths), crop_px=args.crop_px, crop_source=args.crop_source,
+               continue_verifier=args.continue_verifier, lr=args.lr,
                verifier_of=checkpoint_option(args.verifier_of, "--verifier-of"))
 
 
@@ -113,12 +118,14 @@ def _read_partial(partial: Path, identity: dict) -> dict:
                               "--resume")
     # A run stopped before --continue-verifier and --lr existed trained a new verifier at the default rate.
     run = {"continue_verifier": False, "lr": DEFAULT_LR, "continues": [], "verifier_of": None,
-           "verifier_of_bytes": None, "crop_px": VERIFIER_DEFAULTS["crop_px"], **state["run"]}
+           "verifier_of_bytes": None, "crop_px": VERIFIER_DEFAULTS["crop_px"],
+           "crop_source": VERIFIER_DEFAULTS["source"], **state["run"]}
     differ = [k for k, v in identity.items() if run.get(k) != v]
     if differ:
         was = ", ".join(f"{k} {run.get(k)!r}" for k in differ)
         raise PerceptionError(f"{str(partial)!r} was run with other settings ({was}); give the same --checkpoint, "
-                              "--data, --detections, --seed, --epochs, --widths, --crop-px, --continue-verifier, "
+                              "--data, --detections, --seed, --epochs, --widths, --crop-px, --crop-source, "
+                              "--continue-verifier, "
                               "--verifier-of and --lr to resume, or delete it to start afresh")
     return state
 
@@ -185,13 +192,15 @@ def run(
     command: str = "",
     widths: Sequence[int] | None = None,
     crop_px: int | None = None,
+    crop_source: str | None = None,
     continue_verifier: bool = False,
     lr: float = DEFAULT_LR,
     verifier_of: str | Path | None = None,
 ) -> int:
     """Gather crops of `data` with the detector of `checkpoint`, train a verifier, write `out` with it and (with
     `choose`) its presence threshold. With `continue_verifier` the verifier starts from the one `checkpoint`
-    holds, or the one `verifier_of` holds (with its crop size; `crop_px` sets a new one's). The training state is
+    holds, or the one `verifier_of` holds (with its crop size and source; `crop_px` and `crop_source` set a new
+    one's). The training state is
     kept in OUT.partial after every epoch. Every setting and folder is checked before anything is cropped or
     written."""
     import torch
@@ -202,7 +211,7 @@ def run(
     from perception.datasets import open_dataset
     from perception.detector import GraspDetector
     from perception.evaluate import as_detector, collect
-    from perception.verifier import VERIFIER_DEFAULTS, CropVerifier, gather_crops, train_verifier
+    from perception.verifier import SOURCES, VERIFIER_DEFAULTS, CropVerifier, gather_crops, train_verifier
 
     if epochs < 1:
         raise PerceptionError(f"--epochs must be at least 1, got {epochs}")
@@ -217,6 +226,8 @@ def run(
     widths = tuple(VERIFIER_DEFAULTS["widths"] if widths is None else widths)
     if crop_px is not None and (crop_px < 16 or crop_px % 8):
         raise PerceptionError(f"--crop-px must be a multiple of 8 and at least 16, such as 48 or 64, got {crop_px}")
+    if crop_source is not None and crop_source not in SOURCES:
+        raise PerceptionError(f"--crop-source must be one of {', '.join(SOURCES)}, got {crop_source!r}")
     CropVerifier(2, widths=widths)  # a bad --widths is one line before anything is read
     checkpoint, out = Path(checkpoint), Path(out)
     if out.resolve() == checkpoint.resolve():
@@ -240,6 +251,9 @@ def run(
         if crop_px is not None and crop_px != start.crop_px:
             raise PerceptionError(f"{option}: --crop-px {crop_px} differs from the continued verifier's "
                                   f"{start.crop_px}; leave --crop-px out to continue it")
+        if crop_source is not None and crop_source != start.source:
+            raise PerceptionError(f"{option}: --crop-source {crop_source} differs from the continued verifier's "
+                                  f"{start.source}; leave --crop-source out to continue it")
     _writable(out)
     partial = out.with_name(out.name + ".partial")
     identity = _run_identity(checkpoint, data, detections, seed, epochs, widths, continue_verifier, lr, continues,
@@ -248,6 +262,7 @@ def run(
         identity["seg_flip"] = True
     # The crops' side (a stopped run's state from before --crop-px existed was cropped at the default).
     identity["crop_px"] = start.crop_px if start is not None else (crop_px or VERIFIER_DEFAULTS["crop_px"])
+    identity["crop_source"] = start.source if start is not None else (crop_source or VERIFIER_DEFAULTS["source"])
     state = None
     if resume:
         state = _read_partial(partial, identity)
@@ -274,7 +289,8 @@ def run(
     torch.manual_seed(seed)  # the verifier's first weights: the same command trains the same verifier
     verifier = start if start is not None else CropVerifier(
         len(det.class_names), input="rgbd" if rgbd else "rgb", widths=widths,
-        crop_px=VERIFIER_DEFAULTS["crop_px"] if crop_px is None else crop_px)
+        crop_px=VERIFIER_DEFAULTS["crop_px"] if crop_px is None else crop_px,
+        source=VERIFIER_DEFAULTS["source"] if crop_source is None else crop_source)
     print(f"cropping the objects of {len(sets)} folders (and the detections on up to {detections} images of each"
           + (", segmented with the mirror image as the checkpoint records)" if seg_flip else ")"))
     crops = gather_crops(det, verifier, sets, detections_per_dataset=detections, seed=seed, progress=print)

@@ -647,7 +647,7 @@ def test_an_interrupted_verifier_resumes_to_the_same_weights(rgbd_checkpoint, sy
     assert "holds an interrupted run" in capsys.readouterr().err
     for other, named in ((["--seed", "1"], "seed 0"), (["--detections", "0"], "detections 3"),
                          (["--widths", "8,8,8,8"], "widths [16, 32, 64, 128]"), (["--lr", "1e-3"], "lr 0.002"),
-                         (["--crop-px", "32"], "crop_px 48")):
+                         (["--crop-px", "32"], "crop_px 48"), (["--crop-source", "frame"], "crop_source 'input'")):
         assert main(_verifier_args(rgbd_checkpoint, synth_dir, out, *other, "--resume")) == 1
         err = capsys.readouterr().err
         assert "was run with other settings" in err and named in err, err
@@ -674,6 +674,30 @@ def test_a_verifier_at_another_crop_size_is_trained_and_used_at_it(rgbd_checkpoi
     capsys.readouterr()
     assert main(["eval", "--checkpoint", str(out), "--data", str(synth_dir), "--max-images", "2"]) == 0
     assert "crop verifier" in capsys.readouterr().out
+
+
+def test_a_verifier_cut_from_the_frame_is_recorded_and_kept(rgbd_checkpoint, synth_dir, tmp_path, capsys):
+    """--crop-source frame: the checkpoint records where the crops are cut from, its detector cuts them there, a
+    continued verifier keeps it, and asking a continued one for the other source is one line."""
+    from perception.checkpoint import load_checkpoint
+    from perception.detector import GraspDetector
+
+    out = tmp_path / "framed.pt"
+    assert main(_verifier_args(rgbd_checkpoint, synth_dir, out, "--crop-source", "frame")) == 0
+    assert load_checkpoint(out)["verifier"]["config"]["source"] == "frame"
+    assert GraspDetector.from_checkpoint(out).verifier.source == "frame"
+    cont = tmp_path / "cont.pt"
+    assert main(_verifier_args(out, synth_dir, cont, "--continue-verifier", "--epochs", "1", "--lr", "1e-9")) == 0
+    assert load_checkpoint(cont)["verifier"]["config"]["source"] == "frame"
+    capsys.readouterr()
+    assert main(_verifier_args(out, synth_dir, tmp_path / "x.pt", "--continue-verifier", "--crop-source",
+                               "input")) == 1
+    err = capsys.readouterr().err
+    assert "--crop-source input differs from the continued verifier's frame" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "x.pt").exists()
+    plain = tmp_path / "plain.pt"
+    assert main(_verifier_args(rgbd_checkpoint, synth_dir, plain, "--epochs", "1")) == 0
+    assert load_checkpoint(plain)["verifier"]["config"]["source"] == "input"  # the default, as before
 
 
 def test_a_verifier_continues_from_the_one_the_checkpoint_holds(rgbd_checkpoint, synth_dir, tmp_path, capsys):

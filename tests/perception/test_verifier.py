@@ -419,6 +419,62 @@ def test_the_verifier_sees_the_frame_as_the_network_does(tmp_path) -> None:
     assert verifier.class_probabilities(rgb, depth, [np.ones((96, 128), bool)], [2])[0] != pytest.approx(expected)
 
 
+def test_a_crop_of_the_frame_frames_the_object_as_one_of_the_network_input_does() -> None:
+    """`side_scale` (network-input pixels per frame pixel): a mask twice the size in a frame twice as wide gives
+    the same square around the object, the same reported side, and the frame's finer pixels inside it."""
+    rgb = np.zeros((48, 64, 3), np.uint8)
+    rgb[10:20, 20:40] = (200, 30, 30)
+    mask = np.zeros((48, 64), bool)
+    mask[10:20, 20:40] = True
+    frame = cv2.resize(rgb, (128, 96), interpolation=cv2.INTER_NEAREST)
+    frame[20:40:2, 40:80:2] = (30, 200, 30)  # detail the network's input averages away
+    frame_mask = cv2.resize(mask.astype(np.uint8), (128, 96), interpolation=cv2.INTER_NEAREST).astype(bool)
+    a, _, side = crop_view(rgb, None, mask, crop_px=48, margin=1.4)
+    b, _, frame_side = crop_view(frame, None, frame_mask, crop_px=48, margin=1.4, side_scale=0.5)
+    assert frame_side == pytest.approx(side)
+    assert np.abs(a[..., 3].astype(int) - b[..., 3]).mean() < 8  # the mask lands on the same crop pixels
+    assert b[..., 1].max() == 200 and a[..., 1].max() < 200  # the frame's own pixels, not the network input's
+    with pytest.raises(PerceptionError, match="verifier source must be one of input, frame"):
+        CropVerifier(4, source="camera")
+
+
+def test_a_frame_source_verifier_crops_the_frame_at_its_resolution(tmp_path, monkeypatch) -> None:
+    """A verifier recorded with ``source: frame`` is shown the frame (not the network's resized input), the masks
+    at the frame's size and the frame depth's planes, with the network's scale; one of the network input's size
+    is cropped as before (nothing to gain)."""
+    import perception.verifier as verifier_module
+
+    base = save_checkpoint(tmp_path / "c.pt", model=_mouse_everywhere(), class_names=CLASSES,
+                           preprocess={"input_width_px": 64})
+    torch.manual_seed(3)
+    verifier = CropVerifier(4, input="rgbd", source="frame").eval()
+    out = with_verifier(base, tmp_path / "v.pt", {"config": verifier.config, "state_dict": verifier.state_dict()})
+    det = GraspDetector.from_checkpoint(out)
+    assert det.verifier.source == "frame" and load_checkpoint(out)["verifier"]["config"]["source"] == "frame"
+    rng = np.random.default_rng(5)
+    frame = rng.integers(0, 255, (96, 128, 3), dtype=np.uint8)
+    depth = (0.6 + 0.05 * rng.random((96, 128))).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.05] = np.nan
+    shown = []
+    crop = verifier_module.crop_view
+    monkeypatch.setattr(verifier_module, "crop_view", lambda img, planes, m, **k: shown.append((img, planes, m, k))
+                        or crop(img, planes, m, **k))
+    (found,) = det.detect(frame, depth_m=depth)
+    (img, planes, m, kw) = shown[0]
+    assert img is frame and m.shape == (96, 128) and m.all() and kw["side_scale"] == 0.5
+    assert np.array_equal(planes[0], depth_planes(depth)[0]) and planes[1].min() == 1.0
+    monkeypatch.undo()
+    expected = verifier.class_distributions(frame, depth, [np.ones((96, 128), bool)], side_scale=0.5)[0, 2]
+    assert found.verifier_probability == pytest.approx(float(expected), rel=1e-5)
+    # At the network's own width the frame is the network's input.
+    shown.clear()
+    monkeypatch.setattr(verifier_module, "crop_view", lambda img, planes, m, **k: shown.append((img, planes, m, k))
+                        or crop(img, planes, m, **k))
+    small = frame[:48, :64].copy()
+    det.detect(small, depth_m=depth[:48, :64].copy())
+    assert shown[0][0].shape == (48, 64, 3) and shown[0][3]["side_scale"] == 1.0
+
+
 def test_gather_crops_labels_objects_and_detections_at_network_width(tmp_path) -> None:
     """Every ground-truth object gives a crop with its class; each detection one with the class under most of
     its mask (the table when it covers half or more); images wider than the network's input are resized first."""
@@ -446,6 +502,25 @@ def test_gather_crops_labels_objects_and_detections_at_network_width(tmp_path) -
     no_depth = open_dataset(root, "all", load_depth=False)
     with pytest.raises(PerceptionError, match="needs depth"):
         gather_crops(det, verifier, [no_depth], detections_per_dataset=0, seed=0)
+
+
+def test_gather_crops_of_a_frame_source_verifier_cut_the_frames(tmp_path) -> None:
+    """With ``source: frame`` the ground-truth parts and detections are cropped from the image as it is: the same
+    labels and (in network-input pixels) the same sides as the crops of the resized image."""
+    from perception.datasets import open_dataset
+
+    root = write_cornell(tmp_path / "d", n_images=4, size=(48, 128), classes=CLASSES, depth="tiff")
+    ds = open_dataset(root, "all", load_depth=True)
+    path = save_checkpoint(tmp_path / "c.pt", model=_mouse_everywhere(), class_names=CLASSES,
+                           preprocess={"input_width_px": 64})
+    det = GraspDetector.from_checkpoint(path)
+    resized = gather_crops(det, CropVerifier(len(CLASSES), input="rgbd"), [ds], detections_per_dataset=2, seed=0)
+    framed = gather_crops(det, CropVerifier(len(CLASSES), input="rgbd", source="frame"), [ds],
+                          detections_per_dataset=2, seed=0)
+    assert framed.label.tolist() == resized.label.tolist()
+    assert framed.from_detector.tolist() == resized.from_detector.tolist()
+    assert np.allclose(framed.log_side, resized.log_side, atol=0.15)
+    assert not np.array_equal(framed.image, resized.image)  # other pixels: the frame's
 
 
 def test_a_verifier_that_does_not_fit_the_detector_is_one_line(tmp_path) -> None:
