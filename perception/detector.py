@@ -205,7 +205,9 @@ class GraspDetector:
             threshold = f"; presence threshold {self.presence_threshold:.3f}{where}"
         if self.verifier is not None:
             threshold += ("; crop verifier (presence = segmentation x verifier"
-                          + (", normalised over the classes)" if self.presence_rule == "normalised" else ")"))
+                          + (", normalised over the classes" if self.presence_rule == "normalised" else "")
+                          + ("; its crops cut from the frame at its own resolution" if self.verifier.source == "frame"
+                             else "") + ")")
         if self.seg_flip:
             threshold += "; segmentation averaged with the mirror image's"
         return (

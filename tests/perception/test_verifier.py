@@ -451,6 +451,9 @@ def test_a_frame_source_verifier_crops_the_frame_at_its_resolution(tmp_path, mon
     out = with_verifier(base, tmp_path / "v.pt", {"config": verifier.config, "state_dict": verifier.state_dict()})
     det = GraspDetector.from_checkpoint(out)
     assert det.verifier.source == "frame" and load_checkpoint(out)["verifier"]["config"]["source"] == "frame"
+    assert "cut from the frame" in det.describe()
+    input_source = _random_rgbd_verifier(tmp_path / "i")[0]
+    assert "cut from the frame" not in GraspDetector.from_checkpoint(input_source).describe()
     rng = np.random.default_rng(5)
     frame = rng.integers(0, 255, (96, 128, 3), dtype=np.uint8)
     depth = (0.6 + 0.05 * rng.random((96, 128))).astype(np.float32)
