@@ -39,8 +39,9 @@ class RetryConfig(ConfigSection):
 
     # Captures (and detections) when the target is not found, in all.
     captures: int = field(default=2, metadata={"min": 1, "max": 20})
-    # Grasp candidates of the target tried when one is unreachable or collides.
-    grasp_candidates: int = field(default=5, metadata={"min": 1, "max": 50})
+    # Grasp candidates of the target tried when one is unreachable or collides. Among distractors the best few
+    # often lie side by side next to a taller neighbour; 20 reach along the target to a grasp clear of it.
+    grasp_candidates: int = field(default=20, metadata={"min": 1, "max": 50})
     # Grasp attempts after a miss (the gripper closed on nothing), in all.
     attempts: int = field(default=2, metadata={"min": 1, "max": 10})
 

@@ -60,7 +60,7 @@ TARGET_CLASS = CLASS_NAMES.index(TARGET)
 LATENCY_SIZE_PX = 480
 DETECT_SIZE_PX = (640, 480)  # width, height: a camera frame
 SCENE_SEED = 5  # the rendered scene: the cup among 2-5 distractors
-TOP_K = 5  # grasp candidates per object, as the trial asks for (task.retries.grasp_candidates)
+TOP_K = 20  # grasp candidates per object, as the trial asks for (task.retries.grasp_candidates)
 CONFIGS = ROOT / "cell" / "configs"
 
 

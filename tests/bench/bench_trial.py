@@ -1,7 +1,8 @@
 """Grasp-trial benchmark: the paper's Table V on the simulated cell, per-state medians, compute vs motion.
 
     python tests/bench/bench_trial.py [--trials-per-object N] [--objects cup,mouse] [--scenes single,multi]
-                                      [--variants 2] [--sampled] [--randomise] [--checkpoint CKPT] [--json]
+                                      [--variants 2] [--sampled] [--randomise] [--checkpoint CKPT]
+                                      [--grasp-candidates N] [--json]
 
 Runs `cell run`'s trial loop (`cell.commands.run.execute`) for every object and scene kind with the
 shipped checkpoint and calibration, recordings into a temporary folder. Prints the success table (detected
@@ -15,7 +16,8 @@ held-out sets); `--randomise` also randomises the table, lights and intrinsics (
 a real camera does) and adds 0-4 clutter objects, but keeps the camera where the calibration has it: the trial's
 grasps go through the calibration's T_base_camera, which a tripod moved by centimetres would invalidate, so
 jittering it would measure the calibration's error, not the perception. `--checkpoint` runs another checkpoint
-than the shipped one.
+than the shipped one; `--grasp-candidates` tries that many of the target's grasps before a trial fails on
+planning (`task.retries.grasp_candidates`, default 20).
 """
 
 from __future__ import annotations
@@ -55,6 +57,8 @@ def main() -> int:
     ap.add_argument("--randomise", action="store_true",
                     help="randomised tables, lights, intrinsics and clutter (the camera stays where it is calibrated)")
     ap.add_argument("--checkpoint", help="a checkpoint file, or a shipped checkpoint's name (default: the default one)")
+    ap.add_argument("--grasp-candidates", type=int, metavar="N",
+                    help="the target's grasps tried before planning fails (task.retries.grasp_candidates)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     objects = [o for o in args.objects.split(",") if o]
@@ -64,6 +68,8 @@ def main() -> int:
         overrides.append(f"task.sim_colour_variants=[{args.variants}]")
     if args.sampled:
         overrides += ["sim.objects=sampled", "sim.instance_seeds=[1000000,1100000]"]
+    if args.grasp_candidates is not None:
+        overrides.append(f"task.retries.grasp_candidates={args.grasp_candidates}")
     if args.checkpoint:
         from cell.config import SHIPPED_CHECKPOINTS
 

@@ -605,3 +605,38 @@ def test_a_target_found_before_a_grasp_retry_keeps_its_detection_score(trial_rig
     assert dev.gripper.closes >= 1 and o.reason == "target_not_found"
     assert len(scored) == 1 and scored[0][0] is True
     assert o.detected_known and o.detected and o.target_iou == pytest.approx(scored[0][1])
+
+
+def test_a_trial_reaches_past_colliding_candidates_to_a_clear_grasp(trial_rig, monkeypatch):
+    """Among distractors the best few grasps often lie side by side next to a taller neighbour: the trial goes on
+    down the target's candidates (20 by default) to the first that plans; with `task.retries.grasp_candidates` 5 the
+    same scene fails as a collision naming the 5 it tried."""
+    import dataclasses
+
+    from tasks.config import RetryConfig
+    from tasks.grasp import GraspTrial
+
+    task, tdev, reset, _ = trial_rig
+    assert RetryConfig().grasp_candidates == 20
+    task = dataclasses.replace(task, retries=dataclasses.replace(task.retries, grasp_candidates=20))
+    real = GraspTrial._plan_pose
+    tried = []
+
+    def collides_first_seven(self, pose, q_now):
+        tried.append(pose)
+        if len(tried) <= 7:
+            return None, ("collision", "grasp pose: every IK solution (8) of the TCP pose collides")
+        return real(self, pose, q_now)
+
+    monkeypatch.setattr(GraspTrial, "_plan_pose", collides_first_seven)
+    reset(11)
+    trial = GraspTrial(tdev, task)
+    outcome = trial.run_trial()
+    # the eighth candidate planned (one whose pose could not be made, if any, counts among the candidates too)
+    assert outcome.lifted and len(tried) == 8 and trial.result_of("plan")["candidate"] >= 8
+    tried.clear()
+    reset(11)
+    few = dataclasses.replace(task, retries=dataclasses.replace(task.retries, grasp_candidates=5))
+    outcome = GraspTrial(tdev, few).run_trial()
+    assert outcome.reason == "collision" and "none of 5 grasp candidates works" in outcome.reason_detail
+    assert len(tried) <= 5
