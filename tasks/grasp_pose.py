@@ -178,6 +178,29 @@ def _rect_mask(shape: tuple[int, int], x: float, y: float, angle_rad: float, len
     return (np.abs(a) <= length_px / 2) & (np.abs(b) <= width_px / 2)
 
 
+def _one_piece(mask: np.ndarray, pixels: np.ndarray) -> bool:
+    """Whether every pixel of `pixels` (H, W bool, within `mask`) lies in one connected piece of `mask`."""
+    import cv2
+
+    _, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    return len(np.unique(labels[pixels])) == 1
+
+
+def _run_at(values: np.ndarray, at: float, *, gap_m: float) -> tuple[float, float] | None:
+    """The (low, high) ends of the run of `values` (positions along a line, metres) that holds `at` or lies
+    nearest it, runs being split where consecutive positions are more than `gap_m` apart; None when there
+    is one run only (no gap)."""
+    v = np.sort(np.asarray(values, float))
+    cuts = np.flatnonzero(np.diff(v) > gap_m)
+    if len(cuts) == 0:
+        return None
+    starts = np.r_[0, cuts + 1]
+    ends = np.r_[cuts, len(v) - 1]
+    lo, hi = v[starts], v[ends]
+    k = int(np.argmin(np.maximum(lo - at, 0.0) + np.maximum(at - hi, 0.0)))
+    return float(lo[k]), float(hi[k])
+
+
 def grasp_pose(
     rect,
     mask: np.ndarray,
@@ -243,13 +266,24 @@ def grasp_pose(
     plate = np.array([-closing[1], closing[0], 0.0])
     across = rel[..., 0] * plate[0] + rel[..., 1] * plate[1]
     band = mask & np.isfinite(z) & (np.abs(across) <= finger_width_m / 2) & (z >= z_grasp - 0.005)
+    wall = None
     if band.sum() >= 3:
         lo, hi = np.percentile(along[band], [2, 98])
+        if hi - lo > stroke_m and _one_piece(mask, band):
+            # Wider than the stroke along this line, but a ring (a tape roll) can still be gripped by its wall
+            # with one jaw in the hole: the run of the target's points at the grasp point, if a finger fits
+            # into the gap beside it (the pads are checked below as for any grasp). Only where the mask is one
+            # piece along the line, as a ring's is round its hole: a mask in pieces holds something else too
+            # (a neighbour taken for the target), and its run at the grasp point may not be the target.
+            wall = _run_at(along[band], 0.0, gap_m=finger_thickness_m + cfg.opening_margin_m)
+            if wall is not None:
+                lo, hi = wall
         centre = centre + closing * (lo + hi) / 2  # centre the jaws on what is there
         width = float(hi - lo)
     else:
         width = float(n)
-    width = max(width, float(n) * 0.5)
+    if wall is None:
+        width = max(width, float(n) * 0.5)
     if width > stroke_m:
         raise PlanningError(
             f"the target is {width * 1000:.0f} mm wide here, more than the {stroke_m * 1000:.0f} mm stroke"

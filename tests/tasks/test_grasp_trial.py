@@ -91,6 +91,51 @@ def test_grasp_pose_refuses_a_mask_without_depth():
                    finger_thickness_m=0.012, finger_width_m=0.022, tcp_inset_m=0.012)
 
 
+def _ring(r_out_m: float, r_in_m: float, height_m: float = 0.03):
+    """A ring (a tape roll) on the table, seen from 0.6 m straight above at 1.5 mm a pixel: (K, T, depth, mask,
+    centre pixel, metres per pixel)."""
+    K = Intrinsics(120, 120, 400.0, 400.0, 60.0, 60.0)
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T[:3, 3] = (0.0, 0.0, 0.6)
+    mpp = 0.6 / 400.0
+    yy, xx = np.mgrid[:120, :120]
+    r = np.hypot(xx - 60.0, yy - 60.0) * mpp
+    mask = (r <= r_out_m) & (r >= r_in_m)
+    depth = np.where(mask, 0.6 - height_m, 0.6).astype(np.float32)
+    return K, T, depth, mask, 60.0, mpp
+
+
+def test_a_ring_wider_than_the_stroke_is_gripped_by_its_wall():
+    """A tape roll 100 mm across (more than the 85 mm stroke) with a 60 mm hole: a grasp whose closing line runs
+    across its diameter is placed on the wall under the grasp point instead, one jaw in the hole; a solid disc as
+    wide, or a hole too narrow for a finger, is still refused as wider than the stroke."""
+    from perception.grasp import GraspRect
+
+    kw = dict(table_z_m=0.0, stroke_m=0.085, finger_thickness_m=0.012, finger_width_m=0.022, tcp_inset_m=0.012)
+    K, T, depth, mask, c, mpp = _ring(0.050, 0.030)
+    wall_px = 0.040 / mpp  # the wall's middle, 40 mm from the centre
+    rect = GraspRect(c + wall_px, c, 0.0, 0.100 / mpp, 10.0)  # closing along x, across the whole roll
+    pose = grasp_pose(rect, mask, depth, K, T, **kw)
+    assert pose.expected_width_m == pytest.approx(0.020, abs=0.004)
+    assert math.hypot(pose.centre_m[0], pose.centre_m[1]) == pytest.approx(0.040, abs=0.003)
+    assert pose.opening_m < 0.085 and abs(float(pose.T_base_grasp[0, 1])) > 0.99  # closing along x, radially
+    # A grasp point on the far wall is placed on the far wall.
+    far = grasp_pose(GraspRect(c - wall_px, c, 0.0, 0.100 / mpp, 10.0), mask, depth, K, T, **kw)
+    assert far.centre_m[0] == pytest.approx(-0.040, abs=0.003)
+    # A mask in two pieces along the line (a neighbour 60 mm off taken for the target too) is not a ring.
+    K, T, depth, mask, c, mpp = _ring(0.050, 0.030)
+    apart = np.zeros_like(mask)
+    apart[55:66, 30:45], apart[55:66, 85:100] = True, True
+    depth2 = np.where(apart, 0.57, 0.6).astype(np.float32)
+    with pytest.raises(PlanningError, match="more than the 85 mm stroke"):
+        grasp_pose(GraspRect(37.5, c, 0.0, 0.100 / mpp, 10.0), apart, depth2, K, T, **kw)
+    for r_in in (0.0, 0.012):  # a solid disc; a 24 mm hole, narrower than a finger and its margin
+        K, T, depth, mask, c, mpp = _ring(0.050, r_in)
+        with pytest.raises(PlanningError, match="more than the 85 mm stroke"):
+            grasp_pose(GraspRect(c + wall_px, c, 0.0, 0.100 / mpp, 10.0), mask, depth, K, T, **kw)
+
+
 def test_obstacles_leave_out_the_target():
     """The height map holds the neighbours but not the excluded target."""
     K = Intrinsics(64, 48, 400.0, 400.0, 32.0, 24.0)  # about 1.4 mm a pixel on the table
