@@ -317,10 +317,11 @@ class GraspDetector:
         # The verifier's own planes: the depth with its holes filled (`perception.verifier.depth_planes`).
         crop_planes = None
         # A verifier whose crops come from the frame (`source: frame`) sees it at its own resolution.
-        from_frame = self.verifier is not None and self.verifier.source == "frame" and scale != 1.0
+        # (where the frame is larger than the network's input: a smaller one would give the crops fewer pixels).
+        from_frame = self.verifier is not None and self.verifier.source == "frame" and scale < 1.0
         if self.verifier is not None and self.verifier.input == "rgbd" and planes is not None:
-            host = planes[0].cpu().numpy()
-            if from_frame:
+            host = None if from_frame else planes[0].cpu().numpy()
+            if host is None:
                 crop_planes = depth_planes(frame_depth)
             elif host[1].min() == 1.0:  # valid everywhere, no hole to fill: the network's planes are the verifier's
                 crop_planes = (host[0], host[1])

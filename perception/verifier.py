@@ -197,8 +197,11 @@ class CropVerifier(nn.Module):
 
     @property
     def config(self) -> dict[str, Any]:
-        return {"n_classes": self.n_classes, "crop_px": self.crop_px, "margin": self.margin,
-                "widths": list(self.widths), "input": self.input, "source": self.source}
+        cfg = {"n_classes": self.n_classes, "crop_px": self.crop_px, "margin": self.margin,
+               "widths": list(self.widths), "input": self.input}
+        if self.source != VERIFIER_DEFAULTS["source"]:  # only then: a checkpoint without it reads as before
+            cfg["source"] = self.source
+        return cfg
 
     @classmethod
     def from_config(cls, cfg: dict[str, Any]) -> CropVerifier:
@@ -294,12 +297,14 @@ def gather_crops(
     network-input px or more in `datasets` (samples with masks) and of `detector`'s detections (without its
     threshold) on up to `detections_per_dataset` images of each. With the source ``input`` they are cut in
     network-input pixels: an image of another width than the detector's input is resized first, as the detector
-    resizes it (`GraspDetector.at_input_size`); with ``frame``, from the image as it is, the detections' masks at its
-    size (as `GraspDetector.detect` returns them)."""
+    resizes it (`GraspDetector.at_input_size`); with ``frame``, from the image as it is where it is larger than the
+    network's input, every mask (ground truth and detections) the input's scaled up to it by nearest, as the
+    detector scales the masks it verifies."""
     rng = np.random.default_rng(seed)
     rgbd = verifier.input == "rgbd"
     raw = detector.without_threshold()
     n_classes = len(detector.class_names)
+    kernel = np.ones((3, 3), np.uint8)
     images, depths, sides, labels, from_det = [], [], [], [], []
     scale = 1.0
 
@@ -322,22 +327,30 @@ def gather_crops(
                                       "has none")
             depth = None if s.depth_m is None else np.asarray(s.depth_m, np.float32)
             image, truth, depth = detector.at_input_size(s.image, np.asarray(s.mask), depth)
-            if verifier.source == "frame":  # the network's view decides the scale only; crops come from the frame
+            frame_size = None
+            if verifier.source == "frame" and image.shape[1] < s.image.shape[1]:
+                # The crops come from the frame; the masks are the network input's, scaled up by nearest as the
+                # detector scales its detections' (so that a ground-truth part's mask is as coarse as one found).
                 scale = image.shape[1] / s.image.shape[1]
-                image, truth = s.image, np.asarray(s.mask)
-                depth = None if s.depth_m is None else np.asarray(s.depth_m, np.float32)
-            # Erosion and dilation by about one network-input pixel; the smallest part counted in those pixels too.
-            step = max(1, round(1.0 / scale))
-            kernel = np.ones((2 * step + 1, 2 * step + 1), np.uint8)
-            min_px = _MIN_GT_PX / (scale * scale)
-            planes = depth_planes(depth) if rgbd else None
+                frame_size = (s.image.shape[1], s.image.shape[0])
+            else:
+                scale = 1.0
+            crop_image = s.image if frame_size else image
+            crop_depth = (None if s.depth_m is None else np.asarray(s.depth_m, np.float32)) if frame_size else depth
+            planes = depth_planes(crop_depth) if rgbd else None
+
+            def at_crop(m: np.ndarray, size: tuple[int, int] | None = frame_size) -> np.ndarray:
+                if size is None:
+                    return m.astype(bool)
+                return cv2.resize(m.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST).astype(bool)
+
             for c in np.unique(truth):
                 if not 0 < c < n_classes:
                     continue
                 n, parts = cv2.connectedComponents((truth == c).astype(np.uint8))
                 for j in range(1, n):
                     m = (parts == j).astype(np.uint8)
-                    if m.sum() < min_px:
+                    if m.sum() < _MIN_GT_PX:
                         continue
                     u = rng.random()
                     if u < 0.3:
@@ -345,11 +358,11 @@ def gather_crops(
                     elif u < 0.6:
                         m = cv2.dilate(m, kernel)
                     if m.any():
-                        add(image, planes, m.astype(bool), int(c), False)
+                        add(crop_image, planes, at_crop(m), int(c), False)
             if i in sampled:
                 for d in raw.detect(image, depth_m=depth):
                     if d.mask.any():
-                        add(image, planes, d.mask, majority_label(truth, d.mask, n_classes), True)
+                        add(crop_image, planes, at_crop(d.mask), majority_label(truth, d.mask, n_classes), True)
         if progress is not None:
             progress(f"dataset {k + 1} of {len(datasets)}: {len(labels)} crops so far")
     if not labels:

@@ -697,7 +697,9 @@ def test_a_verifier_cut_from_the_frame_is_recorded_and_kept(rgbd_checkpoint, syn
     assert not (tmp_path / "x.pt").exists()
     plain = tmp_path / "plain.pt"
     assert main(_verifier_args(rgbd_checkpoint, synth_dir, plain, "--epochs", "1")) == 0
-    assert load_checkpoint(plain)["verifier"]["config"]["source"] == "input"  # the default, as before
+    # The default is not written: a checkpoint without it reads as every verifier before the option did.
+    assert "source" not in load_checkpoint(plain)["verifier"]["config"]
+    assert GraspDetector.from_checkpoint(plain).verifier.source == "input"
 
 
 def test_a_verifier_continues_from_the_one_the_checkpoint_holds(rgbd_checkpoint, synth_dir, tmp_path, capsys):
@@ -816,7 +818,7 @@ def test_an_interrupted_continued_verifier_resumes_to_the_same_weights(rgbd_chec
     monkeypatch.setattr(verifier, "train_verifier", real)
     partial = legacy.with_name(legacy.name + ".partial")
     state = torch.load(partial, weights_only=True)
-    for key in ("continue_verifier", "lr", "continues"):
+    for key in ("continue_verifier", "lr", "continues", "crop_px", "crop_source"):
         del state["run"][key]
     save_state(partial, state)
     assert main(_verifier_args(rgbd_checkpoint, synth_dir, legacy, "--widths", "8,8,16,24", "--resume")) == 0

@@ -476,6 +476,16 @@ def test_a_frame_source_verifier_crops_the_frame_at_its_resolution(tmp_path, mon
     small = frame[:48, :64].copy()
     det.detect(small, depth_m=depth[:48, :64].copy())
     assert shown[0][0].shape == (48, 64, 3) and shown[0][3]["side_scale"] == 1.0
+    # A frame smaller than the input would give fewer pixels: the (enlarged) network input is cropped.
+    shown.clear()
+    det.detect(frame[:24, :32].copy(), depth_m=depth[:24, :32].copy())
+    assert shown[0][0].shape == (48, 64, 3) and shown[0][3]["side_scale"] == 1.0
+    # The normalised presence rule (the shipped checkpoints') verifies through the frame too.
+    shown.clear()
+    normalised = GraspDetector.from_checkpoint(out, presence_rule="normalised")
+    (found_n,) = normalised.detect(frame, depth_m=depth)
+    assert shown[0][0] is frame and shown[0][2].shape == (96, 128) and shown[0][3]["side_scale"] == 0.5
+    assert found_n.verifier_probability == pytest.approx(float(expected), rel=1e-5)
 
 
 def test_gather_crops_labels_objects_and_detections_at_network_width(tmp_path) -> None:
