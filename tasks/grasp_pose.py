@@ -178,18 +178,22 @@ def _rect_mask(shape: tuple[int, int], x: float, y: float, angle_rad: float, len
     return (np.abs(a) <= length_px / 2) & (np.abs(b) <= width_px / 2)
 
 
-def _one_piece(mask: np.ndarray, pixels: np.ndarray) -> bool:
-    """Whether every pixel of `pixels` (H, W bool, within `mask`) lies in one connected piece of `mask`."""
+def _mask_holes(mask: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the pixels outside `mask` that it encloses (a ring's hole), those that no path of non-mask
+    pixels joins to the image's border."""
     import cv2
 
-    _, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
-    return len(np.unique(labels[pixels])) == 1
+    h, w = mask.shape
+    free = np.ones((h + 2, w + 2), np.uint8)
+    free[1:-1, 1:-1] = ~np.asarray(mask, bool)
+    cv2.floodFill(free, np.zeros((h + 4, w + 4), np.uint8), (0, 0), 2)
+    return free[1:-1, 1:-1] == 1
 
 
-def _run_at(values: np.ndarray, at: float, *, gap_m: float) -> tuple[float, float] | None:
-    """The (low, high) ends of the run of `values` (positions along a line, metres) that holds `at` or lies
-    nearest it, runs being split where consecutive positions are more than `gap_m` apart; None when there
-    is one run only (no gap)."""
+def _run_at(values: np.ndarray, at: float, *, gap_m: float) -> tuple[float, float, list[tuple[float, float]]] | None:
+    """The run of `values` (positions along a line, metres) that holds `at` or lies nearest it, runs being split
+    where consecutive positions are more than `gap_m` apart: (its low end, its high end, the gaps either side of
+    it as (start, end)); None when there is one run only (no gap)."""
     v = np.sort(np.asarray(values, float))
     cuts = np.flatnonzero(np.diff(v) > gap_m)
     if len(cuts) == 0:
@@ -198,7 +202,32 @@ def _run_at(values: np.ndarray, at: float, *, gap_m: float) -> tuple[float, floa
     ends = np.r_[cuts, len(v) - 1]
     lo, hi = v[starts], v[ends]
     k = int(np.argmin(np.maximum(lo - at, 0.0) + np.maximum(at - hi, 0.0)))
-    return float(lo[k]), float(hi[k])
+    gaps = ([(float(hi[k - 1]), float(lo[k]))] if k > 0 else []) + (
+        [(float(hi[k]), float(lo[k + 1]))] if k + 1 < len(lo) else [])
+    return float(lo[k]), float(hi[k]), gaps
+
+
+def _hole_seen(
+    a_m: float, b_m: float, centre: np.ndarray, closing: np.ndarray, plate: np.ndarray, finger_width_m: float,
+    mask: np.ndarray, pts: np.ndarray, origin_px: tuple[int, int], K: Intrinsics, T_base_camera: np.ndarray,
+    *, below_z_m: float, share: float = 0.8,
+) -> bool:
+    """Whether the stretch from `a_m` to `b_m` along the closing line (a finger's width across it) is a hole of
+    the target: at `share` of the points sampled over it the image shows a pixel the mask encloses but does not
+    cover (not the gap between the target and a neighbour taken for it) with depth, below `below_z_m` (the
+    floor seen through the hole; a patch with no depth on a solid object is no hole). `mask` and `pts` are
+    the window at `origin_px` (row, column) of the image."""
+    s, t = np.meshgrid(np.linspace(a_m, b_m, 17)[1:-1], np.array([-0.25, 0.0, 0.25]) * finger_width_m)
+    p = centre + closing * s.reshape(-1, 1) + plate * t.reshape(-1, 1)
+    uv = np.rint(project_to_image(p, K, T_base_camera)).astype(int) - np.array([origin_px[1], origin_px[0]])
+    h, w = mask.shape
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    if not inside.all():
+        return False
+    col, row = uv[:, 0], uv[:, 1]
+    z = pts[row, col, 2]
+    seen = _mask_holes(mask)[row, col] & np.isfinite(z) & (z < below_z_m)
+    return float(seen.mean()) >= share
 
 
 def grasp_pose(
@@ -269,14 +298,18 @@ def grasp_pose(
     wall = None
     if band.sum() >= 3:
         lo, hi = np.percentile(along[band], [2, 98])
-        if hi - lo > stroke_m and _one_piece(mask, band):
+        if hi - lo > stroke_m:
             # Wider than the stroke along this line, but a ring (a tape roll) can still be gripped by its wall
-            # with one jaw in the hole: the run of the target's points at the grasp point, if a finger fits
-            # into the gap beside it (the pads are checked below as for any grasp). Only where the mask is one
-            # piece along the line, as a ring's is round its hole: a mask in pieces holds something else too
-            # (a neighbour taken for the target), and its run at the grasp point may not be the target.
-            wall = _run_at(along[band], 0.0, gap_m=finger_thickness_m + cfg.opening_margin_m)
-            if wall is not None:
+            # with one jaw in the hole: the run of the target's points at the grasp point, where a finger fits
+            # into a gap beside it that is seen to be a hole (`_hole_seen`; the pads are then checked as for any
+            # grasp).
+            run = _run_at(along[band], 0.0, gap_m=finger_thickness_m + cfg.opening_margin_m)
+            if run is not None and any(
+                _hole_seen(a, b, centre, closing, plate, finger_width_m, mask, pts, (r0, c0), K, T_base_camera,
+                           below_z_m=z_grasp - tcp_inset_m + cfg.pad_tolerance_m)
+                for a, b in run[2]
+            ):
+                wall = run[:2]
                 lo, hi = wall
         centre = centre + closing * (lo + hi) / 2  # centre the jaws on what is there
         width = float(hi - lo)

@@ -109,7 +109,8 @@ def _ring(r_out_m: float, r_in_m: float, height_m: float = 0.03):
 def test_a_ring_wider_than_the_stroke_is_gripped_by_its_wall():
     """A tape roll 100 mm across (more than the 85 mm stroke) with a 60 mm hole: a grasp whose closing line runs
     across its diameter is placed on the wall under the grasp point instead, one jaw in the hole; a solid disc as
-    wide, or a hole too narrow for a finger, is still refused as wider than the stroke."""
+    wide, a hole too narrow for a finger, a solid object with a hole in its depth, or two pieces of mask with the
+    table between them, are still refused as wider than the stroke."""
     from perception.grasp import GraspRect
 
     kw = dict(table_z_m=0.0, stroke_m=0.085, finger_thickness_m=0.012, finger_width_m=0.022, tcp_inset_m=0.012)
@@ -118,11 +119,25 @@ def test_a_ring_wider_than_the_stroke_is_gripped_by_its_wall():
     rect = GraspRect(c + wall_px, c, 0.0, 0.100 / mpp, 10.0)  # closing along x, across the whole roll
     pose = grasp_pose(rect, mask, depth, K, T, **kw)
     assert pose.expected_width_m == pytest.approx(0.020, abs=0.004)
-    assert math.hypot(pose.centre_m[0], pose.centre_m[1]) == pytest.approx(0.040, abs=0.003)
+    assert pose.centre_m[0] == pytest.approx(0.040, abs=0.003) and abs(pose.centre_m[1]) < 0.003
     assert pose.opening_m < 0.085 and abs(float(pose.T_base_grasp[0, 1])) > 0.99  # closing along x, radially
     # A grasp point on the far wall is placed on the far wall.
     far = grasp_pose(GraspRect(c - wall_px, c, 0.0, 0.100 / mpp, 10.0), mask, depth, K, T, **kw)
     assert far.centre_m[0] == pytest.approx(-0.040, abs=0.003)
+    # A solid box as wide whose depth has a hole 40 mm across (a black or shiny patch) is no ring: the gap holds
+    # no reading of the floor.
+    K, T, depth, mask, c, mpp = _ring(0.050, 0.030)
+    box = np.zeros_like(mask)
+    box[45:76, 20:101] = True  # 120 mm along x
+    holed = np.where(box, 0.57, 0.6).astype(np.float32)
+    holed[:, 47:74] = np.where(box[:, 47:74], np.nan, holed[:, 47:74])
+    with pytest.raises(PlanningError, match="more than the 85 mm stroke"):
+        grasp_pose(GraspRect(30.0, c, 0.0, 0.100 / mpp, 10.0), box, holed, K, T, **kw)
+    # A ring whose hole shows no depth (nothing seen down it) is not known to be one.
+    K, T, depth, mask, c, mpp = _ring(0.050, 0.030)
+    blind = np.where(_ring(0.030, 0.0)[3], np.nan, depth).astype(np.float32)
+    with pytest.raises(PlanningError, match="more than the 85 mm stroke"):
+        grasp_pose(GraspRect(c + wall_px, c, 0.0, 0.100 / mpp, 10.0), mask, blind, K, T, **kw)
     # A mask in two pieces along the line (a neighbour 60 mm off taken for the target too) is not a ring.
     K, T, depth, mask, c, mpp = _ring(0.050, 0.030)
     apart = np.zeros_like(mask)
@@ -130,7 +145,7 @@ def test_a_ring_wider_than_the_stroke_is_gripped_by_its_wall():
     depth2 = np.where(apart, 0.57, 0.6).astype(np.float32)
     with pytest.raises(PlanningError, match="more than the 85 mm stroke"):
         grasp_pose(GraspRect(37.5, c, 0.0, 0.100 / mpp, 10.0), apart, depth2, K, T, **kw)
-    for r_in in (0.0, 0.012):  # a solid disc; a 24 mm hole, narrower than a finger and its margin
+    for r_in in (0.0, 0.012, 0.016, 0.018):  # a solid disc; holes narrower than a finger and its margin (32 mm)
         K, T, depth, mask, c, mpp = _ring(0.050, r_in)
         with pytest.raises(PlanningError, match="more than the 85 mm stroke"):
             grasp_pose(GraspRect(c + wall_px, c, 0.0, 0.100 / mpp, 10.0), mask, depth, K, T, **kw)
