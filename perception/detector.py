@@ -316,8 +316,8 @@ class GraspDetector:
         threshold = self.presence_threshold
         # The verifier's own planes: the depth with its holes filled (`perception.verifier.depth_planes`).
         crop_planes = None
-        # A verifier whose crops come from the frame (`source: frame`) sees it at its own resolution.
-        # (where the frame is larger than the network's input: a smaller one would give the crops fewer pixels).
+        # A verifier whose crops come from the frame (`source: frame`) sees it at its own resolution where it is
+        # larger than the network's input (a smaller one would give the crops fewer pixels).
         from_frame = self.verifier is not None and self.verifier.source == "frame" and scale < 1.0
         if self.verifier is not None and self.verifier.input == "rgbd" and planes is not None:
             host = None if from_frame else planes[0].cpu().numpy()
