@@ -320,13 +320,12 @@ class GraspDetector:
         # larger than the network's input (a smaller one would give the crops fewer pixels).
         from_frame = self.verifier is not None and self.verifier.source == "frame" and scale < 1.0
         if self.verifier is not None and self.verifier.input == "rgbd" and planes is not None:
-            host = None if from_frame else planes[0].cpu().numpy()
-            if host is None:
+            if from_frame:
                 crop_planes = depth_planes(frame_depth)
-            elif host[1].min() == 1.0:  # valid everywhere, no hole to fill: the network's planes are the verifier's
-                crop_planes = (host[0], host[1])
             else:
-                crop_planes = depth_planes(net_depth)
+                host = planes[0].cpu().numpy()
+                # Valid everywhere, no hole to fill: the network's planes are the verifier's.
+                crop_planes = (host[0], host[1]) if host[1].min() == 1.0 else depth_planes(net_depth)
 
         def verify(masks: list[np.ndarray]) -> np.ndarray:
             """The verifier's class distributions of the objects under `masks` (network-input pixels)."""

@@ -325,8 +325,8 @@ def gather_crops(
             if (rgbd or raw.needs_depth) and s.depth_m is None:
                 raise PerceptionError(f"an RGB-D {'verifier' if rgbd else 'detector'} needs depth; image {s.key!r} "
                                       "has none")
-            depth = None if s.depth_m is None else np.asarray(s.depth_m, np.float32)
-            image, truth, depth = detector.at_input_size(s.image, np.asarray(s.mask), depth)
+            frame_depth = None if s.depth_m is None else np.asarray(s.depth_m, np.float32)
+            image, truth, depth = detector.at_input_size(s.image, np.asarray(s.mask), frame_depth)
             frame_size = None
             if verifier.source == "frame" and image.shape[1] < s.image.shape[1]:
                 # The crops come from the frame; the masks are the network input's, scaled up by nearest as the
@@ -336,8 +336,7 @@ def gather_crops(
             else:
                 scale = 1.0
             crop_image = s.image if frame_size else image
-            crop_depth = (None if s.depth_m is None else np.asarray(s.depth_m, np.float32)) if frame_size else depth
-            planes = depth_planes(crop_depth) if rgbd else None
+            planes = depth_planes(frame_depth if frame_size else depth) if rgbd else None
 
             def at_crop(m: np.ndarray, size: tuple[int, int] | None = frame_size) -> np.ndarray:
                 if size is None:

@@ -209,24 +209,24 @@ def _run_at(values: np.ndarray, at: float, *, gap_m: float) -> tuple[float, floa
 
 def _hole_seen(
     a_m: float, b_m: float, centre: np.ndarray, closing: np.ndarray, plate: np.ndarray, finger_width_m: float,
-    mask: np.ndarray, pts: np.ndarray, origin_px: tuple[int, int], K: Intrinsics, T_base_camera: np.ndarray,
+    holes: np.ndarray, pts: np.ndarray, origin_px: tuple[int, int], K: Intrinsics, T_base_camera: np.ndarray,
     *, below_z_m: float, share: float = 0.8,
 ) -> bool:
     """Whether the stretch from `a_m` to `b_m` along the closing line (a finger's width across it) is a hole of
     the target: at `share` of the points sampled over it the image shows a pixel the mask encloses but does not
-    cover (not the gap between the target and a neighbour taken for it) with depth, below `below_z_m` (the
-    floor seen through the hole; a patch with no depth on a solid object is no hole). `mask` and `pts` are
-    the window at `origin_px` (row, column) of the image."""
+    cover (`holes`, `_mask_holes`: not the gap between the target and a neighbour taken for it) with depth, below
+    `below_z_m` (the floor seen through the hole; a patch with no depth on a solid object is no hole). `holes` and
+    `pts` are the window at `origin_px` (row, column) of the image."""
     s, t = np.meshgrid(np.linspace(a_m, b_m, 17)[1:-1], np.array([-0.25, 0.0, 0.25]) * finger_width_m)
     p = centre + closing * s.reshape(-1, 1) + plate * t.reshape(-1, 1)
     uv = np.rint(project_to_image(p, K, T_base_camera)).astype(int) - np.array([origin_px[1], origin_px[0]])
-    h, w = mask.shape
+    h, w = holes.shape
     inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
     if not inside.all():
         return False
     col, row = uv[:, 0], uv[:, 1]
     z = pts[row, col, 2]
-    seen = _mask_holes(mask)[row, col] & np.isfinite(z) & (z < below_z_m)
+    seen = holes[row, col] & np.isfinite(z) & (z < below_z_m)
     return float(seen.mean()) >= share
 
 
@@ -304,8 +304,9 @@ def grasp_pose(
             # into a gap beside it that is seen to be a hole (`_hole_seen`; the pads are then checked as for any
             # grasp).
             run = _run_at(along[band], 0.0, gap_m=finger_thickness_m + cfg.opening_margin_m)
+            holes = None if run is None else _mask_holes(mask)
             if run is not None and any(
-                _hole_seen(a, b, centre, closing, plate, finger_width_m, mask, pts, (r0, c0), K, T_base_camera,
+                _hole_seen(a, b, centre, closing, plate, finger_width_m, holes, pts, (r0, c0), K, T_base_camera,
                            below_z_m=z_grasp - tcp_inset_m + cfg.pad_tolerance_m)
                 for a, b in run[2]
             ):

@@ -51,6 +51,7 @@ from perception.grasp import GraspRect
 from perception.model import AttentionGraspNet, build_model, depth_channels
 from perception.targets import encode_grasps
 from perception.train import compute_loss
+from tasks.config import RetryConfig
 
 ROOT = Path(__file__).resolve().parents[2]
 CLASS_NAMES = list(OBJECT_CLASSES)  # background + the simulator's 10 objects
@@ -60,7 +61,7 @@ TARGET_CLASS = CLASS_NAMES.index(TARGET)
 LATENCY_SIZE_PX = 480
 DETECT_SIZE_PX = (640, 480)  # width, height: a camera frame
 SCENE_SEED = 5  # the rendered scene: the cup among 2-5 distractors
-TOP_K = 20  # grasp candidates per object, as the trial asks for (task.retries.grasp_candidates)
+TOP_K = RetryConfig().grasp_candidates  # grasp candidates per object, as the trial asks for
 CONFIGS = ROOT / "cell" / "configs"
 
 
