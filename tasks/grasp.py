@@ -303,8 +303,7 @@ class GraspTrial(StepTask):
             try:
                 pose = self._timed_compute(
                     grasp_pose, rect, exclude, self.frame.depth_m, self.frame.intrinsics, dev.T_base_camera,
-                    table_z_m=dev.table_z_m, stroke_m=gg.stroke_m, finger_thickness_m=gg.finger_thickness_m,
-                    finger_width_m=gg.finger_width_m, tcp_inset_m=gg.tcp_inset_m, cfg=g, points_m=self.points_m,
+                    table_z_m=dev.table_z_m, gripper=gg, cfg=g, points_m=self.points_m,
                 )
             except PlanningError as e:
                 failures.append(("no_grasp", f"candidate {k + 1}: {e}"))

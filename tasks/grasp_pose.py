@@ -13,7 +13,10 @@ inside bottom, 15 mm off the axis. Instead:
    from the pixel angle;
 4. the opening is clamped to the stroke and checked against the depth along the closing line, so that
    a pad does not land on the object;
-5. the approach is straight down the table normal.
+5. the approach is straight down the table normal;
+6. the gripper body's underside must clear the target's own top under its footprint (the obstacles leave the
+   target out): where a top read too low would bring it down onto a rim, the grasp is raised until it clears,
+   if the jaws still close on the object there.
 
 `obstacles_from_depth` turns the rest of the capture (everything but the target) into boxes the planner
 avoids, since scenes keep 20 mm between objects: room for a finger, not for the gripper body.
@@ -29,6 +32,7 @@ import numpy as np
 
 from cell.core.errors import PlanningError
 from cell.core.validate import ConfigSection
+from cell.robot.description import GripperGeometry
 from cell.robot.model import HeightMap
 from drivers.base import Intrinsics
 
@@ -56,8 +60,6 @@ class GraspGeometryConfig(ConfigSection):
     pad_tolerance_m: float = field(default=0.004, metadata={"min": 0.0, "max": 0.05})
     # Widen the opening in these steps (up to the stroke) while a pad would land on the object.
     widen_step_m: float = field(default=0.005, metadata={"gt": 0.0, "max": 0.05})
-    # Largest tilt of the approach away from straight down that the planner may try, degrees.
-    max_tilt_deg: float = field(default=0.0, metadata={"min": 0.0, "max": 45.0})
     # Closed on an object, the jaws should read at least this share of the expected width, minus
     # `width_tolerance_m`; below that the gripper holds nothing or a sliver.
     min_width_ratio: float = field(default=0.5, metadata={"min": 0.0, "max": 1.0})
@@ -66,6 +68,9 @@ class GraspGeometryConfig(ConfigSection):
     obstacle_cell_m: float = field(default=0.006, metadata={"gt": 0.002, "max": 0.1})
     obstacle_min_height_m: float = field(default=0.008, metadata={"min": 0.0, "max": 0.1})
     target_dilate_px: int = field(default=4, metadata={"min": 0, "max": 50})
+    # The gripper body's underside stays this far above the target's top under its footprint (raising the grasp
+    # where needed), and the footprint is grown by as much each side.
+    body_clearance_m: float = field(default=0.005, metadata={"min": 0.0, "max": 0.05})
 
 
 @dataclass(frozen=True)
@@ -230,6 +235,25 @@ def _hole_seen(
     return float(seen.mean()) >= share
 
 
+def _body_reach(
+    pts: np.ndarray, mask: np.ndarray, centre: np.ndarray, closing: np.ndarray, plate: np.ndarray,
+    body_size_m: tuple[float, float], *, margin_m: float,
+) -> float | None:
+    """The height of the target's top under the gripper body's footprint (`body_size_m`: across and along the
+    closing direction, centred on the TCP, grown by `margin_m` each side): the fourth-highest of its mask's points
+    there, so that a lone reading does not count; None when fewer than four lie there."""
+    rel = pts[..., :2] - centre[:2]
+    along = np.abs(rel[..., 0] * closing[0] + rel[..., 1] * closing[1])
+    across = np.abs(rel[..., 0] * plate[0] + rel[..., 1] * plate[1])
+    z = pts[..., 2]
+    under = (mask & np.isfinite(z) & (across <= body_size_m[0] / 2 + margin_m)
+             & (along <= body_size_m[1] / 2 + margin_m))
+    zs = z[under]
+    if len(zs) < 4:
+        return None
+    return float(np.partition(zs, len(zs) - 4)[len(zs) - 4])
+
+
 def grasp_pose(
     rect,
     mask: np.ndarray,
@@ -238,30 +262,29 @@ def grasp_pose(
     T_base_camera: np.ndarray,
     *,
     table_z_m: float,
-    stroke_m: float,
-    finger_thickness_m: float,
-    finger_width_m: float,
-    tcp_inset_m: float,
+    gripper: GripperGeometry,
     cfg: GraspGeometryConfig | None = None,
     points_m: np.ndarray | None = None,
 ) -> GraspPose:
     """The grasp in the base frame for grasp rectangle `rect` (a `perception.GraspRect` in the pixels of
-    `depth_m`) on the object of `mask` (H, W bool). Raises `PlanningError` when no grasp can be placed
-    (no depth on the object, an opening beyond the stroke, pads that would land on the object).
+    `depth_m`) on the object of `mask` (H, W bool), for `gripper` (its stroke, finger and body sizes). Raises
+    `PlanningError` when no grasp can be placed (no depth on the object, an opening beyond the stroke, pads that
+    would land on the object, a gripper body that would strike its top).
 
     `points_m` (H, W, 3), the capture's points in the base frame, may be passed when already computed.
     """
     cfg = cfg or GraspGeometryConfig()
+    g = gripper
     if depth_m.shape != mask.shape:
         raise PlanningError(f"mask {mask.shape} and depth {depth_m.shape} differ in size")
     pts = points_in_base(depth_m, K, T_base_camera) if points_m is None else points_m
-    # Everything below happens within reach of the jaws: work on a window around the rectangle, sized
-    # for the full stroke seen from as close as the camera can measure (0.25 m).
-    reach_px = K.fx_px * (stroke_m / 2 + finger_thickness_m + 0.02) / 0.25 + max(rect.opening_px, rect.jaw_px)
+    # The jaws' work happens within their reach: a window around the rectangle, sized for the full stroke seen
+    # from as close as the camera can measure (0.25 m). The body's check takes every point of the target.
+    reach_px = K.fx_px * (g.stroke_m / 2 + g.finger_thickness_m + 0.02) / 0.25 + max(rect.opening_px, rect.jaw_px)
     h, w = mask.shape
     r0, r1 = max(0, int(rect.y - reach_px)), min(h, int(rect.y + reach_px) + 1)
     c0, c1 = max(0, int(rect.x - reach_px)), min(w, int(rect.x + reach_px) + 1)
-    full_mask = mask
+    full_mask, full_pts = mask, pts
     pts, mask = pts[r0:r1, c0:c1], mask[r0:r1, c0:c1]
     z = pts[..., 2]
     # The rectangle grown by half its size: the object's top may show beyond the rectangle's ends.
@@ -276,81 +299,134 @@ def grasp_pose(
             f"{int((mask & np.isfinite(z)).sum())} with depth within reach)"
         )
     top = float(np.percentile(z[on], cfg.top_percentile))
-    floor = table_z_m + tcp_inset_m + cfg.table_clearance_m  # TCP height with the fingertips just clear
+    floor = table_z_m + g.tcp_inset_m + cfg.table_clearance_m  # TCP height with the fingertips just clear
     z_grasp = max(top - cfg.grasp_depth_m, floor)
-    centre = _on_plane(rect.x, rect.y, z_grasp, K, T_base_camera)
-    c_px = np.array([math.cos(rect.angle_rad), -math.sin(rect.angle_rad)])
-    half = rect.opening_px / 2
-    a = _on_plane(rect.x - c_px[0] * half, rect.y - c_px[1] * half, z_grasp, K, T_base_camera)
-    b = _on_plane(rect.x + c_px[0] * half, rect.y + c_px[1] * half, z_grasp, K, T_base_camera)
-    closing = b - a
-    closing[2] = 0.0
-    n = np.linalg.norm(closing)
-    if n < 1e-6:
-        raise PlanningError("the grasp rectangle has no opening")
-    closing /= n
-    # The object's width along the closing line, from its own points near the line and above the plane.
-    rel = pts - centre
-    along = rel[..., 0] * closing[0] + rel[..., 1] * closing[1]
-    plate = np.array([-closing[1], closing[0], 0.0])
-    across = rel[..., 0] * plate[0] + rel[..., 1] * plate[1]
-    band = mask & np.isfinite(z) & (np.abs(across) <= finger_width_m / 2) & (z >= z_grasp - 0.005)
-    wall = None
-    if band.sum() >= 3:
-        lo, hi = np.percentile(along[band], [2, 98])
-        if hi - lo > stroke_m:
-            # Wider than the stroke along this line, but a ring (a tape roll) can still be gripped by its wall
-            # with one jaw in the hole: the run of the target's points at the grasp point, where a finger fits
-            # into a gap beside it that is seen to be a hole (`_hole_seen`; the pads are then checked as for any
-            # grasp).
-            run = _run_at(along[band], 0.0, gap_m=finger_thickness_m + cfg.opening_margin_m)
-            holes = None if run is None else _mask_holes(mask)
-            if run is not None and any(
-                _hole_seen(a, b, centre, closing, plate, finger_width_m, holes, pts, (r0, c0), K, T_base_camera,
-                           below_z_m=z_grasp - tcp_inset_m + cfg.pad_tolerance_m)
-                for a, b in run[2]
-            ):
-                wall = run[:2]
-                lo, hi = wall
-        centre = centre + closing * (lo + hi) / 2  # centre the jaws on what is there
-        width = float(hi - lo)
-    else:
-        width = float(n)
-    if wall is None:
-        width = max(width, float(n) * 0.5)
-    if width > stroke_m:
-        raise PlanningError(
-            f"the target is {width * 1000:.0f} mm wide here, more than the {stroke_m * 1000:.0f} mm stroke"
-        )
-    # Pads must not land on the object or a neighbour: try the planned opening, then narrower ones down
-    # to a few millimetres of play (neighbours stand 20 mm off), then wider ones up to the stroke, and
-    # keep the first whose two pad footprints hold no point above the fingertips.
-    tip_z = z_grasp - tcp_inset_m
-    rel = pts - centre
-    along = rel[..., 0] * closing[0] + rel[..., 1] * closing[1]
-    across = rel[..., 0] * plate[0] + rel[..., 1] * plate[1]
-    near = np.isfinite(z) & (np.abs(across) <= finger_width_m / 2) & (z > tip_z + cfg.pad_tolerance_m)
-    a_near = np.abs(along[near])
-    planned = min(width + cfg.opening_margin_m, stroke_m)
-    least = min(width + min(cfg.opening_margin_m, 0.006), stroke_m)
-    candidates = list(np.arange(planned, least - 1e-9, -cfg.widen_step_m / 2))
-    candidates += list(np.arange(planned + cfg.widen_step_m, stroke_m + 1e-9, cfg.widen_step_m)) + [stroke_m]
-    opening = None
-    for o in candidates:
-        if not np.any((a_near >= o / 2) & (a_near <= o / 2 + finger_thickness_m)):
-            opening = float(o)
-            break
-    if opening is None:
-        raise PlanningError(
-            "a finger pad would land on the object or a neighbour at every opening up to the "
-            f"{stroke_m * 1000:.0f} mm stroke"
-        )
-    approach = np.array([0.0, 0.0, -1.0])
-    x_axis = np.cross(closing, approach)
-    T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2] = x_axis, closing, approach
-    T[:3, 3] = centre
-    return GraspPose(T, float(opening), width, top, centre, np.stack([a, b]))
+    place = _Placing(rect, mask, pts, (r0, c0), K, T_base_camera, g, cfg)
+    pose = place.at(z_grasp, top)
+    # The body's underside (the finger roots) must clear the target too: the planner leaves the target out of its
+    # obstacles, and the pads are all `place` checks. A top read too low (a rectangle that saw only a cup's inside
+    # bottom) would send the body into the rim, so the grasp is raised until the body clears what lies under it,
+    # where the jaws still close on the object at that height.
+    roots = g.finger_length_m - g.tcp_inset_m  # TCP to the body's underside
+    rows, cols = np.flatnonzero(full_mask.any(axis=1)), np.flatnonzero(full_mask.any(axis=0))
+    box = np.s_[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1]  # the target's bounding box (it has depth, so pixels)
+    body_pts, body_mask = full_pts[box], full_mask[box]
+    closing, plate = pose.T_base_grasp[:3, 1], pose.T_base_grasp[:3, 0]
+    reach = _body_reach(body_pts, body_mask, pose.centre_m, closing, plate, g.body_size_m,
+                        margin_m=cfg.body_clearance_m)
+    if reach is not None and reach > pose.centre_m[2] + roots - cfg.body_clearance_m:
+        raised = reach + cfg.body_clearance_m - roots
+        try:
+            pose = place.at(raised, max(top, reach), need_band=True)
+        except PlanningError as e:
+            raise PlanningError(
+                f"the gripper body would strike the target's top ({reach * 1000:.0f} mm high) over a grasp at "
+                f"{z_grasp * 1000:.0f} mm, and raised to {raised * 1000:.0f} mm: {e}"
+            ) from None
+        reach2 = _body_reach(body_pts, body_mask, pose.centre_m, pose.T_base_grasp[:3, 1], pose.T_base_grasp[:3, 0],
+                             g.body_size_m, margin_m=cfg.body_clearance_m)
+        if reach2 is not None and reach2 > pose.centre_m[2] + roots - cfg.body_clearance_m + 1e-4:
+            raise PlanningError(
+                f"the gripper body would strike the target's top ({reach2 * 1000:.0f} mm high) at every grasp "
+                f"height the jaws can close at"
+            )
+    return pose
+
+
+class _Placing:
+    """A grasp rectangle placed at a given TCP height: the closing line, the object's width along it, the jaws
+    centred on it and an opening whose pads land clear of the object and its neighbours."""
+
+    def __init__(self, rect, mask: np.ndarray, pts: np.ndarray, origin_px: tuple[int, int], K: Intrinsics,
+                 T_base_camera: np.ndarray, gripper: GripperGeometry, cfg: GraspGeometryConfig):
+        self.rect, self.mask, self.pts, self.origin_px = rect, mask, pts, origin_px
+        self.K, self.T_base_camera, self.g, self.cfg = K, T_base_camera, gripper, cfg
+        self.holes: np.ndarray | None = None
+
+    def at(self, z_grasp: float, top: float, *, need_band: bool = False) -> GraspPose:
+        """The grasp with its TCP at height `z_grasp` (base z) on an object whose top is `top`; `need_band`: refuse
+        (PlanningError) when the object shows too few points along the closing line at that height, instead of
+        taking the rectangle's opening for its width."""
+        rect, mask, pts, K, T_base_camera, g, cfg = (self.rect, self.mask, self.pts, self.K, self.T_base_camera,
+                                                     self.g, self.cfg)
+        stroke_m, finger_thickness_m, finger_width_m = g.stroke_m, g.finger_thickness_m, g.finger_width_m
+        z = pts[..., 2]
+        centre = _on_plane(rect.x, rect.y, z_grasp, K, T_base_camera)
+        c_px = np.array([math.cos(rect.angle_rad), -math.sin(rect.angle_rad)])
+        half = rect.opening_px / 2
+        a = _on_plane(rect.x - c_px[0] * half, rect.y - c_px[1] * half, z_grasp, K, T_base_camera)
+        b = _on_plane(rect.x + c_px[0] * half, rect.y + c_px[1] * half, z_grasp, K, T_base_camera)
+        closing = b - a
+        closing[2] = 0.0
+        n = np.linalg.norm(closing)
+        if n < 1e-6:
+            raise PlanningError("the grasp rectangle has no opening")
+        closing /= n
+        # The object's width along the closing line, from its own points near the line and above the plane.
+        rel = pts - centre
+        along = rel[..., 0] * closing[0] + rel[..., 1] * closing[1]
+        plate = np.array([-closing[1], closing[0], 0.0])
+        across = rel[..., 0] * plate[0] + rel[..., 1] * plate[1]
+        band = mask & np.isfinite(z) & (np.abs(across) <= finger_width_m / 2) & (z >= z_grasp - 0.005)
+        wall = None
+        if band.sum() >= 3:
+            lo, hi = np.percentile(along[band], [2, 98])
+            if hi - lo > stroke_m:
+                # Wider than the stroke along this line, but a ring (a tape roll) can still be gripped by its wall
+                # with one jaw in the hole: the run of the target's points at the grasp point, where a finger fits
+                # into a gap beside it that is seen to be a hole (`_hole_seen`; the pads are then checked as for
+                # any grasp).
+                run = _run_at(along[band], 0.0, gap_m=finger_thickness_m + cfg.opening_margin_m)
+                if run is not None and self.holes is None:
+                    self.holes = _mask_holes(mask)
+                if run is not None and any(
+                    _hole_seen(a, b, centre, closing, plate, finger_width_m, self.holes, pts, self.origin_px, K,
+                               T_base_camera, below_z_m=z_grasp - g.tcp_inset_m + cfg.pad_tolerance_m)
+                    for a, b in run[2]
+                ):
+                    wall = run[:2]
+                    lo, hi = wall
+            centre = centre + closing * (lo + hi) / 2  # centre the jaws on what is there
+            width = float(hi - lo)
+        elif need_band:
+            raise PlanningError(f"the target shows {int(band.sum())} points along the closing line at that height")
+        else:
+            width = float(n)
+        if wall is None:
+            width = max(width, float(n) * 0.5)
+        if width > stroke_m:
+            raise PlanningError(
+                f"the target is {width * 1000:.0f} mm wide here, more than the {stroke_m * 1000:.0f} mm stroke"
+            )
+        # Pads must not land on the object or a neighbour: try the planned opening, then narrower ones down
+        # to a few millimetres of play (neighbours stand 20 mm off), then wider ones up to the stroke, and
+        # keep the first whose two pad footprints hold no point above the fingertips.
+        tip_z = z_grasp - g.tcp_inset_m
+        rel = pts - centre
+        along = rel[..., 0] * closing[0] + rel[..., 1] * closing[1]
+        across = rel[..., 0] * plate[0] + rel[..., 1] * plate[1]
+        near = np.isfinite(z) & (np.abs(across) <= finger_width_m / 2) & (z > tip_z + cfg.pad_tolerance_m)
+        a_near = np.abs(along[near])
+        planned = min(width + cfg.opening_margin_m, stroke_m)
+        least = min(width + min(cfg.opening_margin_m, 0.006), stroke_m)
+        candidates = list(np.arange(planned, least - 1e-9, -cfg.widen_step_m / 2))
+        candidates += list(np.arange(planned + cfg.widen_step_m, stroke_m + 1e-9, cfg.widen_step_m)) + [stroke_m]
+        opening = None
+        for o in candidates:
+            if not np.any((a_near >= o / 2) & (a_near <= o / 2 + finger_thickness_m)):
+                opening = float(o)
+                break
+        if opening is None:
+            raise PlanningError(
+                "a finger pad would land on the object or a neighbour at every opening up to the "
+                f"{stroke_m * 1000:.0f} mm stroke"
+            )
+        approach = np.array([0.0, 0.0, -1.0])
+        x_axis = np.cross(closing, approach)
+        T = np.eye(4)
+        T[:3, 0], T[:3, 1], T[:3, 2] = x_axis, closing, approach
+        T[:3, 3] = centre
+        return GraspPose(T, float(opening), width, top, centre, np.stack([a, b]))
 
 
 def obstacles_from_depth(

@@ -11,6 +11,7 @@ import pytest
 from cell.cli import main
 from cell.config import load_config, shipped_config_path
 from cell.core.errors import PlanningError
+from cell.robot.description import GripperGeometry
 from drivers.base import Intrinsics
 from tasks.grasp_pose import GraspGeometryConfig, grasp_pose, obstacles_from_depth, points_in_base
 
@@ -62,9 +63,7 @@ def test_grasp_point_from_detection_lies_within_5mm_of_the_truth(world, name):
     errors = []
     for rect in rects[:: max(1, len(rects) // 6)]:
         try:
-            pose = grasp_pose(rect, mask, r.depth_m, K, T_base_camera, table_z_m=0.0, stroke_m=gg.stroke_m,
-                              finger_thickness_m=gg.finger_thickness_m, finger_width_m=gg.finger_width_m,
-                              tcp_inset_m=gg.tcp_inset_m)
+            pose = grasp_pose(rect, mask, r.depth_m, K, T_base_camera, table_z_m=0.0, gripper=gg.geometry())
         except PlanningError:
             continue
         p = pose.T_base_grasp[:3, 3]
@@ -87,8 +86,7 @@ def test_grasp_pose_refuses_a_mask_without_depth():
     T[:3, :3] = np.diag([1.0, -1.0, -1.0])
     T[2, 3] = 0.6
     with pytest.raises(PlanningError, match="no depth"):
-        grasp_pose(GraspRect(32, 24, 0.0, 10, 5), mask, depth, K, T, table_z_m=0.0, stroke_m=0.085,
-                   finger_thickness_m=0.012, finger_width_m=0.022, tcp_inset_m=0.012)
+        grasp_pose(GraspRect(32, 24, 0.0, 10, 5), mask, depth, K, T, table_z_m=0.0, gripper=GripperGeometry())
 
 
 def _ring(r_out_m: float, r_in_m: float, height_m: float = 0.03):
@@ -113,7 +111,7 @@ def test_a_ring_wider_than_the_stroke_is_gripped_by_its_wall():
     table between them, are still refused as wider than the stroke."""
     from perception.grasp import GraspRect
 
-    kw = dict(table_z_m=0.0, stroke_m=0.085, finger_thickness_m=0.012, finger_width_m=0.022, tcp_inset_m=0.012)
+    kw = dict(table_z_m=0.0, gripper=GripperGeometry())
     K, T, depth, mask, c, mpp = _ring(0.050, 0.030)
     wall_px = 0.040 / mpp  # the wall's middle, 40 mm from the centre
     rect = GraspRect(c + wall_px, c, 0.0, 0.100 / mpp, 10.0)  # closing along x, across the whole roll
@@ -149,6 +147,46 @@ def test_a_ring_wider_than_the_stroke_is_gripped_by_its_wall():
         K, T, depth, mask, c, mpp = _ring(0.050, r_in)
         with pytest.raises(PlanningError, match="more than the 85 mm stroke"):
             grasp_pose(GraspRect(c + wall_px, c, 0.0, 0.100 / mpp, 10.0), mask, depth, K, T, **kw)
+
+
+def test_the_gripper_body_clears_the_targets_top():
+    """A rectangle that sees only a cup's inside bottom reads the top 8 mm high; the grasp placed from that alone
+    would bring the body's underside (the finger roots, 38 mm above the TCP) down to 54 mm, into the 100 mm rim.
+    It is raised until the body clears the rim, the jaws still closing on the walls. Where the jaws would close
+    above the object at the height the body needs (a low part beside a tall one), the grasp is refused."""
+    from perception.grasp import GraspRect
+
+    g = GripperGeometry()
+    kw = dict(table_z_m=0.0, gripper=g)
+    K, T, _, _, c, mpp = _ring(0.040, 0.0)
+    yy, xx = np.mgrid[:120, :120]
+    r = np.hypot(xx - c, yy - c) * mpp
+    mask = r <= 0.040
+    depth = np.where(r <= 0.036, 0.6 - 0.008, np.where(mask, 0.6 - 0.100, 0.6)).astype(np.float32)
+    rect = GraspRect(c, c, 0.0, 0.040 / mpp, 10.0)  # its grown window lies within the cup's inside
+    pose = grasp_pose(rect, mask, depth, K, T, **kw)
+    roots = g.finger_length_m - g.tcp_inset_m
+    clearance = GraspGeometryConfig().body_clearance_m
+    assert pose.centre_m[2] + roots >= 0.100 + clearance - 1e-6
+    assert pose.centre_m[2] == pytest.approx(0.100 + clearance - roots, abs=1e-6)
+    # Closing on the walls at that height: pixels 36-40 mm from the axis on the table plane are, 100 mm up (0.5 m
+    # from the camera), 30-33 mm from it.
+    assert pose.expected_width_m == pytest.approx(0.065, abs=0.003)
+    assert pose.top_z_m == pytest.approx(0.100, abs=1e-6)
+    # At zero clearance the body's underside is level with the rim.
+    level = grasp_pose(rect, mask, depth, K, T, cfg=GraspGeometryConfig(body_clearance_m=0.0), **kw)
+    assert level.centre_m[2] + roots == pytest.approx(0.100, abs=1e-6)
+    # A flat box 15 mm high, 60 mm along the closing line, with a post 120 mm high 30 mm beside the line (under the
+    # body, clear of the fingers): raised to clear the post, the jaws would close in the air above the box.
+    box = (np.abs(xx - c) * mpp <= 0.030) & (np.abs(yy - c) * mpp <= 0.010)
+    post = np.hypot(xx - c, yy - c - 0.030 / mpp) * mpp <= 0.008
+    depth = np.where(post, 0.6 - 0.120, np.where(box, 0.6 - 0.015, 0.6)).astype(np.float32)
+    with pytest.raises(PlanningError, match="gripper body would strike the target's top"):
+        grasp_pose(GraspRect(c, c, 0.0, 0.060 / mpp, 10.0), box | post, depth, K, T, **kw)
+    # The box alone is grasped as before.
+    alone = grasp_pose(GraspRect(c, c, 0.0, 0.060 / mpp, 10.0), box, np.where(box, 0.6 - 0.015, 0.6).astype(
+        np.float32), K, T, **kw)
+    assert alone.centre_m[2] == pytest.approx(g.tcp_inset_m + GraspGeometryConfig().table_clearance_m, abs=1e-6)
 
 
 def test_obstacles_leave_out_the_target():
