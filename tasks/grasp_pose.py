@@ -362,12 +362,16 @@ class _Placing:
         if n < 1e-6:
             raise PlanningError("the grasp rectangle has no opening")
         closing /= n
-        # The object's width along the closing line, from its own points near the line and above the plane.
+        # The object's width along the closing line, from its own points near the line that the closing fingers
+        # meet: above their tips (by the depth noise). An object lower than the grasp plane (a toothbrush under a
+        # grasp held up by the table clearance) is still measured.
+        tip_z = z_grasp - g.tcp_inset_m
         rel = pts - centre
         along = rel[..., 0] * closing[0] + rel[..., 1] * closing[1]
         plate = np.array([-closing[1], closing[0], 0.0])
         across = rel[..., 0] * plate[0] + rel[..., 1] * plate[1]
-        band = mask & np.isfinite(z) & (np.abs(across) <= finger_width_m / 2) & (z >= z_grasp - 0.005)
+        band = (mask & np.isfinite(z) & (np.abs(across) <= finger_width_m / 2)
+                & (z >= min(z_grasp - 0.005, tip_z + cfg.pad_tolerance_m)))
         wall = None
         if band.sum() >= 3:
             lo, hi = np.percentile(along[band], [2, 98])
@@ -401,7 +405,6 @@ class _Placing:
         # Pads must not land on the object or a neighbour: try the planned opening, then narrower ones down
         # to a few millimetres of play (neighbours stand 20 mm off), then wider ones up to the stroke, and
         # keep the first whose two pad footprints hold no point above the fingertips.
-        tip_z = z_grasp - g.tcp_inset_m
         rel = pts - centre
         along = rel[..., 0] * closing[0] + rel[..., 1] * closing[1]
         across = rel[..., 0] * plate[0] + rel[..., 1] * plate[1]

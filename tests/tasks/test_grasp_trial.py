@@ -189,6 +189,23 @@ def test_the_gripper_body_clears_the_targets_top():
     assert alone.centre_m[2] == pytest.approx(g.tcp_inset_m + GraspGeometryConfig().table_clearance_m, abs=1e-6)
 
 
+def test_an_object_lower_than_the_grasp_plane_is_measured_where_the_fingers_meet_it():
+    """A bar 10 mm high and 14 mm wide (a toothbrush's handle) is lower than the lowest grasp plane (the fingertips
+    held 4 mm above the table put the TCP at 16 mm): its width is measured from its points above the fingertips,
+    not taken from the rectangle's opening, so that the jaws closing on it to 14 mm are not read as a miss."""
+    from perception.grasp import GraspRect
+
+    g = GripperGeometry()
+    K, T, _, _, c, mpp = _ring(0.040, 0.0)
+    yy, xx = np.mgrid[:120, :120]
+    bar = (np.abs(xx - c) * mpp <= 0.007) & (np.abs(yy - c) * mpp <= 0.045)
+    depth = np.where(bar, 0.6 - 0.010, 0.6).astype(np.float32)
+    pose = grasp_pose(GraspRect(c, c, 0.0, 0.024 / mpp, 10.0), bar, depth, K, T, table_z_m=0.0, gripper=g)
+    assert pose.centre_m[2] == pytest.approx(g.tcp_inset_m + GraspGeometryConfig().table_clearance_m, abs=1e-6)
+    assert pose.expected_width_m == pytest.approx(0.014 * 0.59 / 0.6, abs=0.003)
+    assert pose.opening_m == pytest.approx(pose.expected_width_m + GraspGeometryConfig().opening_margin_m, abs=1e-6)
+
+
 def test_obstacles_leave_out_the_target():
     """The height map holds the neighbours but not the excluded target."""
     K = Intrinsics(64, 48, 400.0, 400.0, 32.0, 24.0)  # about 1.4 mm a pixel on the table
