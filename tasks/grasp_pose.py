@@ -79,8 +79,8 @@ class GraspPose:
 
     T_base_grasp: np.ndarray  # (4, 4) TCP pose: z = approach (down), y = closing direction
     opening_m: float  # jaw opening to pre-open to
-    expected_width_m: float  # object width along the closing direction at the grasp height
-    top_z_m: float  # the object's top, base frame
+    expected_width_m: float  # object width along the closing direction at the grasp height (or above the tips)
+    top_z_m: float  # the object's top, base frame (where the grasp was raised to clear the body: the top under it)
     centre_m: np.ndarray  # (3,) grasp point, base frame
     ends_m: np.ndarray  # (2, 3) the rectangle's ends mapped onto the grasp plane
 
@@ -237,21 +237,31 @@ def _hole_seen(
 
 def _body_reach(
     pts: np.ndarray, mask: np.ndarray, centre: np.ndarray, closing: np.ndarray, plate: np.ndarray,
-    body_size_m: tuple[float, float], *, margin_m: float,
+    body_size_m: tuple[float, float], *, margin_m: float, cell_m: float, above_z_m: float,
 ) -> float | None:
     """The height of the target's top under the gripper body's footprint (`body_size_m`: across and along the
-    closing direction, centred on the TCP, grown by `margin_m` each side): the fourth-highest of its mask's points
-    there, so that a lone reading does not count; None when fewer than four lie there."""
-    rel = pts[..., :2] - centre[:2]
-    along = np.abs(rel[..., 0] * closing[0] + rel[..., 1] * closing[1])
-    across = np.abs(rel[..., 0] * plate[0] + rel[..., 1] * plate[1])
+    closing direction, centred on the TCP, grown by `margin_m` each side) where it is above `above_z_m`: the highest
+    height that two of the mask's readings reach within one square cell of `cell_m` (the base frame's grid, as in the
+    obstacle map: a lone reading is noise); None where none is above `above_z_m`."""
     z = pts[..., 2]
-    under = (mask & np.isfinite(z) & (across <= body_size_m[0] / 2 + margin_m)
-             & (along <= body_size_m[1] / 2 + margin_m))
-    zs = z[under]
-    if len(zs) < 4:
+    high = mask & (z > above_z_m)  # NaN compares False
+    if int(high.sum()) < 2:
         return None
-    return float(np.partition(zs, len(zs) - 4)[len(zs) - 4])
+    p = pts[high].astype(np.float64)
+    rel = p[:, :2] - centre[:2]
+    under = ((np.abs(rel @ plate[:2]) <= body_size_m[0] / 2 + margin_m)
+             & (np.abs(rel @ closing[:2]) <= body_size_m[1] / 2 + margin_m))
+    p = p[under]
+    if len(p) < 2:
+        return None
+    ij = np.floor(p[:, :2] / cell_m).astype(np.int64)
+    ij -= ij.min(axis=0)
+    cell = ij[:, 0] * (int(ij[:, 1].max()) + 1) + ij[:, 1]
+    order = np.lexsort((p[:, 2], cell))  # by cell, then height
+    cell, zs = cell[order], p[order, 2]
+    last = np.flatnonzero(np.r_[cell[1:] != cell[:-1], True])  # each cell's highest reading
+    second = last[(last > 0) & (cell[np.maximum(last - 1, 0)] == cell[last])] - 1
+    return float(zs[second].max()) if len(second) else None
 
 
 def grasp_pose(
@@ -303,34 +313,43 @@ def grasp_pose(
     z_grasp = max(top - cfg.grasp_depth_m, floor)
     place = _Placing(rect, mask, pts, (r0, c0), K, T_base_camera, g, cfg)
     pose = place.at(z_grasp, top)
-    # The body's underside (the finger roots) must clear the target too: the planner leaves the target out of its
-    # obstacles, and the pads are all `place` checks. A top read too low (a rectangle that saw only a cup's inside
-    # bottom) would send the body into the rim, so the grasp is raised until the body clears what lies under it,
-    # where the jaws still close on the object at that height.
+    # The body's underside (the finger roots) must clear the target too: the planner leaves the target (its mask
+    # grown by `target_dilate_px`) out of its obstacles, and the pads are all `place` checks. A top read too low (a
+    # rectangle that saw only a cup's inside bottom) would send the body into the rim, so the grasp is raised until
+    # the body clears what lies under it, where the jaws still close on the object at that height (on what it shows
+    # along the same closing line there, a part of what they would have closed on lower down).
     roots = g.finger_length_m - g.tcp_inset_m  # TCP to the body's underside
-    rows, cols = np.flatnonzero(full_mask.any(axis=1)), np.flatnonzero(full_mask.any(axis=0))
-    box = np.s_[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1]  # the target's bounding box (it has depth, so pixels)
-    body_pts, body_mask = full_pts[box], full_mask[box]
-    closing, plate = pose.T_base_grasp[:3, 1], pose.T_base_grasp[:3, 0]
-    reach = _body_reach(body_pts, body_mask, pose.centre_m, closing, plate, g.body_size_m,
-                        margin_m=cfg.body_clearance_m)
-    if reach is not None and reach > pose.centre_m[2] + roots - cfg.body_clearance_m:
+    body_pts, body_mask = _left_out(full_pts, full_mask, cfg.target_dilate_px)
+    for _ in range(3):
+        reach = _body_reach(body_pts, body_mask, pose.centre_m, pose.T_base_grasp[:3, 1], pose.T_base_grasp[:3, 0],
+                            g.body_size_m, margin_m=cfg.body_clearance_m, cell_m=cfg.obstacle_cell_m,
+                            above_z_m=pose.centre_m[2] + roots - cfg.body_clearance_m + 1e-4)
+        if reach is None:
+            return pose
         raised = reach + cfg.body_clearance_m - roots
+        why = (f"the gripper body would strike the target's top ({reach * 1000:.0f} mm high) over a grasp at "
+               f"{pose.centre_m[2] * 1000:.0f} mm")
         try:
             pose = place.at(raised, max(top, reach), need_band=True)
         except PlanningError as e:
-            raise PlanningError(
-                f"the gripper body would strike the target's top ({reach * 1000:.0f} mm high) over a grasp at "
-                f"{z_grasp * 1000:.0f} mm, and raised to {raised * 1000:.0f} mm: {e}"
-            ) from None
-        reach2 = _body_reach(body_pts, body_mask, pose.centre_m, pose.T_base_grasp[:3, 1], pose.T_base_grasp[:3, 0],
-                             g.body_size_m, margin_m=cfg.body_clearance_m)
-        if reach2 is not None and reach2 > pose.centre_m[2] + roots - cfg.body_clearance_m + 1e-4:
-            raise PlanningError(
-                f"the gripper body would strike the target's top ({reach2 * 1000:.0f} mm high) at every grasp "
-                f"height the jaws can close at"
-            )
-    return pose
+            raise PlanningError(f"{why}, and raised to {raised * 1000:.0f} mm to clear it: {e}") from None
+    raise PlanningError(f"{why}, at every height tried up to {pose.centre_m[2] * 1000:.0f} mm")
+
+
+def _left_out(pts: np.ndarray, mask: np.ndarray, dilate_px: int) -> tuple[np.ndarray, np.ndarray]:
+    """The points and mask of the target's bounding box, its mask grown by `dilate_px` (the pixels the obstacle map
+    leaves out, `obstacles_from_depth`): ((h, w, 3), (h, w) bool)."""
+    import cv2
+
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    h, w = mask.shape
+    r0, r1 = max(0, rows[0] - dilate_px), min(h, rows[-1] + dilate_px + 1)
+    c0, c1 = max(0, cols[0] - dilate_px), min(w, cols[-1] + dilate_px + 1)
+    m = mask[r0:r1, c0:c1]
+    if dilate_px:
+        k = 2 * dilate_px + 1
+        m = cv2.dilate(m.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+    return pts[r0:r1, c0:c1], m
 
 
 class _Placing:
@@ -345,8 +364,8 @@ class _Placing:
 
     def at(self, z_grasp: float, top: float, *, need_band: bool = False) -> GraspPose:
         """The grasp with its TCP at height `z_grasp` (base z) on an object whose top is `top`; `need_band`: refuse
-        (PlanningError) when the object shows too few points along the closing line at that height, instead of
-        taking the rectangle's opening for its width."""
+        (PlanningError) unless the object shows points along the closing line at the pads' centre line (the TCP's
+        height) or above, instead of taking the rectangle's opening for its width where it shows none."""
         rect, mask, pts, K, T_base_camera, g, cfg = (self.rect, self.mask, self.pts, self.K, self.T_base_camera,
                                                      self.g, self.cfg)
         stroke_m, finger_thickness_m, finger_width_m = g.stroke_m, g.finger_thickness_m, g.finger_width_m
@@ -362,16 +381,22 @@ class _Placing:
         if n < 1e-6:
             raise PlanningError("the grasp rectangle has no opening")
         closing /= n
-        # The object's width along the closing line, from its own points near the line that the closing fingers
-        # meet: above their tips (by the depth noise). An object lower than the grasp plane (a toothbrush under a
-        # grasp held up by the table clearance) is still measured.
+        # The object's width along the closing line, from its own points near the line and above the plane (5 mm
+        # below it, for the depth noise); where it shows none there (an object lower than the grasp plane: a
+        # toothbrush under a grasp held up by the table clearance), from those above the fingertips.
         tip_z = z_grasp - g.tcp_inset_m
         rel = pts - centre
         along = rel[..., 0] * closing[0] + rel[..., 1] * closing[1]
         plate = np.array([-closing[1], closing[0], 0.0])
         across = rel[..., 0] * plate[0] + rel[..., 1] * plate[1]
-        band = (mask & np.isfinite(z) & (np.abs(across) <= finger_width_m / 2)
-                & (z >= min(z_grasp - 0.005, tip_z + cfg.pad_tolerance_m)))
+        line = mask & np.isfinite(z) & (np.abs(across) <= finger_width_m / 2)
+        band = line & (z >= z_grasp - 0.005)
+        if band.sum() < 3:
+            band = line & (z >= tip_z)
+        if need_band and int((band & (z >= z_grasp)).sum()) < 3:
+            raise PlanningError(
+                f"the target does not reach the pads' centre line ({z_grasp * 1000:.0f} mm) along the closing line"
+            )
         wall = None
         if band.sum() >= 3:
             lo, hi = np.percentile(along[band], [2, 98])
@@ -392,8 +417,6 @@ class _Placing:
                     lo, hi = wall
             centre = centre + closing * (lo + hi) / 2  # centre the jaws on what is there
             width = float(hi - lo)
-        elif need_band:
-            raise PlanningError(f"the target shows {int(band.sum())} points along the closing line at that height")
         else:
             width = float(n)
         if wall is None:

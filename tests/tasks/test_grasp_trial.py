@@ -149,15 +149,31 @@ def test_a_ring_wider_than_the_stroke_is_gripped_by_its_wall():
             grasp_pose(GraspRect(c + wall_px, c, 0.0, 0.100 / mpp, 10.0), mask, depth, K, T, **kw)
 
 
+def _parts(*parts):
+    """A scene seen straight down from 0.6 m at 1.5 mm a pixel (`_ring`'s camera): each part a (mask, height in
+    metres) over the table, later parts over earlier ones. (K, T, depth, the union of the masks, centre pixel, metres
+    per pixel)."""
+    K, T, _, _, c, mpp = _ring(0.040, 0.0)
+    depth = np.full((120, 120), 0.6, np.float32)
+    union = np.zeros((120, 120), bool)
+    for m, h in parts:
+        depth[m], union = np.float32(0.6 - h), union | m
+    return K, T, depth, union, c, mpp
+
+
 def test_the_gripper_body_clears_the_targets_top():
     """A rectangle that sees only a cup's inside bottom reads the top 8 mm high; the grasp placed from that alone
     would bring the body's underside (the finger roots, 38 mm above the TCP) down to 54 mm, into the 100 mm rim.
-    It is raised until the body clears the rim, the jaws still closing on the walls. Where the jaws would close
-    above the object at the height the body needs (a low part beside a tall one), the grasp is refused."""
+    It is raised until the body clears the rim, the jaws still closing on the walls. With a mask that misses the
+    rim by 3 px the rim is seen all the same (the pixels the obstacle map leaves out with the target's are checked
+    against the body too), and the grasp is refused. Where the jaws would close above the object, or on less than
+    the pads' lower half, at the height the body needs (a low part beside a tall one), the grasp is refused."""
     from perception.grasp import GraspRect
 
     g = GripperGeometry()
+    cfg = GraspGeometryConfig()
     kw = dict(table_z_m=0.0, gripper=g)
+    roots = g.finger_length_m - g.tcp_inset_m
     K, T, _, _, c, mpp = _ring(0.040, 0.0)
     yy, xx = np.mgrid[:120, :120]
     r = np.hypot(xx - c, yy - c) * mpp
@@ -165,10 +181,7 @@ def test_the_gripper_body_clears_the_targets_top():
     depth = np.where(r <= 0.036, 0.6 - 0.008, np.where(mask, 0.6 - 0.100, 0.6)).astype(np.float32)
     rect = GraspRect(c, c, 0.0, 0.040 / mpp, 10.0)  # its grown window lies within the cup's inside
     pose = grasp_pose(rect, mask, depth, K, T, **kw)
-    roots = g.finger_length_m - g.tcp_inset_m
-    clearance = GraspGeometryConfig().body_clearance_m
-    assert pose.centre_m[2] + roots >= 0.100 + clearance - 1e-6
-    assert pose.centre_m[2] == pytest.approx(0.100 + clearance - roots, abs=1e-6)
+    assert pose.centre_m[2] == pytest.approx(0.100 + cfg.body_clearance_m - roots, abs=1e-6)
     # Closing on the walls at that height: pixels 36-40 mm from the axis on the table plane are, 100 mm up (0.5 m
     # from the camera), 30-33 mm from it.
     assert pose.expected_width_m == pytest.approx(0.065, abs=0.003)
@@ -176,17 +189,70 @@ def test_the_gripper_body_clears_the_targets_top():
     # At zero clearance the body's underside is level with the rim.
     level = grasp_pose(rect, mask, depth, K, T, cfg=GraspGeometryConfig(body_clearance_m=0.0), **kw)
     assert level.centre_m[2] + roots == pytest.approx(0.100, abs=1e-6)
+    # A coarse mask 3 px short of the rim all round (the obstacle map leaves out 4 px more than the mask): the rim is
+    # seen under the body, and since the mask holds none of the walls the jaws could close on up there, the grasp is
+    # refused rather than sent in under it.
+    coarse = r <= 0.040 - 3 * mpp
+    with pytest.raises(PlanningError, match=r"strike the target's top \(100 mm high\) over a grasp at 16 mm"):
+        grasp_pose(rect, coarse, depth, K, T, **kw)
     # A flat box 15 mm high, 60 mm along the closing line, with a post 120 mm high 30 mm beside the line (under the
-    # body, clear of the fingers): raised to clear the post, the jaws would close in the air above the box.
-    box = (np.abs(xx - c) * mpp <= 0.030) & (np.abs(yy - c) * mpp <= 0.010)
-    post = np.hypot(xx - c, yy - c - 0.030 / mpp) * mpp <= 0.008
-    depth = np.where(post, 0.6 - 0.120, np.where(box, 0.6 - 0.015, 0.6)).astype(np.float32)
-    with pytest.raises(PlanningError, match="gripper body would strike the target's top"):
-        grasp_pose(GraspRect(c, c, 0.0, 0.060 / mpp, 10.0), box | post, depth, K, T, **kw)
+    # body, clear of the fingers): raised to clear the post, the jaws would close in the air above the box. A box
+    # 60 mm high beside a post 100 mm high would hold only the pads' lower 5 mm (the TCP raised to 67 mm).
+    for box_h, post_h in ((0.015, 0.120), (0.060, 0.100)):
+        box = (np.abs(xx - c) * mpp <= 0.030) & (np.abs(yy - c) * mpp <= 0.010)
+        post = np.hypot(xx - c, yy - c - 0.030 / mpp) * mpp <= 0.008
+        K, T, depth, union, c, mpp = _parts((box, box_h), (post, post_h))
+        with pytest.raises(PlanningError, match=r"gripper body would strike the target's top .* pads' centre line"):
+            grasp_pose(GraspRect(c, c, 0.0, 0.060 / mpp, 10.0), union, depth, K, T, **kw)
     # The box alone is grasped as before.
-    alone = grasp_pose(GraspRect(c, c, 0.0, 0.060 / mpp, 10.0), box, np.where(box, 0.6 - 0.015, 0.6).astype(
-        np.float32), K, T, **kw)
-    assert alone.centre_m[2] == pytest.approx(g.tcp_inset_m + GraspGeometryConfig().table_clearance_m, abs=1e-6)
+    K, T, depth, box_mask, c, mpp = _parts((box, 0.015))
+    alone = grasp_pose(GraspRect(c, c, 0.0, 0.060 / mpp, 10.0), box_mask, depth, K, T, **kw)
+    assert alone.centre_m[2] == pytest.approx(g.tcp_inset_m + cfg.table_clearance_m, abs=1e-6)
+
+
+def test_the_body_footprint_lies_across_and_along_the_closing_line_and_ignores_lone_readings():
+    """The body is 75 mm across the closing line and 160 mm along it (grown by the 5 mm clearance each side): a post
+    beside a low box 54 mm along the line and 22 mm across it lies under the body and raises the grasp, one 22 mm
+    along and 54 mm across does not; a post just inside the grown footprint counts, a post 6 mm below the underside
+    does not and one 3 mm below does; four lone spikes of depth do not, a patch of them does."""
+    from perception.grasp import GraspRect
+
+    g = GripperGeometry()
+    kw = dict(table_z_m=0.0, gripper=g)
+    floor_tcp = g.tcp_inset_m + GraspGeometryConfig().table_clearance_m  # 16 mm: the box's grasp, 30 mm high
+    K, T, _, _, c, mpp = _ring(0.040, 0.0)
+    yy, xx = np.mgrid[:120, :120]
+    box = (np.abs(xx - c) * mpp <= 0.010) & (np.abs(yy - c) * mpp <= 0.030)
+    rect = GraspRect(c, c, 0.0, 0.030 / mpp, 10.0)  # closing along image x (base x), across the box's short side
+
+    def tcp_z(post_along_m, post_across_m, post_h, radius_m=0.006, box_h=0.030):
+        # the post's pixels drawn where its top lies, at post_along / across (metres) from the axis
+        s = (0.6 - post_h) / 0.6
+        post = np.hypot((xx - c) * mpp * s - post_along_m, (yy - c) * mpp * s - post_across_m) <= radius_m
+        K, T, depth, union, _, _ = _parts((box, box_h), (post, post_h))
+        return grasp_pose(rect, union, depth, K, T, **kw).centre_m[2]
+
+    roots = g.finger_length_m - g.tcp_inset_m
+    assert tcp_z(0.054, 0.022, 0.060) == pytest.approx(0.060 + 0.005 - roots, abs=1e-6)
+    assert tcp_z(0.022, 0.054, 0.060) == pytest.approx(floor_tcp, abs=1e-6)
+    # The footprint grown by the clearance: a post 40-43 mm across counts (the body's half-width is 37.5 mm, 42.5 with
+    # it), one 44.5-47.5 mm across does not.
+    assert tcp_z(0.0, 0.0415, 0.060, radius_m=0.0015) > floor_tcp + 0.005
+    assert tcp_z(0.0, 0.046, 0.060, radius_m=0.0015) == pytest.approx(floor_tcp, abs=1e-6)
+    # The underside sits at 16 + 38 = 54 mm: a post 48 mm high clears it by 6 mm, one 51 mm high by 3 mm.
+    assert tcp_z(0.054, 0.022, 0.048) == pytest.approx(floor_tcp, abs=1e-6)
+    assert tcp_z(0.054, 0.022, 0.051) == pytest.approx(0.051 + 0.005 - roots, abs=1e-6)
+    # Spikes 30 mm over a 40 mm box (its TCP at 20 mm): four lone ones, each in its own 6 mm cell, change nothing;
+    # a patch of 3 x 3 pixels is something on top.
+    K, T, depth, union, c, mpp = _parts((box, 0.040))
+    base = grasp_pose(rect, union, depth, K, T, **kw).centre_m[2]
+    spiky = depth.copy()
+    for dr in (-15, -5, 5, 15):
+        spiky[int(c) + dr, int(c) + 3] = np.float32(0.6 - 0.070)
+    assert grasp_pose(rect, union, spiky, K, T, **kw).centre_m[2] == pytest.approx(base, abs=1e-6)
+    patch = depth.copy()
+    patch[int(c) + 10:int(c) + 13, int(c) + 2:int(c) + 5] = np.float32(0.6 - 0.070)
+    assert grasp_pose(rect, union, patch, K, T, **kw).centre_m[2] == pytest.approx(0.070 + 0.005 - roots, abs=1e-6)
 
 
 def test_an_object_lower_than_the_grasp_plane_is_measured_where_the_fingers_meet_it():
@@ -204,6 +270,12 @@ def test_an_object_lower_than_the_grasp_plane_is_measured_where_the_fingers_meet
     assert pose.centre_m[2] == pytest.approx(g.tcp_inset_m + GraspGeometryConfig().table_clearance_m, abs=1e-6)
     assert pose.expected_width_m == pytest.approx(0.014 * 0.59 / 0.6, abs=0.003)
     assert pose.opening_m == pytest.approx(pose.expected_width_m + GraspGeometryConfig().opening_margin_m, abs=1e-6)
+    # With the fingertips held 7 mm above the table (the trial raises the clearance to the planner's margin + 2 mm,
+    # the TCP at 19 mm) the bar is measured all the same.
+    held = grasp_pose(GraspRect(c, c, 0.0, 0.024 / mpp, 10.0), bar, depth, K, T, table_z_m=0.0, gripper=g,
+                      cfg=GraspGeometryConfig(table_clearance_m=0.007))
+    assert held.centre_m[2] == pytest.approx(0.019, abs=1e-6)
+    assert held.expected_width_m == pytest.approx(pose.expected_width_m, abs=1e-6)
 
 
 def test_obstacles_leave_out_the_target():
