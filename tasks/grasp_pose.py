@@ -241,8 +241,9 @@ def _body_reach(
 ) -> float | None:
     """The height of the target's top under the gripper body's footprint (`body_size_m`: across and along the
     closing direction, centred on the TCP, grown by `margin_m` each side) where it is above `above_z_m`: the highest
-    height that two of the mask's readings reach within one square cell of `cell_m` (the base frame's grid, as in the
-    obstacle map: a lone reading is noise); None where none is above `above_z_m`."""
+    second-highest reading of the mask's in a square cell of `cell_m` (a grid on the base frame's origin), so that a
+    lone reading is noise, as in the obstacle map; None where no cell under the footprint holds two readings above
+    `above_z_m`."""
     z = pts[..., 2]
     high = mask & (z > above_z_m)  # NaN compares False
     if int(high.sum()) < 2:
@@ -320,20 +321,25 @@ def grasp_pose(
     # along the same closing line there, a part of what they would have closed on lower down).
     roots = g.finger_length_m - g.tcp_inset_m  # TCP to the body's underside
     body_pts, body_mask = _left_out(full_pts, full_mask, cfg.target_dilate_px)
-    for _ in range(3):
+    for raises in range(_MAX_RAISES + 1):
         reach = _body_reach(body_pts, body_mask, pose.centre_m, pose.T_base_grasp[:3, 1], pose.T_base_grasp[:3, 0],
                             g.body_size_m, margin_m=cfg.body_clearance_m, cell_m=cfg.obstacle_cell_m,
                             above_z_m=pose.centre_m[2] + roots - cfg.body_clearance_m + 1e-4)
         if reach is None:
             return pose
-        raised = reach + cfg.body_clearance_m - roots
         why = (f"the gripper body would strike the target's top ({reach * 1000:.0f} mm high) over a grasp at "
                f"{pose.centre_m[2] * 1000:.0f} mm")
+        if raises == _MAX_RAISES:
+            break
+        raised = reach + cfg.body_clearance_m - roots
         try:
             pose = place.at(raised, max(top, reach), need_band=True)
         except PlanningError as e:
             raise PlanningError(f"{why}, and raised to {raised * 1000:.0f} mm to clear it: {e}") from None
-    raise PlanningError(f"{why}, at every height tried up to {pose.centre_m[2] * 1000:.0f} mm")
+    raise PlanningError(f"{why}, after raising it {_MAX_RAISES} times")
+
+
+_MAX_RAISES = 3  # the grasp's centre moves with its height (the camera looks at 80 deg), and the footprint with it
 
 
 def _left_out(pts: np.ndarray, mask: np.ndarray, dilate_px: int) -> tuple[np.ndarray, np.ndarray]:
@@ -382,8 +388,8 @@ class _Placing:
             raise PlanningError("the grasp rectangle has no opening")
         closing /= n
         # The object's width along the closing line, from its own points near the line and above the plane (5 mm
-        # below it, for the depth noise); where it shows none there (an object lower than the grasp plane: a
-        # toothbrush under a grasp held up by the table clearance), from those above the fingertips.
+        # below it, for the depth noise); where it shows fewer than three there (an object lower than the grasp
+        # plane: a toothbrush under a grasp held up by the table clearance), from those above the fingertips.
         tip_z = z_grasp - g.tcp_inset_m
         rel = pts - centre
         along = rel[..., 0] * closing[0] + rel[..., 1] * closing[1]
@@ -392,7 +398,7 @@ class _Placing:
         line = mask & np.isfinite(z) & (np.abs(across) <= finger_width_m / 2)
         band = line & (z >= z_grasp - 0.005)
         if band.sum() < 3:
-            band = line & (z >= tip_z)
+            band = line & (z >= tip_z)  # everything the closing fingers can meet (the pads' check allows for noise)
         if need_band and int((band & (z >= z_grasp)).sum()) < 3:
             raise PlanningError(
                 f"the target does not reach the pads' centre line ({z_grasp * 1000:.0f} mm) along the closing line"

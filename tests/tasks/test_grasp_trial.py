@@ -210,6 +210,34 @@ def test_the_gripper_body_clears_the_targets_top():
     assert alone.centre_m[2] == pytest.approx(g.tcp_inset_m + cfg.table_clearance_m, abs=1e-6)
 
 
+def test_a_grasp_is_raised_up_to_three_times_and_each_raise_is_checked(monkeypatch):
+    """Where what lies under the body rises as the grasp is raised (its centre moves with the height), the grasp is
+    raised again: three raises, each checked, the third one's pose kept when the body clears it; still not clear
+    after the third, it is refused."""
+    import tasks.grasp_pose as gp
+    from perception.grasp import GraspRect
+
+    g = GripperGeometry()
+    roots = g.finger_length_m - g.tcp_inset_m
+    K, T, _, _, c, mpp = _ring(0.040, 0.0)
+    yy, xx = np.mgrid[:120, :120]
+    r = np.hypot(xx - c, yy - c) * mpp
+    mask = r <= 0.040
+    depth = np.where(r <= 0.036, 0.6 - 0.008, np.where(mask, 0.6 - 0.100, 0.6)).astype(np.float32)
+    rect = GraspRect(c, c, 0.0, 0.040 / mpp, 10.0)
+
+    def reaching(heights):
+        seen = iter(heights)
+        return lambda *a, **k: next(seen)
+
+    monkeypatch.setattr(gp, "_body_reach", reaching([0.060, 0.070, 0.080, None]))
+    pose = grasp_pose(rect, mask, depth, K, T, table_z_m=0.0, gripper=g)
+    assert pose.centre_m[2] == pytest.approx(0.080 + GraspGeometryConfig().body_clearance_m - roots, abs=1e-6)
+    monkeypatch.setattr(gp, "_body_reach", reaching([0.060, 0.070, 0.080, 0.090]))
+    with pytest.raises(PlanningError, match=r"\(90 mm high\) over a grasp at 47 mm, after raising it 3 times"):
+        grasp_pose(rect, mask, depth, K, T, table_z_m=0.0, gripper=g)
+
+
 def test_the_body_footprint_lies_across_and_along_the_closing_line_and_ignores_lone_readings():
     """The body is 75 mm across the closing line and 160 mm along it (grown by the 5 mm clearance each side): a post
     beside a low box 54 mm along the line and 22 mm across it lies under the body and raises the grasp, one 22 mm
