@@ -161,6 +161,19 @@ def _parts(*parts):
     return K, T, depth, union, c, mpp
 
 
+def _cup():
+    """A cup 80 mm across and 100 mm high (walls 4 mm thick, its inside bottom 8 mm up) under `_ring`'s camera, and a
+    rectangle whose grown window lies within its inside: (K, T, depth, mask, centre pixel, metres per pixel, rect)."""
+    from perception.grasp import GraspRect
+
+    K, T, _, _, c, mpp = _ring(0.040, 0.0)
+    yy, xx = np.mgrid[:120, :120]
+    r = np.hypot(xx - c, yy - c) * mpp
+    mask = r <= 0.040
+    depth = np.where(r <= 0.036, 0.6 - 0.008, np.where(mask, 0.6 - 0.100, 0.6)).astype(np.float32)
+    return K, T, depth, mask, c, mpp, GraspRect(c, c, 0.0, 0.040 / mpp, 10.0)
+
+
 def test_the_gripper_body_clears_the_targets_top():
     """A rectangle that sees only a cup's inside bottom reads the top 8 mm high; the grasp placed from that alone
     would bring the body's underside (the finger roots, 38 mm above the TCP) down to 54 mm, into the 100 mm rim.
@@ -174,12 +187,9 @@ def test_the_gripper_body_clears_the_targets_top():
     cfg = GraspGeometryConfig()
     kw = dict(table_z_m=0.0, gripper=g)
     roots = g.finger_length_m - g.tcp_inset_m
-    K, T, _, _, c, mpp = _ring(0.040, 0.0)
+    K, T, depth, mask, c, mpp, rect = _cup()
     yy, xx = np.mgrid[:120, :120]
     r = np.hypot(xx - c, yy - c) * mpp
-    mask = r <= 0.040
-    depth = np.where(r <= 0.036, 0.6 - 0.008, np.where(mask, 0.6 - 0.100, 0.6)).astype(np.float32)
-    rect = GraspRect(c, c, 0.0, 0.040 / mpp, 10.0)  # its grown window lies within the cup's inside
     pose = grasp_pose(rect, mask, depth, K, T, **kw)
     assert pose.centre_m[2] == pytest.approx(0.100 + cfg.body_clearance_m - roots, abs=1e-6)
     # Closing on the walls at that height: pixels 36-40 mm from the axis on the table plane are, 100 mm up (0.5 m
@@ -215,16 +225,10 @@ def test_a_grasp_is_raised_up_to_three_times_and_each_raise_is_checked(monkeypat
     raised again: three raises, each checked, the third one's pose kept when the body clears it; still not clear
     after the third, it is refused."""
     import tasks.grasp_pose as gp
-    from perception.grasp import GraspRect
 
     g = GripperGeometry()
     roots = g.finger_length_m - g.tcp_inset_m
-    K, T, _, _, c, mpp = _ring(0.040, 0.0)
-    yy, xx = np.mgrid[:120, :120]
-    r = np.hypot(xx - c, yy - c) * mpp
-    mask = r <= 0.040
-    depth = np.where(r <= 0.036, 0.6 - 0.008, np.where(mask, 0.6 - 0.100, 0.6)).astype(np.float32)
-    rect = GraspRect(c, c, 0.0, 0.040 / mpp, 10.0)
+    K, T, depth, mask, _, _, rect = _cup()
 
     def reaching(heights):
         seen = iter(heights)
