@@ -345,17 +345,21 @@ _MAX_RAISES = 3  # the grasp's centre moves with its height (the camera looks at
 def _left_out(pts: np.ndarray, mask: np.ndarray, dilate_px: int) -> tuple[np.ndarray, np.ndarray]:
     """The points and mask of the target's bounding box, its mask grown by `dilate_px` (the pixels the obstacle map
     leaves out, `obstacles_from_depth`): ((h, w, 3), (h, w) bool)."""
-    import cv2
-
     rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
     h, w = mask.shape
     r0, r1 = max(0, rows[0] - dilate_px), min(h, rows[-1] + dilate_px + 1)
     c0, c1 = max(0, cols[0] - dilate_px), min(w, cols[-1] + dilate_px + 1)
-    m = mask[r0:r1, c0:c1]
-    if dilate_px:
-        k = 2 * dilate_px + 1
-        m = cv2.dilate(m.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
-    return pts[r0:r1, c0:c1], m
+    return pts[r0:r1, c0:c1], _dilated(mask[r0:r1, c0:c1], dilate_px)
+
+
+def _dilated(mask: np.ndarray, px: int) -> np.ndarray:
+    """`mask` (H, W bool) grown by `px` pixels each way (a square of 2 px + 1)."""
+    if not px:
+        return np.asarray(mask, bool)
+    import cv2
+
+    k = 2 * px + 1
+    return cv2.dilate(np.asarray(mask, np.uint8), np.ones((k, k), np.uint8)).astype(bool)
 
 
 class _Placing:
@@ -416,7 +420,7 @@ class _Placing:
                     self.holes = _mask_holes(mask)
                 if run is not None and any(
                     _hole_seen(a, b, centre, closing, plate, finger_width_m, self.holes, pts, self.origin_px, K,
-                               T_base_camera, below_z_m=z_grasp - g.tcp_inset_m + cfg.pad_tolerance_m)
+                               T_base_camera, below_z_m=tip_z + cfg.pad_tolerance_m)
                     for a, b in run[2]
                 ):
                     wall = run[:2]
@@ -472,13 +476,8 @@ def obstacles_from_depth(
 ) -> HeightMap:
     """A height map of everything the capture sees above the table inside the region (base frame x, y),
     except the pixels of `exclude` (H, W bool: the target, dilated by `cfg.target_dilate_px`)."""
-    import cv2
-
     cfg = cfg or GraspGeometryConfig()
-    keep = ~exclude
-    if cfg.target_dilate_px:
-        k = 2 * cfg.target_dilate_px + 1
-        keep = ~cv2.dilate(exclude.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+    keep = ~_dilated(exclude, cfg.target_dilate_px)
     # Every other row and column: at about 1.3 mm a pixel there are still several points per cell.
     p = points_m[::2, ::2][keep[::2, ::2]]
     p = p[np.all(np.isfinite(p), axis=1)]
